@@ -1,0 +1,1 @@
+"""Data stages: capture, cutout, compose, and the image and COCO formats they share."""

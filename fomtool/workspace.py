@@ -1,0 +1,357 @@
+"""The workspace: one directory holding every stage's plain files (see README, "Workspace").
+
+Everything that touches the layout goes through here, so paths are spelled once:
+settings (`fomtool.toml`), FO identity cards (`fos/<id>/fo.json`) and atomic writes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import datetime as dt
+import json
+import os
+import re
+import shutil
+import tempfile
+import tomllib
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fomtool.errors import FomtoolError
+
+SETTINGS_FILE = "fomtool.toml"
+SLUG = re.compile(r"^[a-z0-9][a-z0-9_]{0,63}$")
+CATEGORIES = ("can", "cup", "lid", "box")
+
+# Every setting with its default. `fomtool.toml` may override any of them; an unknown key is
+# an error, so a typo never silently falls back to a default.
+DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
+    "segmenter": {
+        "checkpoint": "builtin",  # "builtin" or a local SAM3 checkpoint directory
+        "image_size": 504,  # 504 for segmentation, policies use 336
+        "device": "auto",  # auto | cpu | cuda | cuda:N
+        "dtype": "fp32",  # fp32 | bf16
+    },
+    "capture": {
+        "camera": "0",  # index, /dev/video path, video file, image folder, or "sim"
+        "width": 1280,
+        "height": 720,
+        "fps": 30,
+        "fourcc": "MJPG",  # the D405 colour node wants "YUYV"
+        "count": 60,
+        "interval": 0.5,  # seconds between kept frames from a live camera
+        "blur_threshold": 60.0,  # variance of the Laplacian below this is "blurred"
+        "duplicate_threshold": 4.0,  # mean abs. difference (0-255) below this is a duplicate
+    },
+    "robot": {
+        "kind": "sim",  # sim | piper
+        "can_channel": "can0",
+    },
+    "cameras": {
+        "static": "sim",
+        "wrist": "sim",
+        "width": 640,
+        "height": 480,
+        "fps": 30,
+        "fourcc": "YUYV",
+    },
+}
+
+
+def now_iso() -> str:
+    return dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat()
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomic writes: a reader sees the old file or the new one, never half of either.
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: Path, obj: Any) -> Path:
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: Path, what: str = "file") -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text("utf-8"))
+    except FileNotFoundError:
+        raise FomtoolError(f"{what} not found: {path}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FomtoolError(f"{what} is not valid JSON: {path} ({e})") from None
+
+
+@contextlib.contextmanager
+def atomic_dir(path: Path) -> Iterator[Path]:
+    """Build a directory in a sibling temp dir; swap it in only if the block succeeds.
+
+    An interrupted or failed stage leaves the previous directory untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = path.with_name(f".{path.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if path.exists():
+        os.replace(path, old)
+    os.replace(tmp, path)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# FO identity cards
+
+
+def check_slug(fo_id: str, what: str = "FO id") -> str:
+    if not SLUG.match(fo_id or ""):
+        raise FomtoolError(
+            f"invalid {what} {fo_id!r}: use lower-case letters, digits and '_'"
+            " (e.g. red_wontae_can)"
+        )
+    return fo_id
+
+
+@dataclass
+class FOCard:
+    """`fos/<id>/fo.json`: who an FO is. The phrase is its concept ("red can"), shared by
+    every member of its similar group; the id is what tells them apart."""
+
+    id: str
+    phrase: str
+    category: str
+    similar_group: str | None = None
+    notes: str = ""
+    created: str = field(default_factory=now_iso)
+    updated: str = field(default_factory=now_iso)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "card") -> FOCard:
+        if not isinstance(d, dict):
+            raise FomtoolError(f"malformed FO card {source}: expected a JSON object")
+        missing = [k for k in ("id", "phrase", "category") if not d.get(k)]
+        if missing:
+            raise FomtoolError(f"malformed FO card {source}: missing {', '.join(missing)}")
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        for key in ("id", "phrase", "category", "notes"):
+            if key in known and not isinstance(known[key], str):
+                raise FomtoolError(f"malformed FO card {source}: {key!r} must be a string")
+        check_slug(known["id"])
+        return cls(**known)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings
+
+
+def _merge_settings(user: dict[str, Any], source: str) -> dict[str, dict[str, Any]]:
+    merged = copy.deepcopy(DEFAULT_SETTINGS)
+    for section, values in user.items():
+        if section not in merged:
+            raise FomtoolError(f"{source}: unknown section [{section}]")
+        if not isinstance(values, dict):
+            raise FomtoolError(f"{source}: [{section}] must be a table")
+        for key, value in values.items():
+            if key not in merged[section]:
+                raise FomtoolError(f"{source}: unknown setting {section}.{key}")
+            default = merged[section][key]
+            ok = isinstance(value, type(default)) or (
+                isinstance(default, float) and isinstance(value, int)
+            )
+            if not ok or isinstance(value, bool) != isinstance(default, bool):
+                raise FomtoolError(
+                    f"{source}: {section}.{key} must be {type(default).__name__}, got {value!r}"
+                )
+            merged[section][key] = value
+    return merged
+
+
+def settings_toml(settings: dict[str, dict[str, Any]] | None = None) -> str:
+    """Serialise settings (flat tables of str/int/float/bool) as TOML."""
+    settings = settings or DEFAULT_SETTINGS
+    lines = ["# fomtool workspace settings; see `man fomtool` for every key.", ""]
+    for section, values in settings.items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            lines.append(f"{key} = {json.dumps(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# The workspace
+
+
+class Workspace:
+    """Paths and cards of one workspace directory. Open with `Workspace.open(path)`."""
+
+    def __init__(self, root: Path, settings: dict[str, dict[str, Any]]):
+        self.root = Path(root)
+        self.settings = settings
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str] = ".") -> Workspace:
+        root = Path(path).expanduser()
+        if not root.is_dir():
+            raise FomtoolError(
+                f"workspace {str(root)!r} does not exist; create it with `fomtool init {root}`"
+            )
+        settings_path = root / SETTINGS_FILE
+        user: dict[str, Any] = {}
+        if settings_path.exists():
+            try:
+                user = tomllib.loads(settings_path.read_text("utf-8"))
+            except tomllib.TOMLDecodeError as e:
+                raise FomtoolError(f"{settings_path}: not valid TOML ({e})") from None
+        return cls(root, _merge_settings(user, str(settings_path)))
+
+    @classmethod
+    def create(cls, path: str | os.PathLike[str] = ".") -> Workspace:
+        """Create the directory (and a default `fomtool.toml`) if missing, then open it."""
+        root = Path(path).expanduser()
+        root.mkdir(parents=True, exist_ok=True)
+        if not (root / SETTINGS_FILE).exists():
+            atomic_write_text(root / SETTINGS_FILE, settings_toml())
+        return cls.open(root)
+
+    # -- layout ---------------------------------------------------------------------------
+    @property
+    def fos_dir(self) -> Path:
+        return self.root / "fos"
+
+    def fo_dir(self, fo_id: str) -> Path:
+        return self.fos_dir / check_slug(fo_id)
+
+    def captures_dir(self, fo_id: str) -> Path:
+        return self.fo_dir(fo_id) / "captures"
+
+    def cutouts_dir(self, fo_id: str) -> Path:
+        return self.fo_dir(fo_id) / "cutouts"
+
+    @property
+    def backgrounds_dir(self) -> Path:
+        return self.root / "backgrounds"
+
+    def scenes_dir(self, fo_id: str) -> Path:
+        return self.root / "scenes" / check_slug(fo_id)
+
+    @property
+    def memory_dir(self) -> Path:
+        return self.root / "memory"
+
+    def memory_path(self, fo_id: str) -> Path:
+        return self.memory_dir / f"{check_slug(fo_id)}.safetensors"
+
+    def testset_dir(self, name: str) -> Path:
+        return self.root / "testsets" / check_slug(name.lower(), "test-set name")
+
+    def report_dir(self, stage: str, name: str) -> Path:
+        return self.root / "reports" / stage / name
+
+    @property
+    def world_dir(self) -> Path:
+        return self.root / "world"
+
+    def demos_dir(self, task: str) -> Path:
+        return self.root / "demos" / task
+
+    def policy_dir(self, task: str, policy: str) -> Path:
+        return self.root / "policies" / task / policy
+
+    def rollout_dir(self, task: str, policy: str, setting: str) -> Path:
+        return self.root / "rollouts" / task / policy / setting
+
+    # -- FO cards -------------------------------------------------------------------------
+    def card_path(self, fo_id: str) -> Path:
+        return self.fo_dir(fo_id) / "fo.json"
+
+    def fo_ids(self) -> list[str]:
+        if not self.fos_dir.is_dir():
+            return []
+        return sorted(p.parent.name for p in self.fos_dir.glob("*/fo.json"))
+
+    def load_card(self, fo_id: str) -> FOCard:
+        path = self.card_path(fo_id)
+        if not path.exists():
+            known = ", ".join(self.fo_ids()) or "none"
+            raise FomtoolError(f"unknown FO {fo_id!r} in {self.root} (known: {known})")
+        card = FOCard.from_dict(read_json(path, "FO card"), str(path))
+        if card.id != fo_id:
+            raise FomtoolError(f"malformed FO card {path}: id {card.id!r} != folder {fo_id!r}")
+        return card
+
+    def cards(self) -> list[FOCard]:
+        return [self.load_card(i) for i in self.fo_ids()]
+
+    def save_card(self, card: FOCard) -> Path:
+        check_slug(card.id)
+        card.updated = now_iso()
+        return atomic_write_json(self.card_path(card.id), card.to_dict())
+
+    def upsert_card(
+        self,
+        fo_id: str,
+        phrase: str | None = None,
+        category: str | None = None,
+        similar_group: str | None = None,
+        notes: str | None = None,
+    ) -> FOCard:
+        """Create the card, or update the fields given. A new card needs phrase and category."""
+        check_slug(fo_id)
+        if self.card_path(fo_id).exists():
+            card = self.load_card(fo_id)
+        else:
+            if not phrase or not category:
+                raise FomtoolError(
+                    f"FO {fo_id!r} is new: give --phrase and --category to create its card"
+                )
+            card = FOCard(id=fo_id, phrase=phrase, category=category)
+        if phrase:
+            card.phrase = phrase
+        if category:
+            card.category = category
+        if similar_group is not None:
+            card.similar_group = check_slug(similar_group, "similar group") or None
+        if notes is not None:
+            card.notes = notes
+        self.save_card(card)
+        return card
+
+    def similar_group_members(self, fo_id: str) -> list[str]:
+        """Ids of the other FOs in `fo_id`'s similar group (its hard negatives)."""
+        group = self.load_card(fo_id).similar_group
+        if not group:
+            return []
+        return [c.id for c in self.cards() if c.similar_group == group and c.id != fo_id]
