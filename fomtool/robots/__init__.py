@@ -1,0 +1,1 @@
+"""Robots: the PiPER CAN protocol and driver, and the simulated PiPER on the same bus."""

@@ -1,0 +1,1 @@
+"""The segmenter: SAM3 through transformers with injectable prompt tokens."""
