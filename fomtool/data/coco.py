@@ -34,11 +34,12 @@ def decode_mask(rle: dict[str, Any]) -> np.ndarray:
 
 def mask_bbox(mask: np.ndarray) -> list[float]:
     """COCO bbox [x, y, w, h] of a binary mask (pixel-edge convention)."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    # row/column any() instead of np.nonzero: several times faster on full-size masks
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
         return [0.0, 0.0, 0.0, 0.0]
-    x0, y0 = float(xs.min()), float(ys.min())
-    return [x0, y0, float(xs.max()) + 1 - x0, float(ys.max()) + 1 - y0]
+    x0, y0 = float(cols[0]), float(rows[0])
+    return [x0, y0, float(cols[-1]) + 1 - x0, float(rows[-1]) + 1 - y0]
 
 
 def annotation(
