@@ -31,7 +31,7 @@ CATEGORIES = ("can", "cup", "lid", "box")
 DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
     "segmenter": {
         "checkpoint": "builtin",  # "builtin" or a local SAM3 checkpoint directory
-        "image_size": 504,  # 504 for segmentation, policies use 336
+        "image_size": 0,  # 0: the checkpoint's own (builtin: its training size; SAM3: 504)
         "device": "auto",  # auto | cpu | cuda | cuda:N
         "dtype": "fp32",  # fp32 | bf16
     },
@@ -275,7 +275,8 @@ class Workspace:
         return self.memory_dir / f"{check_slug(fo_id)}.safetensors"
 
     def testset_dir(self, name: str) -> Path:
-        return self.root / "testsets" / check_slug(name.lower(), "test-set name")
+        # "SYN-30-S" and "syn_30_s" name the same test set: lower-cased, '-' -> '_'
+        return self.root / "testsets" / check_slug(name.lower().replace("-", "_"), "test-set name")
 
     def report_dir(self, stage: str, name: str) -> Path:
         return self.root / "reports" / stage / name

@@ -1,0 +1,81 @@
+"""The simulated robot cameras: a `Camera` (fomtool/cameras/base.py) that renders the current
+state of a running simulation from one of the scene's cameras (`static`, `arm/wrist`).
+
+Like a real camera it returns the picture of *now*: `read()` renders the MjData as it is
+when called, stamped with the simulation time, so record-demo and rollouts read simulated
+and real cameras with the same code. Both cameras of a scene share one renderer (one GL
+context); rendering must happen on the thread that created it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import mujoco
+
+from fomtool.cameras.base import Frame
+from fomtool.errors import FomtoolError
+from fomtool.sim.render import SceneRenderer, camera_names
+
+ROBOT_CAMERAS = {"static": "static", "wrist": "arm/wrist"}  # recording name -> MJCF camera
+ROBOT_CAMERA_SIZE = 336  # the paper's policy input
+
+
+class SimRobotCamera:
+    """Renders `camera` of `data` at size x size whenever read."""
+
+    live = False
+
+    def __init__(
+        self,
+        renderer: SceneRenderer,
+        data: mujoco.MjData,
+        camera: str,
+        clock: Callable[[], float],
+        name: str | None = None,
+    ):
+        if camera not in camera_names(renderer.model):
+            raise FomtoolError(
+                f"the simulated scene has no camera {camera!r} (it has "
+                f"{', '.join(camera_names(renderer.model)) or 'none'}): rebuild the world with "
+                "`fomtool sim world`"
+            )
+        self.renderer, self.data, self.camera, self.clock = renderer, data, camera, clock
+        self.name = name or camera
+        self.info: dict[str, Any] = {
+            "kind": "sim",
+            "spec": f"sim:{camera}",
+            "width": renderer.width,
+            "height": renderer.height,
+            "fps": None,
+        }
+        self._index = 0
+
+    def read(self) -> Frame:
+        rgb, _ = self.renderer.render(self.data, self.camera, segment=False)
+        self._index += 1
+        return Frame(rgb, float(self.clock()), self._index, {"camera": self.camera})
+
+    def close(self) -> None:
+        """The shared renderer belongs to whoever made it (see `robot_cameras`)."""
+
+
+def robot_cameras(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    clock: Callable[[], float],
+    size: int = ROBOT_CAMERA_SIZE,
+) -> tuple[dict[str, SimRobotCamera], SceneRenderer]:
+    """The two robot cameras of a scene ({"static", "wrist"} -> camera) and their renderer
+    (close it when done)."""
+    renderer = SceneRenderer(model, size)
+    try:
+        cams = {
+            name: SimRobotCamera(renderer, data, mjcf, clock, name)
+            for name, mjcf in ROBOT_CAMERAS.items()
+        }
+    except FomtoolError:
+        renderer.close()
+        raise
+    return cams, renderer
