@@ -1,0 +1,636 @@
+"""Demonstration recordings: one MCAP file per episode, written crash-safe, read back as
+aligned 10 Hz samples.
+
+Layout of `demos/<task>/episode_NNNNNN.mcap` (README, "record-demo"):
+
+| topic | encoding | one message per | content |
+|---|---|---|---|
+| /cam/static, /cam/wrist | protobuf foxglove.CompressedImage | tick | JPEG, frame_id = camera |
+| /robot/state | JSON (jsonschema) | tick | follower joints (rad), gripper (m), end pose (m, rad) |
+| /robot/action | JSON (jsonschema) | tick | leader joint targets (rad), gripper (m) |
+| /can/raw | JSON (jsonschema) | CAN frame | id, data (hex), bus timestamp |
+| /tick | JSON (jsonschema) | tick | index, scheduled and actual time, overrun flag |
+
+Every per-tick message carries the tick index as its MCAP `sequence`, which is how the reader
+aligns them. `log_time` is the host receive time on the recording's timeline (simulated time
+from 0 in simulation, Unix time on the real robot), `publish_time` the source's own stamp.
+Metadata `episode` (task, FO ids, setting, robot, cameras, seed, version...) is written first;
+`episode_end` (complete, reason, ticks, success...) only by a clean finish, together with the
+MCAP summary. The file is `*.mcap.partial` until then: a killed recording leaves the partial
+file, whose completed chunks (flushed every second) the reader still reads.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from fomtool import __version__
+from fomtool.data.images import decode_image
+from fomtool.errors import FomtoolError
+
+RATE_HZ = 10.0
+CAMERA_TOPIC = "/cam/{}"
+STATE_TOPIC, ACTION_TOPIC = "/robot/state", "/robot/action"
+CAN_TOPIC, TICK_TOPIC = "/can/raw", "/tick"
+PARTIAL = ".partial"
+CHUNK_BYTES = 4 * 1024 * 1024  # chunks also close every FLUSH_EVERY_S: what a kill can lose
+FLUSH_EVERY_S = 1.0
+EPISODE_GLOB = "episode_*.mcap*"
+
+_NUM6 = {"type": "array", "items": {"type": "number"}, "minItems": 6, "maxItems": 6}
+_NULLABLE_NUM = {"type": ["number", "null"]}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    STATE_TOPIC: {
+        "title": "fomtool.RobotState",
+        "description": "The follower arm's newest feedback at one 10 Hz tick.",
+        "type": "object",
+        "properties": {
+            "tick": {"type": "integer"},
+            "joints_rad": _NUM6,
+            "joint_speeds_rad_s": {"type": ["array", "null"], "items": {"type": "number"}},
+            "gripper_m": _NULLABLE_NUM,
+            "end_pose": {
+                "type": ["object", "null"],
+                "description": "flange pose: metres and Euler 'sxyz' radians (CAN 0x2A2-0x2A4)",
+                "properties": {
+                    k: {"type": "number"}
+                    for k in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")
+                },  # fmt: skip
+            },
+            "status": {"type": ["string", "null"]},
+            "age_s": {"type": "number", "description": "tick time minus the feedback's time"},
+        },
+        "required": ["tick", "joints_rad", "gripper_m"],
+    },
+    ACTION_TOPIC: {
+        "title": "fomtool.RobotAction",
+        "description": "The leader arm's newest command at one tick: the demonstrated action.",
+        "type": "object",
+        "properties": {
+            "tick": {"type": "integer"},
+            "joints_rad": _NUM6,
+            "gripper_m": _NULLABLE_NUM,
+            "speed_percent": {"type": ["integer", "null"]},
+            "age_s": {"type": "number"},
+        },
+        "required": ["tick", "joints_rad", "gripper_m"],
+    },
+    CAN_TOPIC: {
+        "title": "fomtool.CanFrame",
+        "description": "One raw CAN frame seen on the bus.",
+        "type": "object",
+        "properties": {
+            "id": {"type": "integer"},
+            "data": {"type": "string", "description": "payload, hex"},
+            "t": {"type": "number", "description": "the frame's bus timestamp (s)"},
+        },
+        "required": ["id", "data", "t"],
+    },
+    TICK_TOPIC: {
+        "title": "fomtool.Tick",
+        "description": "One 10 Hz control tick of the recording loop.",
+        "type": "object",
+        "properties": {
+            "index": {"type": "integer"},
+            "scheduled_s": {"type": "number"},
+            "actual_s": {"type": "number"},
+            "lag_s": {"type": "number"},
+            "overrun": {"type": "boolean"},
+            "wall_s": {"type": "number", "description": "wall-clock seconds since the start"},
+        },
+        "required": ["index", "scheduled_s", "actual_s", "overrun"],
+    },
+}
+
+
+def ns(seconds: float) -> int:
+    return max(0, round(seconds * 1e9))
+
+
+def _meta_strings(meta: Mapping[str, Any]) -> dict[str, str]:
+    """MCAP metadata holds strings: strings stay, everything else is JSON."""
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}
+
+
+def _meta_values(meta: Mapping[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in meta.items():
+        try:
+            out[k] = json.loads(v)
+        except (json.JSONDecodeError, TypeError):
+            out[k] = v
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+class EpisodeWriter:
+    """Writes one episode to `path` (an `episode_NNNNNN.mcap` name) through `path.partial`.
+
+    `finish(end)` writes `episode_end` and the summary; a complete episode is then renamed
+    to `path`, an incomplete one (ended by an error) keeps the `.partial` name. `discard()`
+    deletes the file (a re-recorded episode). Never overwrites an existing file."""
+
+    def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str]):
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + PARTIAL)
+        if self.path.exists():
+            raise FomtoolError(f"{self.path} exists: record-demo never overwrites an episode")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.partial, "xb")  # noqa: SIM115 - closed by finish/discard
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
+                              compression=CompressionType.ZSTD)  # fmt: skip
+        self._writer.start(profile="", library=f"fomtool {__version__}")
+        self.channels: dict[str, int] = {}
+        image_schema = self._writer.register_schema(
+            CompressedImage.DESCRIPTOR.full_name,
+            "protobuf",
+            build_file_descriptor_set(CompressedImage).SerializeToString(),
+        )
+        for name in cameras:
+            topic = CAMERA_TOPIC.format(name)
+            self.channels[topic] = self._writer.register_channel(topic, "protobuf", image_schema)
+        for topic, schema in SCHEMAS.items():
+            sid = self._writer.register_schema(schema["title"], "jsonschema",
+                                               json.dumps(schema).encode())  # fmt: skip
+            self.channels[topic] = self._writer.register_channel(topic, "json", sid)
+        self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
+        self._writer.add_metadata("episode", _meta_strings({**meta, "complete": False}))
+        self._file.flush()
+        self._closed = False
+
+    def _add(self, topic: str, data: bytes, log_ns: int, pub_ns: int, sequence: int) -> None:
+        self._writer.add_message(self.channels[topic], log_ns, data, pub_ns, sequence)
+        self.counts[topic] += 1
+
+    def image(self, camera: str, tick: int, jpeg: bytes, log_ns: int, pub_ns: int) -> None:
+        msg = CompressedImage(frame_id=camera, data=jpeg, format="jpeg")
+        msg.timestamp.FromNanoseconds(pub_ns)
+        self._add(CAMERA_TOPIC.format(camera), msg.SerializeToString(), log_ns, pub_ns, tick)
+
+    def json(self, topic: str, tick: int, obj: Mapping[str, Any], log_ns: int, pub_ns: int) -> None:
+        self._add(topic, json.dumps(obj, separators=(",", ":")).encode(), log_ns, pub_ns, tick)
+
+    def can(self, arbitration_id: int, data: bytes, bus_time: float, log_ns: int,
+            pub_ns: int) -> None:  # fmt: skip
+        body = f'{{"id":{arbitration_id},"data":"{bytes(data).hex()}","t":{bus_time:.6f}}}'
+        self._add(CAN_TOPIC, body.encode(), log_ns, pub_ns, self.counts[CAN_TOPIC])
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand it to the OS: a kill after this keeps it."""
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+
+    def finish(self, end: Mapping[str, Any]) -> Path:
+        """Write `episode_end` and the summary; returns the file's final path."""
+        complete = bool(end.get("complete", False))
+        self._writer.add_metadata("episode_end", _meta_strings({**end, "complete": complete}))
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._closed = True
+        if complete:
+            os.replace(self.partial, self.path)
+            return self.path
+        return self.partial
+
+    def discard(self) -> None:
+        if not self._closed:
+            self._file.close()
+            self._closed = True
+        self.partial.unlink(missing_ok=True)
+
+    def abandon(self) -> None:
+        """Close without a summary (what a crash leaves), keeping the partial file."""
+        if not self._closed:
+            self._file.close()
+            self._closed = True
+
+
+def next_episode_path(folder: Path) -> Path:
+    """The first free `episode_NNNNNN.mcap` after every episode already there (partial too)."""
+    taken = [_episode_index(p) for p in Path(folder).glob(EPISODE_GLOB)]
+    n = max((i for i in taken if i is not None), default=-1) + 1
+    return Path(folder) / f"episode_{n:06d}.mcap"
+
+
+def _episode_index(path: Path) -> int | None:
+    stem = path.name.split(".")[0]
+    try:
+        return int(stem.removeprefix("episode_"))
+    except ValueError:
+        return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+@dataclass
+class RawRecording:
+    """Everything readable in one MCAP file."""
+
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    messages: dict[str, list[Message]]  # topic -> messages in file order
+    metadata: dict[str, dict[str, str]]
+    finished: bool  # the footer was reached: the file has its summary
+    error: str | None  # why reading stopped early (a truncated file)
+
+
+def read_mcap(path: Path) -> RawRecording:
+    """Read a whole MCAP file, or as much of it as is intact: a file cut off by a crash yields
+    every record up to its last complete chunk."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: dict[str, list[Message]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    finished, error = False, None
+    try:
+        f = open(path, "rb")  # noqa: SIM115
+    except OSError as e:
+        raise FomtoolError(f"cannot read {path}: {e.strerror}") from None
+    with f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Message):
+                    ch = channels.get(record.channel_id)
+                    if ch is not None:
+                        messages.setdefault(ch.topic, []).append(record)
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Footer):
+                    finished = True
+        except (McapError, ValueError, struct.error, zstandard.ZstdError, MemoryError) as e:
+            # a crash cut the file: keep every record before the damaged one
+            if not channels and not metadata:
+                raise FomtoolError(f"{path} is not a readable MCAP file ({_why(e)})") from None
+            error = _why(e)
+    return RawRecording(schemas, channels, messages, metadata, finished, error)
+
+
+def _why(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+
+
+class _Images(Mapping[str, np.ndarray]):
+    """The camera images of one sample, decoded when looked up."""
+
+    def __init__(self, episode: Episode, i: int):
+        self._episode, self._i = episode, i
+
+    def __getitem__(self, camera: str) -> np.ndarray:
+        return self._episode.image(camera, self._i)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._episode.cameras)
+
+    def __len__(self) -> int:
+        return len(self._episode.cameras)
+
+
+@dataclass
+class Sample:
+    """One aligned 10 Hz sample: what the robot saw and did at one tick."""
+
+    episode: str
+    index: int  # position in the episode's aligned samples
+    tick: int
+    time_s: float  # scheduled tick time, seconds since the episode began
+    joints_rad: np.ndarray  # (6,) follower
+    gripper_m: float
+    end_pose: np.ndarray  # (6,) x, y, z m, rx, ry, rz rad
+    action_joints_rad: np.ndarray  # (6,) leader
+    action_gripper_m: float
+    images: Mapping[str, np.ndarray]  # camera -> RGB uint8 (decoded on access)
+
+
+@dataclass
+class Episode:
+    """One recorded episode, aligned on ticks that have state, action and every camera."""
+
+    path: Path
+    meta: dict[str, Any]
+    complete: bool
+    finished: bool  # the file has its MCAP summary (not cut off)
+    read_error: str | None
+    cameras: tuple[str, ...]
+    ticks: np.ndarray  # (T,) tick index of each aligned sample
+    times: np.ndarray  # (T,) scheduled time (s)
+    joints: np.ndarray  # (T, 6)
+    gripper: np.ndarray  # (T,)
+    end_pose: np.ndarray  # (T, 6)
+    action_joints: np.ndarray  # (T, 6)
+    action_gripper: np.ndarray  # (T,)
+    tick_records: list[dict[str, Any]]  # every /tick message
+    topic_counts: dict[str, int]
+    _jpeg: dict[str, list[bytes]] = field(default_factory=dict, repr=False)
+    _can: list[Message] = field(default_factory=list, repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def success(self) -> bool | None:
+        v = self.meta.get("success")
+        return v if isinstance(v, bool) else None
+
+    @property
+    def duration_s(self) -> float:
+        """Seconds the aligned samples cover (each tick stands for one period)."""
+        return len(self.ticks) / float(self.meta.get("rate_hz", RATE_HZ))
+
+    def __len__(self) -> int:
+        return len(self.ticks)
+
+    def image(self, camera: str, i: int) -> np.ndarray:
+        """RGB image of `camera` at aligned sample i."""
+        if camera not in self._jpeg:
+            raise FomtoolError(f"{self.name} has no camera {camera!r} (it has {self.cameras})")
+        return decode_image(self._jpeg[camera][i])
+
+    def jpeg(self, camera: str, i: int) -> bytes:
+        return self._jpeg[camera][i]
+
+    def __getitem__(self, i: int) -> Sample:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i %= len(self)
+        return Sample(self.name, i, int(self.ticks[i]), float(self.times[i]), self.joints[i],
+                      float(self.gripper[i]), self.end_pose[i], self.action_joints[i],
+                      float(self.action_gripper[i]), _Images(self, i))  # fmt: skip
+
+    def __iter__(self) -> Iterator[Sample]:
+        return (self[i] for i in range(len(self)))
+
+    def can_frames(self) -> Iterator[tuple[float, int, bytes]]:
+        """(log time s, arbitration id, payload) of every raw CAN frame, in file order."""
+        for m in self._can:
+            d = json.loads(m.data)
+            yield m.log_time / 1e9, int(d["id"]), bytes.fromhex(d["data"])
+
+
+def _json_by_tick(msgs: list[Message]) -> dict[int, dict[str, Any]]:
+    return {m.sequence: json.loads(m.data) for m in msgs}
+
+
+def _pose6(pose: Any) -> list[float]:
+    if not isinstance(pose, dict):
+        return [math.nan] * 6
+    return [float(pose.get(k, math.nan)) for k in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad",
+                                                       "rz_rad")]  # fmt: skip
+
+
+def read_episode(path: str | os.PathLike[str]) -> Episode:
+    """Read one episode file (`.mcap`, or a `.mcap.partial` left by a crash: read up to its last
+    complete chunk). Samples are the ticks that have state, action and every camera image."""
+    path = Path(path)
+    raw = read_mcap(path)
+    if "episode" not in raw.metadata:
+        raise FomtoolError(f"{path} is not a fomtool episode (no 'episode' metadata)")
+    meta = _meta_values(raw.metadata["episode"])
+    end = _meta_values(raw.metadata.get("episode_end", {}))
+    meta.update(end)
+    complete = bool(end.get("complete")) and raw.finished
+    meta["complete"] = complete
+    cameras = tuple(meta.get("camera_names") or [
+        t.removeprefix("/cam/") for t in raw.messages if t.startswith("/cam/")])  # fmt: skip
+    states = _json_by_tick(raw.messages.get(STATE_TOPIC, []))
+    actions = _json_by_tick(raw.messages.get(ACTION_TOPIC, []))
+    ticks_json = [json.loads(m.data) for m in raw.messages.get(TICK_TOPIC, [])]
+    images: dict[str, dict[int, bytes]] = {}
+    for cam in cameras:
+        by_tick = {}
+        for m in raw.messages.get(CAMERA_TOPIC.format(cam), []):
+            img = CompressedImage()
+            img.ParseFromString(m.data)
+            by_tick[m.sequence] = img.data
+        images[cam] = by_tick
+    scheduled = {t["index"]: float(t["scheduled_s"]) for t in ticks_json}
+    aligned = sorted(k for k in scheduled if k in states and k in actions
+                     and all(k in images[c] for c in cameras))  # fmt: skip
+    nan6 = [math.nan] * 6
+
+    def col(source: dict, key: str, default: Any) -> list:
+        return [source[k].get(key) if source[k].get(key) is not None else default
+                for k in aligned]  # fmt: skip
+
+    return Episode(
+        path=path,
+        meta=meta,
+        complete=complete,
+        finished=raw.finished,
+        read_error=raw.error,
+        cameras=cameras,
+        ticks=np.array(aligned, dtype=np.int64),
+        times=np.array([scheduled[k] for k in aligned], dtype=np.float64),
+        joints=np.array(col(states, "joints_rad", nan6), dtype=np.float64).reshape(-1, 6),
+        gripper=np.array(col(states, "gripper_m", math.nan), dtype=np.float64),
+        end_pose=np.array(
+            [_pose6(states[k].get("end_pose")) for k in aligned], dtype=np.float64
+        ).reshape(-1, 6),  # fmt: skip
+        action_joints=np.array(col(actions, "joints_rad", nan6), dtype=np.float64).reshape(-1, 6),
+        action_gripper=np.array(col(actions, "gripper_m", math.nan), dtype=np.float64),
+        tick_records=ticks_json,
+        topic_counts={t: len(v) for t, v in raw.messages.items()},
+        _jpeg={c: [images[c][k] for k in aligned] for c in cameras},
+        _can=raw.messages.get(CAN_TOPIC, []),
+    )
+
+
+def episode_paths(folder: str | os.PathLike[str]) -> list[Path]:
+    """The episode files of a demos folder (complete and partial), in episode order."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FomtoolError(f"no demonstrations folder {folder}")
+    suffixes = (".mcap", ".mcap" + PARTIAL)
+    paths = [p for p in folder.glob(EPISODE_GLOB)
+             if p.name.endswith(suffixes) and _episode_index(p) is not None]  # fmt: skip
+    return sorted(paths, key=lambda p: (_episode_index(p), p.name))
+
+
+def iter_episodes(folder: str | os.PathLike[str], complete_only: bool = False) -> Iterator[Episode]:
+    for p in episode_paths(folder):
+        ep = read_episode(p)
+        if ep.complete or not complete_only:
+            yield ep
+
+
+def iter_samples(folder: str | os.PathLike[str], complete_only: bool = False) -> Iterator[Sample]:
+    """Every aligned 10 Hz sample of every episode in `folder`, episode by episode."""
+    for ep in iter_episodes(folder, complete_only):
+        yield from ep
+
+
+# ---------------------------------------------------------------------------------------------
+# Summaries: `fomtool demos info|validate`
+
+
+def episode_row(ep: Episode) -> dict[str, Any]:
+    m = ep.meta
+    return {
+        "episode": ep.name,
+        "complete": ep.complete,
+        "ticks": len(ep),
+        "duration_s": round(ep.duration_s, 2),
+        "success": ep.success,
+        "active": m.get("active"),
+        "passive": m.get("passive"),
+        "setting": m.get("setting"),
+        "robot": m.get("robot"),
+        "end": m.get("end_reason", "interrupted" if not ep.finished else None),
+        "can_frames": ep.topic_counts.get(CAN_TOPIC, 0),
+        "overruns": sum(1 for t in ep.tick_records if t.get("overrun")),
+    }
+
+
+def demos_info(folder: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(summary, one row per episode) of a demos folder."""
+    rows, topics = [], {}
+    for ep in iter_episodes(folder):
+        rows.append(episode_row(ep))
+        for t, n in ep.topic_counts.items():
+            topics[t] = topics.get(t, 0) + n
+    if not rows:
+        raise FomtoolError(f"no episodes in {folder} (record some with `fomtool record-demo`)")
+    successes = [r["success"] for r in rows if r["success"] is not None]
+    summary = {
+        "folder": str(folder),
+        "episodes": len(rows),
+        "complete": sum(r["complete"] for r in rows),
+        "ticks": sum(r["ticks"] for r in rows),
+        "duration_s": round(sum(r["duration_s"] for r in rows), 2),
+        "success_rate": round(sum(successes) / len(successes), 3) if successes else None,
+        "topics": topics,
+    }
+    return summary, rows
+
+
+def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
+    """Timing, counts and completeness of one episode: a row with `problems` (empty = valid)."""
+    problems: list[str] = []
+    if not ep.finished:
+        problems.append(f"incomplete: interrupted, read up to its last complete chunk"
+                        f" ({ep.read_error or 'no summary'})")  # fmt: skip
+    elif not ep.complete:
+        problems.append(f"incomplete: ended by {ep.meta.get('end_reason', 'an error')}")
+    period = 1.0 / float(ep.meta.get("rate_hz", rate_hz))
+    idx = np.array([t["index"] for t in ep.tick_records], dtype=np.int64)
+    sched = np.array([t["scheduled_s"] for t in ep.tick_records], dtype=np.float64)
+    actual = np.array([t["actual_s"] for t in ep.tick_records], dtype=np.float64)
+    if len(idx) == 0:
+        problems.append("no ticks recorded")
+    else:
+        if np.any(np.diff(idx) <= 0):
+            problems.append("tick indices do not increase")
+        gaps = int((idx.max() - idx.min() + 1) - len(idx))
+        if gaps:
+            problems.append(f"{gaps} ticks missing (the loop fell more than a period behind)")
+        off_grid = np.abs(sched - idx * period).max()
+        if off_grid > 1e-6:
+            problems.append(f"scheduled tick times off the {1 / period:g} Hz grid by "
+                            f"{off_grid * 1000:.3f} ms")  # fmt: skip
+    per_tick = [STATE_TOPIC, ACTION_TOPIC, *[CAMERA_TOPIC.format(c) for c in ep.cameras]]
+    for topic in per_tick:
+        n = ep.topic_counts.get(topic, 0)
+        if n != len(idx):
+            problems.append(f"{topic}: {n} messages for {len(idx)} ticks")
+    if len(ep) and not (np.isfinite(ep.joints).all() and np.isfinite(ep.action_joints).all()):
+        problems.append("state or action holds missing values")
+    if ep.topic_counts.get(CAN_TOPIC, 0) == 0:
+        problems.append("no raw CAN frames")
+    lag = actual - sched if len(idx) else np.zeros(0)
+    row = episode_row(ep)
+    row.update(
+        {
+            "rate_hz": round(float((len(idx) - 1) / (sched[-1] - sched[0])), 3)
+            if len(idx) > 1
+            else None,
+            "lag_max_ms": round(float(lag.max()) * 1000, 3) if len(lag) else None,
+            "lag_mean_ms": round(float(lag.mean()) * 1000, 3) if len(lag) else None,
+            "problems": problems,
+        }
+    )
+    return row
+
+
+def validate_demos(folder: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    rows = []
+    for p in episode_paths(folder):
+        try:
+            rows.append(validate_episode(read_episode(p)))
+        except FomtoolError as e:
+            rows.append({"episode": p.name, "complete": False, "problems": [str(e)]})
+    if not rows:
+        raise FomtoolError(f"no episodes in {folder} (record some with `fomtool record-demo`)")
+    bad = [r["episode"] for r in rows if r["problems"]]
+    summary = {"folder": str(folder), "episodes": len(rows), "valid": len(rows) - len(bad),
+               "invalid": bad}  # fmt: skip
+    return summary, rows
+
+
+def demo_folders(demos_root: Path, target: str | None) -> list[Path]:
+    """The demos folders `target` names: a task (demos/<task>), a folder path, or None for
+    every task folder under demos_root that holds episodes."""
+    if target is None:
+        found = sorted(p for p in Path(demos_root).glob("*") if p.is_dir()
+                       and any(p.glob(EPISODE_GLOB)))  # fmt: skip
+        if not found:
+            raise FomtoolError(
+                f"no demonstrations in {demos_root} (record some with `fomtool record-demo`)"
+            )
+        return found
+    for candidate in (Path(demos_root) / target, Path(target)):
+        if candidate.is_dir():
+            return [candidate]
+    raise FomtoolError(
+        f"no demonstrations {target!r}: give a task name with episodes in {demos_root} or a "
+        "folder of episode files"
+    )
+
+
+def demos_report(
+    folders: list[Path], validate: bool = False
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """`demos info` (validate False) or `demos validate` over several folders: a summary and
+    one row per episode (with its task folder)."""
+    rows: list[dict[str, Any]] = []
+    summaries = []
+    for folder in folders:
+        summary, items = validate_demos(folder) if validate else demos_info(folder)
+        summaries.append(summary)
+        rows += [{"task": folder.name, **r} for r in items]
+    if len(summaries) == 1:
+        return summaries[0], rows
+    if validate:
+        bad = [f"{r['task']}/{r['episode']}" for r in rows if r["problems"]]
+        return {"folders": [str(f) for f in folders], "episodes": len(rows),
+                "valid": len(rows) - len(bad), "invalid": bad}, rows  # fmt: skip
+    total = {"folders": [str(f) for f in folders], "episodes": len(rows)}
+    for key in ("complete", "ticks", "duration_s"):
+        total[key] = round(sum(s[key] for s in summaries), 2)
+    return total, rows
