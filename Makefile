@@ -7,7 +7,7 @@ DEMO ?= demo-ws
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint man bench clean-demo
+.PHONY: demo test lint man bench clean-demo pretrain
 
 # On a machine without CUDA, the CPU build of torch goes in first, so nothing pulls a CUDA build.
 $(VENV)/.installed: pyproject.toml
@@ -34,3 +34,28 @@ clean-demo:
 
 demo: $(VENV)/.installed
 	$(FOMTOOL) init $(DEMO)
+	$(FOMTOOL) sim world -w $(DEMO) -q
+	# capture + cutout (fomtool/data/capture.py, cutout.py): the fixture "photos" of two FOs and
+	# three empty scenes, and photos of two simulated FOs (those the simulated test set holds)
+	$(FOMTOOL) capture -w $(DEMO) --fo red_stripe_can --phrase "red can" --category can --similar-group red_cans --camera fixtures/photos/red_stripe_can --count 8 -q
+	$(FOMTOOL) capture -w $(DEMO) --fo blue_star_box --phrase "blue box" --category box --similar-group blue_boxes --camera fixtures/photos/blue_star_box --count 8 -q
+	$(FOMTOOL) capture -w $(DEMO) --backgrounds --camera fixtures/backgrounds -q
+	$(FOMTOOL) capture -w $(DEMO) --fo red_can_1 --camera sim --count 8 -q
+	$(FOMTOOL) capture -w $(DEMO) --fo red_can_2 --camera sim --count 8 -q
+	$(FOMTOOL) capture -w $(DEMO) --backgrounds --camera sim --count 4 -q
+	$(FOMTOOL) cutout -w $(DEMO) --all
+	$(FOMTOOL) compose -w $(DEMO) --all --present 32 --absent 8
+	# register + eval-seg (fomtool/memory, fomtool/evaluation): a small run on the demo's FOs
+	$(FOMTOOL) register -w $(DEMO) --all --epochs 2 --present 32 --absent 8
+	$(FOMTOOL) sim testset demo -w $(DEMO) --kind standard --images 20 -q
+	$(FOMTOOL) eval-seg demo -w $(DEMO) --method fom --method text
+	# record-demo (fomtool/robots/record.py): two simulated demonstrations into MCAP
+	$(FOMTOOL) record-demo -w $(DEMO) --task Collect_Can --active red_can_1 --passive basket --robot sim --episodes 2 --max-seconds 15
+	$(FOMTOOL) demos validate -w $(DEMO) Collect_Can
+
+# --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
+# Renders runs/pretrain/cache, trains for PRETRAIN_MINUTES of wall time (resumes from
+# runs/pretrain/last.pt), evaluates on held-out worlds and exports fomtool/seg/builtin/.
+PRETRAIN_MINUTES ?= 78
+pretrain: $(VENV)/.installed
+	$(PY) -m fomtool.seg.pretrain --minutes $(PRETRAIN_MINUTES)

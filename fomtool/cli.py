@@ -148,6 +148,720 @@ def init_cmd(
     )
 
 
+# ---------------------------------------------------------------------------------------------
+# capture, cutout (fomtool/data/capture.py, fomtool/data/cutout.py, fomtool/cameras/)
+
+
+@command(app, "capture")
+def capture_cmd(
+    fo: Annotated[
+        str | None, typer.Option("--fo", help="FO id (a slug): photograph this FO.")
+    ] = None,
+    phrase: Annotated[
+        str | None, typer.Option("--phrase", help='Its concept phrase, e.g. "red can".')
+    ] = None,
+    category: Annotated[
+        str | None, typer.Option("--category", help="Coarse category: can, cup, lid, box, ...")
+    ] = None,
+    similar_group: Annotated[
+        str | None, typer.Option("--similar-group", help="Group of look-alikes it belongs to.")
+    ] = None,
+    backgrounds: Annotated[
+        bool, typer.Option("--backgrounds", help="Photograph the empty scene instead.")
+    ] = False,
+    camera: Annotated[
+        str | None,
+        typer.Option(
+            "--camera",
+            help="Camera index, /dev/video path, video file, image folder, or 'sim'"
+            " [default: capture.camera].",
+        ),
+    ] = None,
+    count: Annotated[
+        int | None, typer.Option("--count", min=1, help="Frames to keep [default: capture.count].")
+    ] = None,
+    interval: Annotated[
+        float | None,
+        typer.Option(
+            "--interval",
+            min=0.0,
+            help="Seconds between kept frames of a camera or video [default: capture.interval].",
+        ),
+    ] = None,
+    width: Annotated[int | None, typer.Option("--width", min=1, help="Camera width.")] = None,
+    height: Annotated[int | None, typer.Option("--height", min=1, help="Camera height.")] = None,
+    fps: Annotated[float | None, typer.Option("--fps", min=0.0, help="Camera frame rate.")] = None,
+    fourcc: Annotated[
+        str | None, typer.Option("--fourcc", help="Camera pixel format: MJPG, YUYV, ...")
+    ] = None,
+    blur_threshold: Annotated[
+        float | None,
+        typer.Option(
+            "--blur-threshold", min=0.0, help="Variance of the Laplacian below = blurred."
+        ),
+    ] = None,
+    duplicate_threshold: Annotated[
+        float | None,
+        typer.Option(
+            "--duplicate-threshold", min=0.0, help="Mean abs. difference below = near-duplicate."
+        ),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the simulated camera.")] = 0,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Photograph an FO on a plain background (or, with --backgrounds, the empty scene).
+
+    Keeps --count sharp, distinct frames: blurred ones (variance of the Laplacian) and
+    near-duplicates of the last kept frame are skipped. Writes fos/<fo>/captures/NNNN.jpg
+    (or backgrounds/NNNN.jpg), numbered after the existing ones, and appends the run to
+    meta.json there. Creates or updates the FO card (fos/<fo>/fo.json) from --phrase,
+    --category and --similar-group. No window is needed. Nothing is written if no frame is kept.
+    """
+    from fomtool.data.capture import run_capture
+
+    ws = Workspace.open(workspace)
+    result, info = run_capture(
+        ws,
+        camera=camera,
+        fo_id=fo,
+        backgrounds=backgrounds,
+        phrase=phrase,
+        category=category,
+        similar_group=similar_group,
+        width=width,
+        height=height,
+        fps=fps,
+        fourcc=fourcc,
+        seed=seed,
+        count=count,
+        interval=interval,
+        blur_threshold=blur_threshold,
+        duplicate_threshold=duplicate_threshold,
+    )
+    summary = {
+        "fo": fo,
+        "out": str(result.out_dir),
+        "source": info.get("spec"),
+        "source_kind": info.get("kind"),
+        "resolution": f"{info.get('width')}x{info.get('height')}",
+        "kept": result.kept,
+        "skipped_blur": result.skipped_blur,
+        "skipped_duplicate": result.skipped_duplicate,
+        "frames_read": result.frames_read,
+        "stopped": result.stopped,
+        "first": result.files[0],
+        "last": result.files[-1],
+    }
+    if backgrounds:
+        summary.pop("fo")
+    finish("capture", summary, json_out, quiet)
+
+
+@command(app, "cutout")
+def cutout_cmd(
+    fo: Annotated[str | None, typer.Option("--fo", help="FO id: cut out its captures.")] = None,
+    all_fos: Annotated[
+        bool, typer.Option("--all", help="Every FO that has captures.")
+    ] = False,
+    method: Annotated[
+        str,
+        typer.Option(
+            "--method",
+            help="auto (classic, and u2netp if installed; the better by the quality checks),"
+            " classic, or u2netp.",
+        ),
+    ] = "auto",
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Automatic masks for an FO's plain-background captures.
+
+    Writes fos/<fo>/cutouts/NNNN.png (RGBA, alpha = mask, same number as the capture),
+    cutouts/index.json (per-mask quality: area share, touching the border, compactness,
+    agreement of the two methods, flags) and cutouts/contact_sheet.png (overlays; flagged ones
+    in red). Flagged cutouts are left out of compose unless --include-flagged. A failed run
+    keeps the previous cutouts.
+    """
+    from fomtool.data.cutout import cutout_fo, cutout_targets
+
+    ws = Workspace.open(workspace)
+    rows = []
+    for fo_id in cutout_targets(ws, fo, all_fos):
+        r = cutout_fo(ws, fo_id, method)
+        used = [it["method"] for it in r.items]
+        agreements = [it["agreement"] for it in r.items if it["agreement"] is not None]
+        rows.append({
+            "fo": fo_id,
+            "cutouts": len(r.items),
+            "ok": r.ok,
+            "flagged": r.flagged,
+            "classic": used.count("classic"),
+            "u2netp": used.count("u2netp"),
+            "agreement": round(sum(agreements) / len(agreements), 3) if agreements else None,
+            "contact_sheet": str(r.out_dir / "contact_sheet.png"),
+        })
+    summary = {
+        "method": method,
+        "fos": len(rows),
+        "cutouts": sum(r["cutouts"] for r in rows),
+        "ok": sum(r["ok"] for r in rows),
+        "flagged": sum(r["flagged"] for r in rows),
+    }
+    if json_out:
+        finish("cutout", summary, json_out, quiet, rows=rows)
+    else:
+        finish("cutout", summary, json_out, quiet, rows=[
+            {k: v for k, v in r.items() if k != "contact_sheet"} for r in rows
+        ])
+        if not quiet:
+            for r in rows:
+                stdout.print(f"look: {r['contact_sheet']}")
+
+
+# ---------------------------------------------------------------------------------------------
+# compose (fomtool/data/compose.py)
+
+
+@command(app, "compose")
+def compose_cmd(
+    fo: Annotated[
+        str | None, typer.Option("--fo", help="FO id: compose its one-vs-rest scenes.")
+    ] = None,
+    all_fos: Annotated[
+        bool, typer.Option("--all", help="Compose for every FO that has cutouts.")
+    ] = False,
+    present: Annotated[
+        int, typer.Option("--present", min=0, help="Scenes holding the target.")
+    ] = 256,
+    absent: Annotated[
+        int, typer.Option("--absent", min=0, help="Scenes without it (hard negatives).")
+    ] = 64,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Same seed, same scenes.")] = 0,
+    size: Annotated[
+        int | None,
+        typer.Option(
+            "--size", min=32, max=4096, help="Scene side in px [default: segmenter.image_size]."
+        ),
+    ] = None,
+    include_flagged: Annotated[
+        bool, typer.Option("--include-flagged", help="Also use cutouts flagged by `cutout`.")
+    ] = False,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Copy-paste training scenes of an FO among the others, with COCO masks.
+
+    Present scenes hold the target and 0-3 other FOs; absent scenes hold no target and mostly
+    a member of its similar group. Writes scenes/<fo>/images/NNNNNN.jpg, annotations.json
+    (COCO, RLE masks of every visible FO; each image has "present" and "target") and
+    contact_sheet.png. Deterministic per --seed.
+    """
+    from fomtool.data.compose import compose_all, compose_fo
+
+    if bool(fo) == all_fos:
+        raise FomtoolError("give --fo ID or --all (one of them)")
+    ws = Workspace.open(workspace)
+    if all_fos:
+        totals, rows = compose_all(ws, present, absent, seed, size, include_flagged)
+        finish("compose", totals, json_out, quiet, rows=rows)
+    else:
+        summary = compose_fo(ws, fo, present, absent, seed, size, include_flagged)
+        finish("compose", summary, json_out, quiet)
+
+
+# ---------------------------------------------------------------------------------------------
+# cameras (fomtool/cameras/devices.py)
+
+
+@command(app, "cameras")
+def cameras_cmd(
+    devices: Annotated[
+        list[str] | None,
+        typer.Argument(help="Probe only these: a camera index, a /dev path or a video file."),
+    ] = None,
+    probe: Annotated[
+        bool, typer.Option("--probe", help="Open every device and report the mode it delivers.")
+    ] = False,
+    width: Annotated[
+        int | None,
+        typer.Option("--width", min=1, help="Width to request [default: cameras.width]."),
+    ] = None,
+    height: Annotated[
+        int | None,
+        typer.Option("--height", min=1, help="Height to request [default: cameras.height]."),
+    ] = None,
+    fps: Annotated[
+        float | None, typer.Option("--fps", min=1, help="Rate to request [default: cameras.fps].")
+    ] = None,
+    fourcc: Annotated[
+        str | None, typer.Option("--fourcc", help="Pixel format [default: cameras.fourcc].")
+    ] = None,
+    sheet: Annotated[
+        Path | None,
+        typer.Option("--sheet", help="Write a contact sheet of the probed frames (.jpg/.png)."),
+    ] = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """List video devices (names, by-id links, RealSense colour nodes); --probe opens them."""
+    from fomtool.cameras.devices import survey
+
+    cams = Workspace.open(workspace).settings["cameras"]
+    mode = {
+        "width": width or cams["width"],
+        "height": height or cams["height"],
+        "fps": fps or cams["fps"],
+        "fourcc": fourcc or cams["fourcc"],
+    }
+    rows, frames = survey(devices, probe or bool(devices), mode)
+    if sheet is not None and frames:
+        from fomtool.data.images import contact_sheet, write_image
+
+        labels, images = zip(*frames, strict=True)
+        write_image(sheet, contact_sheet(list(images), list(labels), tile=240, cols=4))
+    summary = {
+        "devices": len(rows),
+        "realsense_colour": [r["device"] for r in rows if r.get("role") == "colour"],
+        "probed": len(frames),
+        "sheet": str(sheet) if sheet is not None and frames else None,
+    }
+    if not rows and not json_out:
+        if not quiet:
+            stdout.print("no video devices found")
+        return
+    keys = [k for k in ("device", "name", "role", "formats", "by_id", "probe", "first_frame_s")
+            if any(k in r for r in rows)]  # fmt: skip
+    table = [{k: r.get(k, "") for k in keys} for r in rows]
+    finish("cameras", summary, json_out, quiet, rows=rows if json_out else table)
+
+
+# ---------------------------------------------------------------------------------------------
+# sim world | sim testset | sim view (fomtool/sim/world.py, testset.py, view.py)
+
+sim_app = typer.Typer(
+    help="The simulated lab: its world of FOs, robot-camera test sets, a picture of it.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
+app.add_typer(sim_app, name="sim")
+
+
+@command(sim_app, "world")
+def sim_world_cmd(
+    seed: Annotated[
+        int, typer.Option("--seed", min=0, help="World seed; 0 is the documented SYN-30 world.")
+    ] = 0,
+    arm: Annotated[
+        bool, typer.Option("--arm/--no-arm", help="Put the simulated PiPER arm in the scene.")
+    ] = True,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Generate the simulated world (world/) and its 30 FO cards (fos/); creates the workspace."""
+    from fomtool.sim.world import describe, generate_world, write_world
+
+    ws = Workspace.create(workspace)
+    spec = generate_world(seed)
+    summary = write_world(ws, spec, with_arm=arm)
+    finish("sim world", summary, json_out, quiet, rows=describe(spec))
+
+
+@command(sim_app, "testset")
+def sim_testset_cmd(
+    name: Annotated[
+        str | None,
+        typer.Argument(help="Test-set name [default: SYN-30-S or SYN-30-C by --kind]."),
+    ] = None,
+    kind: Annotated[
+        str, typer.Option("--kind", help="standard (~2 FOs/image) or challenge (~3, cluttered).")
+    ] = "standard",
+    images: Annotated[
+        int | None,
+        typer.Option("--images", min=1, help="Images [default: 600 standard, 400 challenge]."),
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", min=0, help="Placement seed, < 1000 [default: 1 / 2 by kind]."),
+    ] = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Render a robot-camera test set of the world with exact masks (testsets/<name>/)."""
+    from fomtool.sim.testset import make_testset
+
+    ws = Workspace.open(workspace)
+    finish("sim testset", make_testset(ws, name, kind, images, seed), json_out, quiet)
+
+
+@command(sim_app, "view")
+def sim_view_cmd(
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Also write a compact copy here (e.g. docs/sim_view.png)."),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the sample scenes.")] = 0,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write world/view.png: every FO by similar group, sample scenes from both cameras."""
+    from fomtool.sim.view import make_view
+
+    finish("sim view", make_view(Workspace.open(workspace), out, seed), json_out, quiet)
+
+
+# ---------------------------------------------------------------------------------------------
+# register, memory, eval-seg (fomtool/memory/, fomtool/evaluation/)
+
+MethodOpt = Annotated[
+    str,
+    typer.Option(
+        "--method", help="fom (the FO memory) or a learned baseline: text-token, ptsam, m2c."
+    ),
+]
+
+
+@command(app, "register")
+def register_cmd(
+    fo: Annotated[str | None, typer.Option("--fo", help="FO id to register.")] = None,
+    all_fos: Annotated[
+        bool, typer.Option("--all", help="Every FO; scenes' vision passes are shared.")
+    ] = False,
+    method: MethodOpt = "fom",
+    epochs: Annotated[
+        int | None,
+        typer.Option("--epochs", min=1, help="Epochs over the scene pool [default: 30]."),
+    ] = None,
+    present: Annotated[
+        int | None, typer.Option("--present", min=1, help="Target-present scenes [default: 256].")
+    ] = None,
+    absent: Annotated[
+        int | None, typer.Option("--absent", min=0, help="Target-absent scenes [default: 64].")
+    ] = None,
+    lr: Annotated[
+        float | None, typer.Option("--lr", help="AdamW lr [default: 1e-4; m2c 5e-4 cosine].")
+    ] = None,
+    weight_decay: Annotated[
+        float | None,
+        typer.Option("--weight-decay", help="AdamW weight decay [default: 0.1; m2c 0]."),
+    ] = None,
+    batch: Annotated[
+        int | None, typer.Option("--batch", min=1, help="Scenes per step [default: 8].")
+    ] = None,
+    clip: Annotated[
+        float | None, typer.Option("--clip", help="Gradient-norm clip [default: 1.0].")
+    ] = None,
+    absent_weight: Annotated[
+        float | None,
+        typer.Option("--absent-weight", help="lambda of L_absent (presence only) [default: 0.1]."),
+    ] = None,
+    affine: Annotated[
+        bool, typer.Option("--affine", help="fom: W(C + delta) + b (the release) instead of WC.")
+    ] = False,
+    seed: Annotated[
+        int | None, typer.Option("--seed", min=0, help="Scenes, order, init [default: 0].")
+    ] = None,
+    val_present: Annotated[
+        int | None,
+        typer.Option("--val-present", min=1, help="Held-out present scenes [default: 32]."),
+    ] = None,
+    val_absent: Annotated[
+        int | None,
+        typer.Option("--val-absent", min=0, help="Held-out absent scenes [default: 16]."),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue interrupted runs; skip finished FOs.")
+    ] = False,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Learn FO memories one-vs-rest on composed scenes (memory/<fo>.safetensors)."""
+    from fomtool.memory.register import RegisterConfig, register
+
+    if bool(fo) == all_fos:
+        raise FomtoolError("give --fo ID or --all (one of them)")
+    cfg = RegisterConfig.for_method(
+        method, epochs=epochs, present=present, absent=absent, lr=lr,
+        weight_decay=weight_decay, batch=batch, clip=clip, absent_weight=absent_weight,
+        affine=affine or None, seed=seed, val_present=val_present, val_absent=val_absent,
+    )  # fmt: skip
+    ws = Workspace.open(workspace)
+    totals, rows = register(ws, None if all_fos else [fo], cfg, resume=resume)
+    import os
+
+    if int(os.environ.get("RANK", "0") or 0) == 0:
+        finish("register", totals, json_out, quiet, rows=rows)
+
+
+memory_app = typer.Typer(
+    help="Look after the FO memory bank (memory/).", no_args_is_help=True, rich_markup_mode=None
+)
+app.add_typer(memory_app, name="memory")
+MethodFilter = Annotated[
+    str | None,
+    typer.Option("--method", help="Only this method's bank: fom, text-token, ptsam, m2c."),
+]
+
+
+@command(memory_app, "list")
+def memory_list_cmd(
+    method: MethodFilter = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Every memory in the bank: FO, method, phrase, backbone, best epoch, held-out score."""
+    from fomtool.memory import bank
+
+    ws = Workspace.open(workspace)
+    rows = [bank.summary_row(m) for m in bank.list_bank(ws, method)]
+    summary = {"memories": len(rows), "path": str(ws.memory_dir)}
+    if not rows and not json_out and not quiet:
+        stdout.print(f"the memory bank {ws.memory_dir} is empty")
+        return
+    finish("memory list", summary, json_out, quiet, rows=rows)
+
+
+@command(memory_app, "show")
+def memory_show_cmd(
+    fo: Annotated[str, typer.Argument(help="FO id.")],
+    method: MethodOpt = "fom",
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """One memory's metadata: identity, backbone, training config and final metrics."""
+    from fomtool.memory import bank
+
+    ws = Workspace.open(workspace)
+    path = bank.memory_path(ws, fo, method)
+    if not path.is_file():
+        raise FomtoolError(f"FO {fo!r} has no {method} memory ({path})")
+    m = bank.read(path)
+    metrics = {k: v for k, v in m.metrics.items() if k != "history"}
+    info = {
+        "fo_id": m.fo_id, "method": m.method, "phrase": m.phrase, "category": m.category,
+        "similar_group": m.similar_group, "backbone_sha256": m.backbone_sha256,
+        "image_size": m.image_size, "hidden_size": m.hidden_size, "options": m.options,
+        "created": m.created, "fomtool_version": m.fomtool_version, "path": str(path),
+        "config": m.config, "metrics": metrics,
+    }  # fmt: skip
+    if json_out:
+        info["history"] = m.metrics.get("history", [])
+    finish(f"memory {fo}", info, json_out, quiet)
+
+
+@command(memory_app, "rm")
+def memory_rm_cmd(
+    fo: Annotated[str, typer.Argument(help="FO id.")],
+    method: MethodFilter = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Delete an FO's memory (every method, or --method's) and unfinished training state."""
+    from fomtool.memory import bank
+
+    ws = Workspace.open(workspace)
+    removed = bank.remove(ws, fo, method)
+    finish("memory rm", {"fo_id": fo, "removed": [str(p) for p in removed]}, json_out, quiet)
+
+
+@command(app, "eval-seg")
+def eval_seg_cmd(
+    testset: Annotated[str, typer.Argument(help="Test set name (testsets/<name>/).")],
+    method: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--method",
+            help="fom, text, text-token, ptsam, m2c; repeat for several [default: fom, text].",
+        ),
+    ] = None,
+    limit: Annotated[
+        int | None, typer.Option("--limit", min=1, help="Only the first N images.")
+    ] = None,
+    overlays: Annotated[
+        int, typer.Option("--overlays", min=0, help="Pictured queries of each kind.")
+    ] = 4,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Query every test image with every registered FO; Table I metrics per method."""
+    from fomtool.evaluation.eval_seg import evaluate, table_rows
+
+    ws = Workspace.open(workspace)
+    report = evaluate(ws, testset, method, limit, overlays)
+    if "rank" in report:  # torchrun: rank 0 reports
+        return
+    t = report["timing"]
+    lat = t.get("latency") or {}
+    o = next(iter(report["overall"].values()))
+    summary = {
+        "testset": report["testset"],
+        "images": report["images"],
+        "fos": len(report["fos"]),
+        "queries": o["queries"],
+        "present / absent / similar": f"{o['present_queries']} / {o['absent_queries']} / "
+        f"{o['similar_queries']}",
+        "queries_per_s": t["queries_per_s"],
+        "text_ms_per_query": lat.get("text_ms", {}).get("mean"),
+        "memory_ms_per_query": lat.get("memory_ms", {}).get("mean"),
+        "report": report["report_dir"],
+    }
+    if json_out:
+        summary = {**summary, "overall": report["overall"], "timing": t}
+    finish("eval-seg (%)", summary, json_out, quiet, rows=table_rows(report))
+
+
+# ---------------------------------------------------------------------------------------------
+# locate (fomtool/seg/locate.py)
+
+
+@command(app, "locate")
+def locate_cmd(
+    image: Annotated[Path, typer.Argument(help="An image file (jpg, png, ...).")],
+    phrase: Annotated[
+        str | None, typer.Option("--phrase", help='A concept phrase, e.g. "red can".')
+    ] = None,
+    fo: Annotated[
+        str | None,
+        typer.Option("--fo", help="An FO id: prompt with its memory if registered, else its card."),
+    ] = None,
+    threshold: Annotated[
+        float, typer.Option("--threshold", help="Accept score = object x presence >= this.")
+    ] = 0.5,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Overlay PNG [default: reports/locate/<image stem>.png]."),
+    ] = None,
+    no_memory: Annotated[
+        bool, typer.Option("--no-memory", help="With --fo: use the card's phrase, not the memory.")
+    ] = False,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Segment one image for a phrase or an FO: boxes, scores and an overlay picture."""
+    from fomtool.memory.locate import has_memory, locate_memory
+    from fomtool.seg.locate import locate
+
+    ws = Workspace.open(workspace)
+    if fo and not phrase and not no_memory and has_memory(ws, fo):
+        summary, rows = locate_memory(ws, image, fo, threshold, out)  # memory engineer
+    else:
+        summary, rows = locate(ws, image, phrase, fo, threshold, out)
+    finish("locate", summary, json_out, quiet, rows=rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# record-demo | demos info | demos validate (fomtool/robots/record.py, recording.py)
+
+
+@command(app, "record-demo")
+def record_demo_cmd(
+    task: Annotated[str, typer.Option("--task", help="Collect_Can, Push_Box or Lid_Cup.")],
+    active: Annotated[str, typer.Option("--active", help="The FO the task acts on.")],
+    passive: Annotated[
+        str, typer.Option("--passive", help="Where it goes (basket, goal_pad, a cup).")
+    ],
+    robot: Annotated[
+        str | None,
+        typer.Option("--robot", help="piper (CAN + cameras) or sim [default: robot.kind]."),
+    ] = None,
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Episodes to add to demos/<task>/.")
+    ] = 1,
+    seed: Annotated[
+        int, typer.Option("--seed", min=0, help="Simulation: placements and demonstrator style.")
+    ] = 0,
+    distractors: Annotated[
+        int,
+        typer.Option("--distractors", min=0, help="Simulation: objects of other categories."),
+    ] = 0,
+    max_seconds: Annotated[
+        float | None,
+        typer.Option("--max-seconds", min=0.1, help="Cap per episode [default: sim 30, piper 60]."),
+    ] = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Record teleoperated demonstrations at 10 Hz into demos/<task>/episode_NNNNNN.mcap.
+
+    Both cameras (JPEG), follower state, the leader's action, raw CAN frames and a tick topic,
+    with episode metadata. --robot sim runs headless in simulated time with a scripted
+    leader arm and randomised placements (needs `fomtool sim world`). In a terminal: n or
+    Enter ends an episode, r re-records it, q stops; Ctrl-C ends the episode cleanly.
+    """
+    from fomtool.robots.record import record_demos
+
+    ws = Workspace.open(workspace)
+    summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
+                                 episodes, seed, distractors, max_seconds)  # fmt: skip
+    finish("record-demo", summary, json_out, quiet, rows=rows)
+
+
+demos_app = typer.Typer(
+    help="Recorded demonstrations: summaries and checks of demos/<task>/ folders.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
+app.add_typer(demos_app, name="demos")
+DemosTarget = Annotated[
+    str | None,
+    typer.Argument(help="A task name (demos/<task>) or a folder [default: every task]."),
+]
+
+
+@command(demos_app, "info")
+def demos_info_cmd(
+    target: DemosTarget = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Episodes, ticks, durations, success flags and topic counts of recorded demonstrations."""
+    from fomtool.robots.recording import demo_folders, demos_report
+
+    ws = Workspace.open(workspace)
+    summary, rows = demos_report(demo_folders(ws.root / "demos", target))
+    table = [{k: r[k] for k in ("task", "episode", "complete", "ticks", "duration_s", "success",
+                                "active", "end", "overruns")} for r in rows]  # fmt: skip
+    finish("demos info", summary, json_out, quiet, rows=rows if json_out else table)
+
+
+@command(demos_app, "validate")
+def demos_validate_cmd(
+    target: DemosTarget = None,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Check every episode: complete, 10 Hz tick timing, one message per tick per topic.
+
+    Exit status 1 when an episode has a problem (an interrupted recording is incomplete)."""
+    from fomtool.robots.recording import demo_folders, demos_report
+
+    ws = Workspace.open(workspace)
+    summary, rows = demos_report(demo_folders(ws.root / "demos", target), validate=True)
+    table = [{k: ("; ".join(v) if k == "problems" else v) for k, v in r.items()
+              if k in ("task", "episode", "complete", "ticks", "rate_hz", "lag_max_ms",
+                       "problems")} for r in rows]  # fmt: skip
+    finish("demos validate", summary, json_out, quiet, rows=rows if json_out else table)
+    bad = [r for r in rows if r["problems"]]
+    if bad:
+        raise FomtoolError(f"{len(bad)} of {len(rows)} episodes failed validation")
+
+
 def main() -> None:
     app(prog_name="fomtool")
 

@@ -43,7 +43,8 @@ DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
         "fourcc": "MJPG",  # the D405 colour node wants "YUYV"
         "count": 60,
         "interval": 0.5,  # seconds between kept frames from a live camera
-        "blur_threshold": 60.0,  # variance of the Laplacian below this is "blurred"
+        # variance of the Laplacian (most detailed tiles, <= 640 px) below this is "blurred"
+        "blur_threshold": 20.0,
         "duplicate_threshold": 4.0,  # mean abs. difference (0-255) below this is a duplicate
     },
     "robot": {

@@ -1,0 +1,115 @@
+"""Segmenter speed, measured in one run: text-prompt vs preloaded-memory latency per image,
+the vision pass vs the heads, and throughput for N prompts sharing one vision pass.
+
+    .venv/bin/python bench/bench_seg.py [--checkpoint builtin|DIR] [--size PX] [--reps N]
+
+The paper (RTX 5090, real SAM3 at 504): text prompt 48.2 ms, preloaded memory 43.3 ms.
+Without the builtin checkpoint (before `make pretrain`) a random model of the builtin's
+architecture is timed instead; the line "model:" says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+
+def timed(fn, reps: int) -> tuple[float, float]:
+    fn()  # warm-up
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(1000 * (time.perf_counter() - t))
+    return statistics.mean(ts), statistics.stdev(ts) if len(ts) > 1 else 0.0
+
+
+def load(checkpoint: str, size: int | None):
+    from fomtool.errors import FomtoolError
+    from fomtool.seg.sam3 import Segmenter
+
+    try:
+        return Segmenter.load(checkpoint, image_size=size, device="cpu"), checkpoint
+    except FomtoolError:
+        if checkpoint != "builtin":
+            raise
+    from transformers import Sam3Model
+
+    from fomtool.seg.config import small_config
+    from fomtool.seg.pretrain import Recipe, build_segmenter
+    from fomtool.seg.sam3 import Segmenter as S
+
+    r = Recipe()
+    seg = build_segmenter(r)
+    if size and size != r.image_size:
+        cfg = small_config(seg.tokenizer.vocab_size, image_size=size, **r.model)
+        seg = S(Sam3Model(cfg), seg.tokenizer, size, "random")
+    return S(seg.model, seg.tokenizer, seg.image_size, "random"), "random (builtin architecture)"
+
+
+@torch.no_grad()
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default="builtin")
+    ap.add_argument("--size", type=int, default=None)
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=int(os.environ.get("FOMTOOL_THREADS", "2")))
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    seg, what = load(a.checkpoint, a.size)
+    params = sum(p.numel() for p in seg.model.parameters()) / 1e6
+    print(f"model: {what}, {params:.2f} M parameters, {seg.image_size} px, {a.threads} threads, "
+          f"{seg.device}")  # fmt: skip
+    image = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    phrase = "red can"
+    memory = seg.concept_tokens([phrase])  # preloaded: computed once, reused for every image
+
+    def text_mode():
+        vis = seg.vision(seg.preprocess([image]))
+        seg.forward(vis, *seg.concept_tokens([phrase]))
+
+    def memory_mode():
+        vis = seg.vision(seg.preprocess([image]))
+        seg.forward(vis, *memory)
+
+    # interleave the two modes so that load from other processes hits both alike
+    text, mem = [], []
+    for _ in range(a.reps):
+        text.append(timed(text_mode, 1)[0])
+        mem.append(timed(memory_mode, 1)[0])
+    tm, ts = statistics.mean(text), statistics.stdev(text)
+    mm, ms = statistics.mean(mem), statistics.stdev(mem)
+    print(
+        f"latency per image: text prompt {tm:.1f} +- {ts:.1f} ms, preloaded memory "
+        f"{mm:.1f} +- {ms:.1f} ms, ratio {tm / mm:.3f} (paper: 48.2 vs 43.3 ms, 1.114)"
+    )
+
+    px = seg.preprocess([image])
+    vis = seg.vision(px)
+    v_ms, v_sd = timed(lambda: seg.vision(px), a.reps)
+    h_ms, h_sd = timed(lambda: seg.forward(vis, *memory), a.reps)
+    t_ms, t_sd = timed(lambda: seg.concept_tokens([phrase]), a.reps)
+    print(
+        f"vision pass {v_ms:.1f} +- {v_sd:.1f} ms; heads {h_ms:.1f} +- {h_sd:.1f} ms; "
+        f"text encoder {t_ms:.2f} +- {t_sd:.2f} ms; vision share {v_ms / (v_ms + h_ms):.2f}"
+    )
+
+    for n in (1, 4, 16):
+        tokens = memory[0].expand(n, -1, -1)
+        valid = memory[1].expand(n, -1)
+
+        def shared(tokens=tokens, valid=valid):
+            seg.forward(seg.vision(seg.preprocess([image])), tokens, valid)
+
+        ms_, _ = timed(shared, max(3, a.reps // 4))
+        print(f"N = {n:2d} prompts, one image: {ms_:.1f} ms per image, "
+              f"{1000 * n / ms_:.1f} prompts/s, {ms_ / n:.1f} ms per prompt")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""eval-seg: FO segmentation metrics and the evaluation runner."""

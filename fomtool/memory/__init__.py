@@ -1,0 +1,1 @@
+"""FO memory: tokens, the memory bank, one-vs-rest registration, learned baselines."""

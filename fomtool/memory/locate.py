@@ -1,0 +1,73 @@
+"""`fomtool locate --fo ID` with the FO's memory: the same report as the text-prompt locate
+(fomtool/seg/locate.py), prompted with the bank's tokens instead of the card's phrase."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from fomtool.data.images import read_image, write_image
+from fomtool.errors import FomtoolError
+from fomtool.memory import bank
+from fomtool.workspace import Workspace
+
+
+def has_memory(ws: Workspace, fo_id: str | None, method: str = "fom") -> bool:
+    return bool(fo_id) and bank.exists(ws, fo_id, method)
+
+
+def locate_memory(
+    ws: Workspace,
+    image_path: Path,
+    fo_id: str,
+    threshold: float = 0.5,
+    out: Path | None = None,
+    segmenter: Any = None,
+    method: str = "fom",
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Every accepted detection of the FO's memory in one image, and an overlay picture."""
+    from fomtool.seg.locate import draw
+    from fomtool.seg.sam3 import Segmenter
+
+    image_path = Path(image_path)
+    if not image_path.is_file():
+        raise FomtoolError(f"image not found: {image_path}")
+    if not 0.0 <= threshold <= 1.0:
+        raise FomtoolError(f"--threshold {threshold}: give a score between 0 and 1")
+    card = ws.load_card(fo_id)
+    image = read_image(image_path)
+    seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])
+    memory = bank.load(ws, fo_id, seg, method)
+    with torch.no_grad():
+        vis = seg.vision(seg.preprocess([image]))
+        result = seg.forward(vis, *memory.batch(seg.device))
+    dets = seg.detections(result, threshold=threshold, out_size=image.shape[:2])[0]
+    rows = [
+        {
+            "rank": i + 1,
+            "score": round(d.score, 4),
+            "presence": round(d.presence, 4),
+            "box_xyxy": [round(v, 1) for v in d.box_xyxy],
+            "area_px": int(d.mask.sum()),
+            "query": d.query,
+        }
+        for i, d in enumerate(dets)
+    ]
+    out = Path(out) if out else ws.report_dir("locate", f"{image_path.stem}.png")
+    write_image(out, draw(image, dets, fo_id))
+    summary = {
+        "image": str(image_path),
+        "fo": fo_id,
+        "phrase": card.phrase,
+        "prompt": f"memory:{method}:{bank.memory_path(ws, fo_id, method).relative_to(ws.root)}",
+        "detections": len(dets),
+        "presence": round(float(result.presence[0]), 4),
+        "best_query_score": round(float(result.scores[0].max()), 4),
+        "threshold": threshold,
+        "overlay": str(out),
+        "segmenter": seg.checkpoint,
+        "sha256": seg.sha256[:12],
+    }
+    return summary, rows

@@ -1,0 +1,102 @@
+"""Small `Sam3Config`s: the embedded default segmenter and the tiny models of the tests.
+
+Same class as the real SAM3, only narrower and shallower, so every line of the adapter and the
+FO memory runs unchanged on both. Sizes measured on 2 CPU cores: see
+/work/shared/notes/sam3-transformers.md and the builtin MODEL_CARD.md.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def small_config(
+    vocab_size: int,
+    image_size: int = 168,
+    vit_dim: int = 128,
+    vit_layers: int = 4,
+    vit_heads: int = 4,
+    dim: int = 128,
+    heads: int = 4,
+    ffn: int = 512,
+    encoder_layers: int = 3,
+    decoder_layers: int = 4,
+    queries: int = 10,
+    text_dim: int = 128,
+    text_layers: int = 2,
+) -> Any:
+    """A Sam3Config of the given widths. `dim` is the prompt-token width D of the model."""
+    from transformers import Sam3Config
+
+    grid = image_size // 14
+    return Sam3Config(
+        vision_config={
+            "backbone_config": {
+                "model_type": "sam3_vit_model",
+                "hidden_size": vit_dim,
+                "intermediate_size": 4 * vit_dim,
+                "num_hidden_layers": vit_layers,
+                "num_attention_heads": vit_heads,
+                "image_size": image_size,
+                "patch_size": 14,
+                "window_size": max(grid // 2, 1),
+                # the last layer of each half attends globally, as in SAM3 (every 8th of 32)
+                "global_attn_indexes": sorted({vit_layers // 2 - 1, vit_layers - 1}),
+                "pretrain_image_size": image_size,
+            },
+            "fpn_hidden_size": dim,
+            "backbone_feature_sizes": [[4 * grid] * 2, [2 * grid] * 2, [grid] * 2],
+        },
+        text_config={
+            "vocab_size": vocab_size,
+            "hidden_size": text_dim,
+            "intermediate_size": 4 * text_dim,
+            "projection_dim": text_dim,
+            "num_hidden_layers": text_layers,
+            "num_attention_heads": max(text_dim // 32, 1),
+            "max_position_embeddings": 32,
+            "pad_token_id": 0,
+            "bos_token_id": 2,
+            "eos_token_id": 3,
+        },
+        geometry_encoder_config={
+            "hidden_size": dim, "num_layers": 1, "num_attention_heads": heads,
+            "intermediate_size": ffn, "roi_size": 3,
+        },
+        detr_encoder_config={
+            "hidden_size": dim, "num_layers": encoder_layers, "num_attention_heads": heads,
+            "intermediate_size": ffn,
+        },
+        detr_decoder_config={
+            "hidden_size": dim, "num_layers": decoder_layers, "num_queries": queries,
+            "num_attention_heads": heads, "intermediate_size": ffn,
+        },
+        mask_decoder_config={"hidden_size": dim, "num_attention_heads": heads},
+    )  # fmt: skip
+
+
+def tiny_config(vocab_size: int, image_size: int = 56) -> Any:
+    """The smallest working model, for tests: ~0.3 M parameters, milliseconds per forward."""
+    cfg = small_config(
+        vocab_size, image_size=image_size, vit_dim=32, vit_layers=2, vit_heads=2, dim=32,
+        heads=2, ffn=64, encoder_layers=1, decoder_layers=2, queries=5, text_dim=32,
+        text_layers=1,
+    )  # fmt: skip
+    # Wider random weights than the 0.02 default, so outputs of a random tiny model respond
+    # to its prompt tokens (with 0.02 presence and boxes barely move: tests would be vacuous).
+    cfg.initializer_range = 0.2
+    return cfg
+
+
+def tiny_segmenter(seed: int = 0, image_size: int = 56, words: list[str] | None = None):
+    """A random tiny Segmenter over the concept vocabulary: for tests (no checkpoint needed)."""
+    import torch
+    from transformers import Sam3Model
+
+    from fomtool.seg.sam3 import ConceptTokenizer, Segmenter
+    from fomtool.seg.vocabulary import concept_words
+
+    tok = ConceptTokenizer.build_word_level(words or concept_words())
+    torch.manual_seed(seed)
+    model = Sam3Model(tiny_config(tok.vocab_size, image_size=image_size))
+    return Segmenter(model, tok, image_size, sha256=f"random-tiny-{seed}")

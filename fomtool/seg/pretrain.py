@@ -1,0 +1,615 @@
+"""Pretraining recipe of the embedded segmenter (`make pretrain`).
+
+A small Sam3Model (`fomtool.seg.config.small_config`) is trained from scratch on scenes
+rendered from many random simulated worlds (seeds >= 1000; never seed 0, SYN-30, nor the
+held-out evaluation seeds), prompted with category nouns, colour + category phrases and absent
+concepts. Like SAM3 it learns to find a concept, not to tell look-alikes of one concept apart:
+a phrase's target is every instance it names.
+
+Steps (each resumable, all under runs/pretrain/):
+1. render  cache/train_NNNN.npz and cache/eval_NNNN.npz (images, instance-id maps, phrases)
+2. train   time-budgeted, cosine lr over the whole budget, bf16 autocast on CPU,
+           last.pt every few minutes, curve.jsonl, best/ (by the held-out quality score)
+3. export  best/ -> fomtool/seg/builtin/ with MODEL_CARD.md
+
+    python -m fomtool.seg.pretrain --minutes 85            # all three steps, resumes itself
+    python -m fomtool.seg.pretrain --export-only           # re-export runs/pretrain/best
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fomtool.seg.losses import LossWeights, Target, layer_outputs, mask_iou, sam3_loss
+from fomtool.seg.sam3 import (
+    BUILTIN_DIR,
+    BUILTIN_IMAGE_SIZE,
+    ConceptTokenizer,
+    Segmenter,
+    resolve_device,
+)
+from fomtool.seg.vocabulary import COLOURS, concept_words
+from fomtool.workspace import atomic_write_json, atomic_write_text
+
+RUN_DIR = Path("runs/pretrain")
+MIN_PIXELS = 12  # instances with fewer visible pixels are dropped from the targets
+
+
+@dataclass
+class Recipe:
+    # model (see small_config)
+    image_size: int = BUILTIN_IMAGE_SIZE
+    model: dict[str, Any] = field(
+        default_factory=lambda: {
+            "vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
+            "decoder_layers": 3, "queries": 10, "text_dim": 96, "text_layers": 2,
+        }
+    )  # fmt: skip
+    # data
+    train_worlds: tuple[int, int] = (1000, 1300)  # world seeds [lo, hi)
+    scenes_per_world: int = 10
+    eval_worlds: tuple[int, int] = (5000, 5100)
+    eval_scenes_per_world: int = 2
+    n_objects: tuple[int, int] = (1, 5)
+    absent_frac: float = 0.25
+    category_only_frac: float = 0.25  # of present prompts
+    # optimisation
+    minutes: float = 78.0  # training wall-time budget; the lr schedule spans it
+    batch_scenes: int = 4
+    prompts_per_scene: int = 2
+    lr: float = 4e-4
+    min_lr_frac: float = 0.02
+    warmup_steps: int = 200
+    weight_decay: float = 0.05
+    clip: float = 1.0
+    # bf16 autocast: measured 5-10x SLOWER backward than fp32 on this shared 2-core CPU
+    # (the notes' 1.4x gain was on an idle machine); enable it where it measures faster
+    bf16: bool = False
+    aux_weight: float = 1.0  # box/class/presence losses on the earlier decoder layers
+    weights: LossWeights = field(
+        default_factory=lambda: LossWeights(class_focal=True, semantic=5.0)
+    )
+    seed: int = 1000
+    # bookkeeping
+    ckpt_every_min: float = 5.0
+    eval_every_min: float = 10.0
+    quick_eval_scenes: int = 60
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Rendering the scene cache
+
+
+def render_world_scenes(seed: int, n: int, size: int, n_objects: tuple[int, int]) -> list[dict]:
+    """n scenes of the random world `seed`: dict(image, ids (H, W) uint8, instances)."""
+    from fomtool.sim import scenes, world
+
+    spec = world.generate_world(seed)
+    model = world.build_model(spec)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        s = scenes.random_scene(spec, model, rng, size=size, n_objects=n_objects)
+        ids = np.zeros(s["image"].shape[:2], np.uint8)
+        inst = []
+        for obj in s["instances"]:
+            m = np.asarray(obj["mask"], bool)
+            if m.sum() < MIN_PIXELS:
+                continue
+            inst.append({k: str(obj[k]) for k in ("fo_id", "phrase", "category", "colour")})
+            ids[m & (ids == 0)] = len(inst)
+        out.append({"image": s["image"], "ids": ids, "instances": inst})
+    return out
+
+
+def render_cache(
+    cache: Path, split: str, worlds: tuple[int, int], per_world: int, size: int,
+    n_objects: tuple[int, int], worlds_per_shard: int = 20,
+) -> list[Path]:  # fmt: skip
+    """Render shards `<split>_NNNN.npz` of `worlds_per_shard` worlds each; existing shards are
+    kept, so an interrupted render resumes."""
+    from fomtool.progress import track
+
+    cache.mkdir(parents=True, exist_ok=True)
+    starts = list(range(worlds[0], worlds[1], worlds_per_shard))
+    shards = []
+    for k, lo in enumerate(track(starts, f"render {split}")):
+        path = cache / f"{split}_{k:04d}.npz"
+        shards.append(path)
+        if path.exists():
+            continue
+        scenes_ = []
+        for seed in range(lo, min(lo + worlds_per_shard, worlds[1])):
+            scenes_ += render_world_scenes(seed, per_world, size, n_objects)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez_compressed(
+            tmp,
+            images=np.stack([s["image"] for s in scenes_]),
+            ids=np.stack([s["ids"] for s in scenes_]),
+            instances=np.array(json.dumps([s["instances"] for s in scenes_])),
+        )
+        os.replace(tmp, path)
+    return shards
+
+
+@dataclass
+class SceneSet:
+    images: np.ndarray  # (N, S, S, 3) uint8
+    ids: np.ndarray  # (N, S, S) uint8, 0 background, k = instance k
+    instances: list[list[dict]]
+
+    @classmethod
+    def load(cls, shards: list[Path]) -> SceneSet:
+        ims, ids, inst = [], [], []
+        for p in shards:
+            z = np.load(p)
+            ims.append(z["images"])
+            ids.append(z["ids"])
+            inst += json.loads(str(z["instances"]))
+        return cls(np.concatenate(ims), np.concatenate(ids), inst)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+# ---------------------------------------------------------------------------------------------
+# Prompts: what a phrase names in a scene
+
+
+def concept_of(phrase: str) -> tuple[str | None, str]:
+    words = phrase.split()
+    colour = next((w for w in words if w in COLOURS), None)
+    return colour, words[-1]
+
+
+def matching(instances: list[dict], phrase: str) -> list[int]:
+    """1-based instance ids a phrase names: same category, and same colour if it has one."""
+    colour, category = concept_of(phrase)
+    return [
+        i + 1
+        for i, o in enumerate(instances)
+        if o["category"] == category and (colour is None or o["colour"] == colour)
+    ]
+
+
+def sample_prompt(instances: list[dict], rng: np.random.Generator, r: Recipe) -> str:
+    """A training phrase: a present concept, or an absent one (mostly a near miss)."""
+    cats = sorted({o["category"] for o in instances})
+    all_cats = sorted(set(cats) | set(_categories()))
+    if instances and rng.random() >= r.absent_frac:
+        o = instances[int(rng.integers(len(instances)))]
+        if rng.random() < r.category_only_frac:
+            return o["category"]
+        return f"{o['colour']} {o['category']}"
+    for _ in range(20):
+        if cats and rng.random() < 0.7:  # near miss: a present category in another colour
+            phrase = f"{rng.choice(COLOURS)} {rng.choice(cats)}"
+        elif rng.random() < 0.8:
+            phrase = f"{rng.choice(COLOURS)} {rng.choice(all_cats)}"
+        else:
+            phrase = str(rng.choice(all_cats))
+        if not matching(instances, phrase):
+            return phrase
+    return str(rng.choice(all_cats))  # pragma: no cover - a scene holding every concept
+
+
+def _categories() -> list[str]:
+    """Every object category a scene can hold (FOs and distractors)."""
+    try:
+        from fomtool.sim.world import DISTRACTOR_CATEGORIES, FO_CATEGORIES
+    except ImportError:
+        from fomtool.workspace import CATEGORIES as FO_CATEGORIES
+
+        DISTRACTOR_CATEGORIES = ()
+    return [*FO_CATEGORIES, *DISTRACTOR_CATEGORIES]
+
+
+def target_for(ids: np.ndarray, instances: list[dict], phrase: str) -> Target:
+    hits = matching(instances, phrase)
+    if not hits:
+        return Target.absent(ids.shape)
+    masks = torch.from_numpy(np.stack([ids == k for k in hits])).float()
+    return Target(masks)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Training
+
+
+def build_segmenter(r: Recipe) -> Segmenter:
+    from transformers import Sam3Model
+
+    from fomtool.seg.config import small_config
+
+    tok = ConceptTokenizer.build_word_level(concept_words())
+    torch.manual_seed(r.seed)
+    model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size, **r.model))
+    model.to(resolve_device("auto"))  # the same recipe runs on a GPU where there is one
+    return Segmenter(model, tok, r.image_size, sha256="untrained")
+
+
+def lr_at(step: int, progress: float, r: Recipe) -> float:
+    """Linear warm-up, then a cosine over the whole time budget down to min_lr_frac."""
+    warm = min(1.0, (step + 1) / r.warmup_steps)
+    cos = 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+    return r.lr * warm * (r.min_lr_frac + (1 - r.min_lr_frac) * cos)
+
+
+def make_batch(
+    data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe
+) -> tuple[torch.Tensor, list[int], list[str], list[Target]]:
+    idx = rng.integers(len(data), size=r.batch_scenes)
+    images, scene_of, phrases, targets = [], [], [], []
+    for j, i in enumerate(idx):
+        im, ids = data.images[i], data.ids[i]
+        if rng.random() < 0.5:  # horizontal flip
+            im, ids = im[:, ::-1], ids[:, ::-1]
+        gain = rng.uniform(0.85, 1.15)  # brightness only: hue is the concept
+        images.append(np.clip(im.astype(np.float32) * gain, 0, 255).astype(np.uint8))
+        for _ in range(r.prompts_per_scene):
+            phrase = sample_prompt(data.instances[i], rng, r)
+            scene_of.append(j)
+            phrases.append(phrase)
+            targets.append(target_for(np.ascontiguousarray(ids), data.instances[i], phrase))
+    return seg.preprocess(images), scene_of, phrases, targets
+
+
+def train_step(seg: Segmenter, batch: tuple, r: Recipe) -> dict[str, float]:
+    pixels, scene_of, phrases, targets = batch
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.bf16 and seg.device.type == "cpu"):
+        vis = seg.vision(pixels).select(scene_of)
+        tokens, valid = seg.concept_tokens(phrases)
+        out = seg.forward(vis, tokens, valid)
+    terms = sam3_loss(out, targets, r.weights)
+    loss = terms["loss"]
+    for layer in layer_outputs(out):
+        loss = loss + r.aux_weight * sam3_loss(layer, targets, r.weights)["loss"]
+    loss.backward()
+    logs = {k: float(v.detach()) for k, v in terms.items() if v.ndim == 0}
+    logs["total"] = float(loss.detach())
+    return logs
+
+
+def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]:
+    # 1 thread: on the shared 2-core machine (load ~6) a step took 2.5 s on 1 thread and
+    # 7-14 s on 2; set FOMTOOL_THREADS on an idle or bigger machine
+    torch.set_num_threads(int(os.environ.get("FOMTOOL_THREADS", "1")))
+    cache = run / "cache"
+    n_obj = r.n_objects
+    train_shards = render_cache(
+        cache, "train", r.train_worlds, r.scenes_per_world, r.image_size, n_obj
+    )
+    eval_shards = render_cache(
+        cache, "eval", r.eval_worlds, r.eval_scenes_per_world, r.image_size, n_obj
+    )
+    data, held_out = SceneSet.load(train_shards), SceneSet.load(eval_shards)
+    print(f"data: {len(data)} training scenes, {len(held_out)} held-out scenes", flush=True)
+
+    seg = build_segmenter(r)
+    seg.model.train().requires_grad_(True)
+    decay = [p for n, p in seg.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
+    other = [p for n, p in seg.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": r.weight_decay}, {"params": other, "weight_decay": 0}],
+        lr=r.lr,
+    )
+    state = {"step": 0, "elapsed": 0.0, "best_score": -1.0, "best_step": -1, "evals": []}
+    last = run / "last.pt"
+    if resume and last.exists():
+        ck = torch.load(last, weights_only=False)
+        seg.model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        state = ck["state"]
+        print(f"resumed at step {state['step']}, {state['elapsed'] / 60:.1f} min", flush=True)
+    rng = np.random.default_rng(r.seed + state["step"])
+    budget = r.minutes * 60
+    curve = run / "curve.jsonl"
+    t_ckpt = t_eval = time.time()
+    t0, e0 = time.time(), state["elapsed"]
+    running: dict[str, float] = {}
+    while state["elapsed"] < budget:
+        progress = state["elapsed"] / budget
+        for g in opt.param_groups:
+            g["lr"] = lr_at(state["step"], progress, r)
+        seg.model.train()
+        logs = train_step(seg, make_batch(data, seg, rng, r), r)
+        torch.nn.utils.clip_grad_norm_(seg.model.parameters(), r.clip)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        state["step"] += 1
+        state["elapsed"] = e0 + time.time() - t0
+        for k, v in logs.items():
+            running[k] = 0.98 * running.get(k, v) + 0.02 * v
+        if state["step"] % 50 == 0:
+            rec = {"step": state["step"], "minutes": round(state["elapsed"] / 60, 2)}
+            rec["lr"] = opt.param_groups[0]["lr"]
+            rec.update({k: round(v, 4) for k, v in running.items()})
+            with open(curve, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            print(json.dumps(rec), flush=True)
+        done = state["elapsed"] >= budget
+        if done or time.time() - t_eval > r.eval_every_min * 60:
+            n = len(held_out) if done else r.quick_eval_scenes
+            metrics = evaluate(seg, held_out, limit=n)
+            rec = {
+                "step": state["step"],
+                "minutes": round(state["elapsed"] / 60, 2),
+                "eval": metrics,
+            }
+            state["evals"].append(rec)
+            with open(curve, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            print(json.dumps(rec), flush=True)
+            # the end of the schedule ships (evaluated on every held-out scene); until then
+            # best/ holds the best quick-evaluated model, in case the run is cut short
+            if done or metrics["score"] >= state["best_score"]:
+                state["best_score"], state["best_step"] = metrics["score"], state["step"]
+                save_best(seg, run / "best", r, state, metrics)
+            t_eval = time.time()
+            # the held-out pass is not training time
+            t0, e0 = time.time(), state["elapsed"]
+        if done or time.time() - t_ckpt > r.ckpt_every_min * 60:
+            save_last(seg, opt, state, last)
+            t_ckpt = time.time()
+    return state
+
+
+def save_last(seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": seg.model.state_dict(), "opt": opt.state_dict(), "state": state}, tmp)
+    os.replace(tmp, path)
+
+
+def save_best(seg: Segmenter, path: Path, r: Recipe, state: dict, metrics: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    seg.model.eval()
+    seg.save(tmp)
+    info = {"recipe": _jsonable(r), "step": state["step"], "minutes": state["elapsed"] / 60,
+            "metrics": metrics}  # fmt: skip
+    atomic_write_json(tmp / "training.json", info)
+    shutil.rmtree(path, ignore_errors=True)
+    os.replace(tmp, path)
+
+
+def _jsonable(r: Recipe) -> dict:
+    d = dataclasses.asdict(r)
+    return json.loads(json.dumps(d, default=str))
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation: the quality bar
+
+
+@torch.no_grad()
+def evaluate(
+    seg: Segmenter, data: SceneSet, limit: int | None = None, threshold: float = 0.5,
+    batch: int = 8,
+) -> dict[str, float]:  # fmt: skip
+    """Colour + category prompts on held-out scenes: every present concept of a scene, and one
+    absent near-miss concept per scene.
+
+    best_query_recall: share of present prompts where some query's mask has IoU >= 0.5 with a
+      named instance, ignoring scores; recall: the top accepted mask has IoU >= 0.5;
+    precision: correct top-1 acceptances / prompts with an acceptance (absent ones included);
+    presence_auc: presence score ranks present above absent prompts."""
+    seg.model.eval()
+    rng = np.random.default_rng(0)
+    n = len(data) if limit is None else min(limit, len(data))
+    rows = []  # (present, best_iou, accepted, top_iou, presence)
+    for lo in range(0, n, batch):
+        idx = list(range(lo, min(lo + batch, n)))
+        vis = seg.vision(seg.preprocess([data.images[i] for i in idx]))
+        scene_of, phrases, gts = [], [], []
+        for j, i in enumerate(idx):
+            inst = data.instances[i]
+            concepts = sorted({f"{o['colour']} {o['category']}" for o in inst})
+            cats = sorted({o["category"] for o in inst}) or _categories()
+            absent = None
+            for _ in range(50):
+                p = f"{rng.choice(COLOURS)} {rng.choice(cats)}"
+                if not matching(inst, p):
+                    absent = p
+                    break
+            for p in [*concepts, *([absent] if absent else [])]:
+                scene_of.append(j)
+                phrases.append(p)
+                gts.append([data.ids[i] == k for k in matching(inst, p)])
+        tokens, valid = seg.concept_tokens(phrases)
+        out = seg.forward(vis.select(scene_of), tokens, valid)
+        size = data.images[0].shape[:2]
+        dets = seg.detect(out, threshold=threshold, out_size=size)
+        probs = F.interpolate(out.mask_logits.float(), size=size, mode="bilinear").sigmoid() > 0.5
+        probs = probs.numpy()
+        for k, gt in enumerate(gts):
+            presence = float(out.presence[k])
+            if not gt:
+                rows.append((False, 0.0, dets[k] is not None, 0.0, presence))
+                continue
+            best = max(mask_iou(q, g) for q in probs[k] for g in gt)
+            top = max(mask_iou(dets[k].mask, g) for g in gt) if dets[k] is not None else 0.0
+            rows.append((True, best, dets[k] is not None, top, presence))
+    pres = [r for r in rows if r[0]]
+    accepted = [r for r in rows if r[2]]
+    recall = float(np.mean([r[3] >= 0.5 for r in pres])) if pres else 0.0
+    precision = float(np.mean([r[0] and r[3] >= 0.5 for r in accepted])) if accepted else 0.0
+    auc = presence_auc([r[4] for r in rows if r[0]], [r[4] for r in rows if not r[0]])
+    best_recall = float(np.mean([r[1] >= 0.5 for r in pres])) if pres else 0.0
+    m = {
+        "scenes": n,
+        "present_prompts": len(pres),
+        "absent_prompts": len(rows) - len(pres),
+        "best_query_recall": best_recall,
+        "recall": recall,
+        "precision": precision,
+        "presence_auc": auc,
+        "miou": float(np.mean([r[3] for r in pres])) if pres else 0.0,
+    }
+    # one number to pick the best checkpoint: the bar's four metrics, each relative to its bar
+    m["score"] = float(np.mean([min(m[k] / bar, 1.2) for k, bar in QUALITY_BAR.items()]))
+    return m
+
+
+QUALITY_BAR = {"best_query_recall": 0.8, "recall": 0.6, "precision": 0.6, "presence_auc": 0.9}
+
+
+def presence_auc(pos: list[float], neg: list[float]) -> float:
+    """Probability that a present prompt outranks an absent one (ties count half)."""
+    if not pos or not neg:
+        return 0.0
+    p, n = np.asarray(pos)[:, None], np.asarray(neg)[None, :]
+    return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Export into the package
+
+
+def export(run: Path = RUN_DIR, dest: Path = BUILTIN_DIR) -> Path:
+    best = run / "best"
+    info = json.loads((best / "training.json").read_text())
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("config.json", "model.safetensors", "tokenizer.json"):
+        shutil.copyfile(best / name, dest / f".{name}.tmp")
+        os.replace(dest / f".{name}.tmp", dest / name)
+    meta = json.loads((best / "fomtool.json").read_text())
+    meta.update(step=info["step"], minutes=round(info["minutes"], 1), metrics=info["metrics"])
+    atomic_write_json(dest / "fomtool.json", meta)  # the tests' quick bar reads the metrics
+    atomic_write_text(dest / "MODEL_CARD.md", model_card(info, run / "curve.jsonl", dest))
+    return dest
+
+
+def model_card(info: dict, curve_path: Path, dest: Path) -> str:
+    from fomtool.seg.sam3 import checkpoint_sha256
+
+    r, m = info["recipe"], info["metrics"]
+    cfg = json.loads((dest / "config.json").read_text())
+    params = _param_count(dest / "model.safetensors")
+    curve = [json.loads(line) for line in curve_path.read_text().splitlines() if line.strip()]
+    evals = [c for c in curve if "eval" in c]
+    train_rows = [c for c in curve if "eval" not in c]
+    step_of = max(1, len(train_rows) // 12)
+    lines = [
+        "# The embedded segmenter (builtin)",
+        "",
+        "A small `transformers.Sam3Model` (same class as SAM3), trained from scratch by",
+        "`make pretrain` (`fomtool/seg/pretrain.py`) on scenes rendered from random simulated",
+        'worlds. It finds a concept ("red can"); like SAM3 it cannot tell look-alikes of one',
+        "concept apart - that is the FO memory's job.",
+        "",
+        "## Model",
+        f"- parameters: {params / 1e6:.2f} M, weights fp32, `model.safetensors` "
+        f"{(dest / 'model.safetensors').stat().st_size / 1e6:.1f} MB, sha256 "
+        f"`{checkpoint_sha256(dest)}`",
+        f"- input {r['image_size']} px; ViT {r['model']['vit_dim']}-d x "
+        f"{r['model']['vit_layers']} layers, DETR {r['model']['dim']}-d (encoder "
+        f"{r['model']['encoder_layers']}, decoder {r['model']['decoder_layers']} layers, "
+        f"{r['model']['queries']} queries), text encoder {r['model']['text_dim']}-d x "
+        f"{r['model']['text_layers']} over a word-level vocabulary of "
+        f"{cfg['text_config']['vocab_size']} tokens (`tokenizer.json`).",
+        "",
+        "## Data",
+        f"- training: worlds of seeds {r['train_worlds'][0]}..{r['train_worlds'][1] - 1}, "
+        f"{r['scenes_per_world']} scenes each, {r['n_objects'][0]}-{r['n_objects'][1]} objects, "
+        f"{r['image_size']} px renders (the static camera and random robot-like views, "
+        "varied lighting, the arm in view); augmentation: flips, brightness.",
+        f"- prompts: colour + category phrases and category nouns ({r['category_only_frac']:.0%} "
+        f"of present prompts); {r['absent_frac']:.0%} absent concepts, mostly near misses "
+        "(a category in the scene, another colour).",
+        f"- held out: worlds {r['eval_worlds'][0]}..{r['eval_worlds'][1] - 1}, "
+        f"{r['eval_scenes_per_world']} scenes each; never seed 0 (SYN-30).",
+        "",
+        "## Training",
+        f"- {info['step']} steps in {info['minutes']:.1f} min of training wall time "
+        f"(budget {r['minutes']} min), batch {r['batch_scenes']} scenes x "
+        f"{r['prompts_per_scene']} prompts, AdamW lr {r['lr']} (warm-up {r['warmup_steps']} "
+        f"steps, cosine over the whole budget), {'bf16 autocast' if r['bf16'] else 'fp32'}, clip "
+        f"{r['clip']}; SAM3 losses (`fomtool/seg/losses.py`) with focal classification, "
+        "presence and box/class losses on every decoder layer, plus the semantic head.",
+        "",
+        "## Measured quality (held-out scenes, colour + category prompts, threshold 0.5)",
+        "",
+        "| metric | measured | bar |",
+        "|---|---|---|",
+    ]
+    for k, bar in QUALITY_BAR.items():
+        ok = "meets" if m[k] >= bar else "below"
+        lines.append(f"| {k} | {m[k]:.3f} | >= {bar} ({ok}) |")
+    lines += [
+        f"| mIoU (top accepted) | {m['miou']:.3f} | |",
+        "",
+        f"{m['present_prompts']} present and {m['absent_prompts']} absent prompts on "
+        f"{m['scenes']} scenes.",
+        "",
+        "## Learning curve",
+        "",
+        "| step | minutes | loss | presence | mask dice | best-query recall | recall | precision "
+        "| AUC |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    ev_by_step = {e["step"]: e["eval"] for e in evals}
+    for c in train_rows[::step_of]:
+        lines.append(
+            f"| {c['step']} | {c['minutes']} | {c.get('total', 0):.3f} | "
+            f"{c.get('presence', 0):.3f} | {c.get('mask_dice', 0):.3f} | | | | |"
+        )
+    for s, e in sorted(ev_by_step.items()):
+        mins = next(c["minutes"] for c in evals if c["step"] == s)
+        lines.append(
+            f"| {s} (eval, {e['scenes']} scenes) | {mins} | | | | {e['best_query_recall']:.3f} | "
+            f"{e['recall']:.3f} | {e['precision']:.3f} | {e['presence_auc']:.3f} |"
+        )
+    lines += ["", "Reproduce: `make pretrain` (resumes from runs/pretrain/last.pt).", ""]
+    return "\n".join(lines)
+
+
+def _param_count(path: Path) -> int:
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        return sum(int(np.prod(f.get_slice(k).get_shape())) for k in f.keys())
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", type=Path, default=RUN_DIR)
+    ap.add_argument("--minutes", type=float, default=Recipe.minutes)
+    ap.add_argument("--fresh", action="store_true", help="ignore runs/<run>/last.pt")
+    ap.add_argument("--cache-only", action="store_true", help="render the scene cache, stop")
+    ap.add_argument("--export-only", action="store_true", help="export <run>/best, stop")
+    ap.add_argument("--no-export", action="store_true")
+    a = ap.parse_args(argv)
+    r = Recipe(minutes=a.minutes)
+    if a.export_only:
+        print(f"exported to {export(a.run)}")
+        return
+    a.run.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(a.run / "recipe.json", _jsonable(r))
+    if a.cache_only:
+        c = a.run / "cache"
+        render_cache(c, "train", r.train_worlds, r.scenes_per_world, r.image_size, r.n_objects)
+        render_cache(c, "eval", r.eval_worlds, r.eval_scenes_per_world, r.image_size, r.n_objects)
+        return
+    state = train(r, a.run, resume=not a.fresh)
+    print(
+        f"done: {state['step']} steps, best score {state['best_score']:.3f} at {state['best_step']}"
+    )
+    if not a.no_export:
+        print(f"exported to {export(a.run)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""The concept vocabulary of the embedded segmenter: the one place its words are listed.
+
+The simulated world draws its object colours and categories from here (or defines its own
+`CONCEPT_VOCABULARY` and the tokenizer built below covers it), so every phrase a simulated
+scene can produce is a phrase the builtin model can read.
+"""
+
+from __future__ import annotations
+
+from fomtool.workspace import CATEGORIES
+
+COLOURS = (
+    "red", "orange", "yellow", "green", "blue", "purple", "pink", "brown",
+    "black", "white", "grey", "cyan",
+)  # fmt: skip
+# A few words a user may put in a phrase; the pretraining recipe uses some of them as fillers.
+MODIFIERS = ("a", "the", "small", "large", "dark", "light", "striped", "plain")
+SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[BOS]", "[EOS]")
+
+
+def concept_words() -> list[str]:
+    """Every word of the builtin tokenizer, specials excluded, in a fixed order."""
+    words: list[str] = []
+    for w in (*CATEGORIES, *COLOURS, *MODIFIERS, *_sim_words()):
+        if w not in words:
+            words.append(w)
+    return words
+
+
+def _sim_words() -> tuple[str, ...]:
+    # The simulated world may extend the vocabulary; import lazily so seg never needs mujoco.
+    try:
+        from fomtool.sim.world import CONCEPT_VOCABULARY  # type: ignore[attr-defined]
+    except Exception:
+        return ()
+    words: list[str] = []
+    for item in CONCEPT_VOCABULARY:
+        words.extend(str(item).lower().split())
+    return tuple(words)
