@@ -487,6 +487,11 @@ def export(run: Path = RUN_DIR, dest: Path = BUILTIN_DIR) -> Path:
         os.replace(dest / f".{name}.tmp", dest / name)
     meta = json.loads((best / "fomtool.json").read_text())
     meta.update(step=info["step"], minutes=round(info["minutes"], 1), metrics=info["metrics"])
+    shards = sorted((run / "cache").glob("eval_*.npz"))
+    if shards:  # lower acceptance thresholds on the same held-out scenes, for the card
+        seg = Segmenter.load(best, device="cpu")
+        held_out = SceneSet.load(shards)
+        info["sweep"] = {str(t): evaluate(seg, held_out, threshold=t) for t in (0.3, 0.1)}
     atomic_write_json(dest / "fomtool.json", meta)  # the tests' quick bar reads the metrics
     atomic_write_text(dest / "MODEL_CARD.md", model_card(info, run / "curve.jsonl", dest))
     return dest
@@ -553,6 +558,26 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
         "",
         f"{m['present_prompts']} present and {m['absent_prompts']} absent prompts on "
         f"{m['scenes']} scenes.",
+        "",
+    ]
+    below = [k for k, bar in QUALITY_BAR.items() if m[k] < bar]
+    if below:
+        lines += [
+            f"**Below the quality bar** on {', '.join(below)}: the best checkpoint of the "
+            "budget is shipped with its measured curve. The masks form first (best-query "
+            "recall), the presence and object scores lag: thresholds below give what a lower "
+            "acceptance would find. More training time is the first lever (loss and presence "
+            "AUC were still improving at the end): `python -m fomtool.seg.pretrain --minutes M` "
+            "with M above the budget resumes from runs/pretrain/last.pt, restarting the cosine "
+            "part-way.",
+            "",
+        ]
+    for t, sm in info.get("sweep", {}).items():
+        lines.append(
+            f"- threshold {t}: recall {sm['recall']:.3f}, precision {sm['precision']:.3f}, "
+            f"mIoU {sm['miou']:.3f}"
+        )
+    lines += [
         "",
         "## Learning curve",
         "",
