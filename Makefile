@@ -40,8 +40,8 @@ demo: $(VENV)/.installed
 	$(FOMTOOL) capture -w $(DEMO) --fo red_stripe_can --phrase "red can" --category can --similar-group red_cans --camera fixtures/photos/red_stripe_can --count 8 -q
 	$(FOMTOOL) capture -w $(DEMO) --fo blue_star_box --phrase "blue box" --category box --similar-group blue_boxes --camera fixtures/photos/blue_star_box --count 8 -q
 	$(FOMTOOL) capture -w $(DEMO) --backgrounds --camera fixtures/backgrounds -q
-	$(FOMTOOL) capture -w $(DEMO) --fo red_can_1 --camera sim --count 8 -q
-	$(FOMTOOL) capture -w $(DEMO) --fo red_can_2 --camera sim --count 8 -q
+	$(FOMTOOL) capture -w $(DEMO) --fo white_lid_2 --camera sim --count 8 -q
+	$(FOMTOOL) capture -w $(DEMO) --fo white_lid_3 --camera sim --count 8 -q
 	$(FOMTOOL) capture -w $(DEMO) --backgrounds --camera sim --count 4 -q
 	$(FOMTOOL) cutout -w $(DEMO) --all
 	$(FOMTOOL) compose -w $(DEMO) --all --present 32 --absent 8

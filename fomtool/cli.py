@@ -598,6 +598,8 @@ def register_cmd(
     import os
 
     if int(os.environ.get("RANK", "0") or 0) == 0:
+        if not json_out:  # a count in the table; the ids are in --json
+            totals["without_cutouts"] = len(totals["without_cutouts"])
         finish("register", totals, json_out, quiet, rows=rows)
 
 

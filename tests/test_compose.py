@@ -333,7 +333,7 @@ def test_compose_fo_bad_inputs(tmp_path):
         compose_fo(ws, "nope", 1, 1)
     with pytest.raises(FomtoolError, match="'bare' has no cutouts"):
         compose_fo(ws, "bare", 1, 1)
-    with pytest.raises(FomtoolError, match="is flagged.*--include-flagged"):
+    with pytest.raises(FomtoolError, match="are flagged.*--include-flagged"):
         compose_fo(ws, "yellow_d", 1, 1)
     with pytest.raises(FomtoolError, match="nothing to compose"):
         compose_fo(ws, "red_a", 0, 0)

@@ -91,11 +91,22 @@ def test_eval_seg_writes_the_report(cli, ws):
 # registered with few epochs, then a rendered robot-camera test set.
 
 LOOK_ALIKES = ("red_can_1", "red_can_2", "red_cup_1")
+MIN_BUILTIN_RECALL = 0.1  # below this the text prompt accepts ~nothing: the comparison is void
+
+
+def _builtin_recall() -> float | None:
+    meta = BUILTIN_DIR / "fomtool.json"
+    if not (BUILTIN_DIR / "model.safetensors").is_file() or not meta.is_file():
+        return None
+    return float(json.loads(meta.read_text()).get("metrics", {}).get("recall", 0.0))
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(_builtin_recall() is None, reason="builtin segmenter not exported yet")
 @pytest.mark.skipif(
-    not (BUILTIN_DIR / "model.safetensors").is_file(), reason="builtin segmenter not exported yet"
+    (_builtin_recall() or 0.0) < MIN_BUILTIN_RECALL,
+    reason=f"the builtin's own held-out recall@0.5 is {_builtin_recall()} < {MIN_BUILTIN_RECALL}: "
+    "it accepts nothing with any prompt, so fom vs text is degenerate (see fomtool/seg/builtin)",
 )
 def test_fom_beats_text_on_look_alikes_with_the_builtin(tmp_path):
     from fomtool.data.capture import capture_fo
@@ -116,7 +127,7 @@ def test_fom_beats_text_on_look_alikes_with_the_builtin(tmp_path):
     cfg = RegisterConfig.for_method("fom", epochs=3, present=32, absent=8)
     register(ws, list(LOOK_ALIKES), cfg, segmenter=seg)
     assert bank.registered(ws) == sorted(LOOK_ALIKES)
-    make_testset(ws, "held_out", "standard", images=60)
+    make_testset(ws, "held_out", "standard", images=120)
     report = evaluate(ws, "held_out", ["fom", "text"], segmenter=seg, timing_images=2)
     fom, text = report["overall"]["fom"], report["overall"]["text"]
     assert fom["present_queries"] > 0 and fom["similar_queries"] > 0

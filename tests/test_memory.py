@@ -4,6 +4,7 @@ the register / memory CLI and its bad inputs, and torchrun (gloo, 2 processes)."
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -278,11 +279,19 @@ def test_cli_register_bad_inputs(cli, ws):
 # torchrun
 
 
+def _free_port() -> int:
+    # a fixed port collides with any other torchrun on the machine (another test run, CI)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.mark.slow
 def test_torchrun_gloo_two_ranks_split_the_fos(ws):
     torchrun = Path(sys.executable).with_name("torchrun")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    cmd = [str(torchrun), "--nproc-per-node", "2", "--master-port", "29531", "-m", "fomtool.cli",
+    port = str(_free_port())
+    cmd = [str(torchrun), "--nproc-per-node", "2", "--master-port", port, "-m", "fomtool.cli",
            "register", "--all", "-w", str(ws.root), "--epochs", "1", "--present", "4",
            "--absent", "2", "--val-present", "2", "--val-absent", "1", "--json"]  # fmt: skip
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
@@ -297,7 +306,8 @@ def test_torchrun_gloo_two_ranks_split_the_fos(ws):
     from fom_world import write_testset
 
     write_testset(ws, "tiny", images=5)
-    cmd = [str(torchrun), "--nproc-per-node", "2", "--master-port", "29532", "-m", "fomtool.cli",
+    port = str(_free_port())
+    cmd = [str(torchrun), "--nproc-per-node", "2", "--master-port", port, "-m", "fomtool.cli",
            "eval-seg", "tiny", "-w", str(ws.root), "--overlays", "1", "--json"]  # fmt: skip
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -16,13 +16,13 @@ import time
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
 from fomtool.data import coco
+from fomtool.data.cutout import load_cutouts, no_cutouts_message, usable_cutouts
 from fomtool.data.images import (
     contact_sheet,
     encode_image,
@@ -32,7 +32,7 @@ from fomtool.data.images import (
 )
 from fomtool.errors import FomtoolError
 from fomtool.progress import bar
-from fomtool.workspace import Workspace, atomic_dir, now_iso, read_json
+from fomtool.workspace import Workspace, atomic_dir, now_iso
 
 # Objects: longest side = OBJECT_SHARE of the image side, times a jitter in SCALE_JITTER, so
 # a can (aspect ~0.6) spans roughly 4-14% of the image width, as in a robot camera view.
@@ -473,12 +473,9 @@ class SceneComposer:
         that has any (None), with the workspace's backgrounds/ photos if there are some."""
         pool: dict[str, list[np.ndarray]] = {}
         for fo_id in fo_ids if fo_ids is not None else ws.fo_ids():
-            ws.load_card(fo_id)  # unknown FO -> a clear error
-            crops = _load_cutouts(ws, fo_id, include_flagged)
-            if crops:
-                pool[fo_id] = crops
-            elif fo_ids is not None:
-                raise FomtoolError(no_cutouts_message(ws, fo_id, include_flagged))
+            if fo_ids is None and not usable_cutouts(ws, fo_id, include_flagged):
+                continue  # with every FO: those without usable cutouts take no part
+            pool[fo_id] = [rgba for rgba, _ in load_cutouts(ws, fo_id, include_flagged)]
         if not pool:
             raise FomtoolError(
                 f"no FO in {ws.root} has usable cutouts; run `fomtool cutout --all` first"
@@ -505,40 +502,6 @@ def load_backgrounds(ws: Workspace, size: int) -> list[np.ndarray]:
             img = cv2.resize(img, new, interpolation=cv2.INTER_AREA)
         photos.append(img)
     return photos
-
-
-def _cutout_files(ws: Workspace, fo_id: str, include_flagged: bool = False) -> list[Path]:
-    """Cutout files of an FO listed in cutouts/index.json (flagged ones only if asked)."""
-    folder = ws.cutouts_dir(fo_id)
-    index_path = folder / "index.json"
-    if not index_path.exists():
-        return []
-    index = read_json(index_path, "cutout index")
-    items = index.get("items") if isinstance(index, dict) else None
-    if not isinstance(items, list):
-        raise FomtoolError(f"malformed cutout index {index_path}: no 'items' list")
-    files = []
-    for item in items:
-        if not isinstance(item, dict) or not isinstance(item.get("file"), str):
-            raise FomtoolError(f"malformed cutout index {index_path}: an item has no 'file'")
-        if include_flagged or item.get("ok", False):
-            files.append(folder / item["file"])
-    return files
-
-
-def _load_cutouts(ws: Workspace, fo_id: str, include_flagged: bool = False) -> list[np.ndarray]:
-    """RGBA cutouts of an FO (alpha = mask)."""
-    return [read_image(f, alpha=True) for f in _cutout_files(ws, fo_id, include_flagged)]
-
-
-def no_cutouts_message(ws: Workspace, fo_id: str, include_flagged: bool) -> str:
-    index_path = ws.cutouts_dir(fo_id) / "index.json"
-    if index_path.exists() and not include_flagged:
-        return (
-            f"every cutout of FO {fo_id!r} is flagged; look at fos/{fo_id}/cutouts/,"
-            " redo `fomtool cutout`, or pass --include-flagged"
-        )
-    return f"FO {fo_id!r} has no cutouts; run `fomtool cutout --fo {fo_id}` first"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,7 +559,7 @@ def compose_fo(
             f"nothing to compose: --present {n_present} --absent {n_absent}; ask for >= 1 scene"
         )
     if composer is None:
-        if not _cutout_files(ws, fo_id, include_flagged):
+        if not usable_cutouts(ws, fo_id, include_flagged):
             raise FomtoolError(no_cutouts_message(ws, fo_id, include_flagged))
         composer = SceneComposer.from_workspace(ws, None, include_flagged, size)
     if fo_id not in composer.pool:

@@ -505,23 +505,41 @@ def cutout_targets(ws: Workspace, fo_id: str | None, all_fos: bool) -> list[str]
     return ids
 
 
+def usable_cutouts(
+    ws: Workspace, fo_id: str, include_flagged: bool = False
+) -> list[dict[str, Any]]:
+    """Index items of the cutouts compose may use (flagged ones only with `include_flagged`);
+    [] when the FO has not been cut out."""
+    index_path = ws.cutouts_dir(fo_id) / "index.json"
+    if not index_path.exists():
+        return []
+    index = read_json(index_path, "cutout index")
+    items = index.get("items") if isinstance(index, dict) else None
+    if not isinstance(items, list) or not all(
+        isinstance(it, dict) and isinstance(it.get("file"), str) for it in items
+    ):
+        raise FomtoolError(f"malformed cutout index {index_path}: expected an 'items' list")
+    return [it for it in items if include_flagged or it.get("ok")]
+
+
+def no_cutouts_message(ws: Workspace, fo_id: str, include_flagged: bool = False) -> str:
+    """Why `fo_id` has no usable cutouts, and what to do about it."""
+    index_path = ws.cutouts_dir(fo_id) / "index.json"
+    if not index_path.exists():
+        return f"FO {fo_id!r} has no cutouts: run `fomtool cutout --fo {fo_id}` first"
+    return (
+        f"all cutouts of FO {fo_id!r} are flagged: check {index_path.parent / 'contact_sheet.png'},"
+        " redo `fomtool cutout`, or pass --include-flagged"
+    )
+
+
 def load_cutouts(
     ws: Workspace, fo_id: str, include_flagged: bool = False
 ) -> list[tuple[np.ndarray, dict[str, Any]]]:
-    """(RGBA uint8 array, index item) for each cutout of FO `fo_id`; flagged ones only with
-    `include_flagged`. For compose."""
+    """(RGBA uint8 array, index item) for each usable cutout of FO `fo_id`. For compose."""
     ws.load_card(fo_id)
-    index_path = ws.cutouts_dir(fo_id) / "index.json"
-    if not index_path.exists():
-        raise FomtoolError(f"FO {fo_id!r} has no cutouts: run `fomtool cutout --fo {fo_id}` first")
-    index = read_json(index_path, "cutout index")
-    items = index.get("items") if isinstance(index, dict) else None
-    if not isinstance(items, list):
-        raise FomtoolError(f"malformed cutout index {index_path}: expected an 'items' list")
-    chosen = [it for it in items if include_flagged or it.get("ok")]
+    chosen = usable_cutouts(ws, fo_id, include_flagged)
     if not chosen:
-        raise FomtoolError(
-            f"all {len(items)} cutouts of {fo_id!r} are flagged: check"
-            f" {index_path.parent / 'contact_sheet.png'}, or pass --include-flagged"
-        )
-    return [(read_image(index_path.parent / it["file"], alpha=True), it) for it in chosen]
+        raise FomtoolError(no_cutouts_message(ws, fo_id, include_flagged))
+    folder = ws.cutouts_dir(fo_id)
+    return [(read_image(folder / it["file"], alpha=True), it) for it in chosen]

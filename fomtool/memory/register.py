@@ -550,7 +550,7 @@ def register(
                 f"no FO in {ws.root} has usable cutouts; run `fomtool cutout --all` first"
             )
     elif no_cutouts:
-        from fomtool.data.compose import no_cutouts_message
+        from fomtool.data.cutout import no_cutouts_message
 
         if len(no_cutouts) == 1:
             raise FomtoolError(no_cutouts_message(ws, no_cutouts[0], False))
@@ -626,9 +626,9 @@ def register(
 
 
 def _has_cutouts(ws: Workspace, fo_id: str) -> bool:
-    from fomtool.data.compose import _cutout_files
+    from fomtool.data.cutout import usable_cutouts
 
-    return bool(_cutout_files(ws, fo_id))
+    return bool(usable_cutouts(ws, fo_id))
 
 
 def _finished(ws: Workspace, fo_id: str, cfg: RegisterConfig, seg: Segmenter) -> bool:
