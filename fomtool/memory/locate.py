@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from fomtool.data.images import read_image, write_image
+from fomtool.data.images import read_image
 from fomtool.errors import FomtoolError
 from fomtool.memory import bank
 from fomtool.workspace import Workspace
@@ -28,7 +28,7 @@ def locate_memory(
     method: str = "fom",
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Every accepted detection of the FO's memory in one image, and an overlay picture."""
-    from fomtool.seg.locate import draw
+    from fomtool.seg.locate import report
     from fomtool.seg.sam3 import Segmenter
 
     image_path = Path(image_path)
@@ -43,31 +43,6 @@ def locate_memory(
     with torch.no_grad():
         vis = seg.vision(seg.preprocess([image]))
         result = seg.forward(vis, *memory.batch(seg.device))
-    dets = seg.detections(result, threshold=threshold, out_size=image.shape[:2])[0]
-    rows = [
-        {
-            "rank": i + 1,
-            "score": round(d.score, 4),
-            "presence": round(d.presence, 4),
-            "box_xyxy": [round(v, 1) for v in d.box_xyxy],
-            "area_px": int(d.mask.sum()),
-            "query": d.query,
-        }
-        for i, d in enumerate(dets)
-    ]
-    out = Path(out) if out else ws.report_dir("locate", f"{image_path.stem}.png")
-    write_image(out, draw(image, dets, fo_id))
-    summary = {
-        "image": str(image_path),
-        "fo": fo_id,
-        "phrase": card.phrase,
-        "prompt": f"memory:{method}:{bank.memory_path(ws, fo_id, method).relative_to(ws.root)}",
-        "detections": len(dets),
-        "presence": round(float(result.presence[0]), 4),
-        "best_query_score": round(float(result.scores[0].max()), 4),
-        "threshold": threshold,
-        "overlay": str(out),
-        "segmenter": seg.checkpoint,
-        "sha256": seg.sha256[:12],
-    }
-    return summary, rows
+    prompt = f"memory:{method}:{bank.memory_path(ws, fo_id, method).relative_to(ws.root)}"
+    return report(ws, image_path, image, seg, result, threshold, out, fo_id,
+                  {"fo": fo_id, "phrase": card.phrase, "prompt": prompt})  # fmt: skip

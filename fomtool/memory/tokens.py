@@ -18,6 +18,7 @@ encoder: that is the "preloaded memory" inference mode.
 
 from __future__ import annotations
 
+import abc
 from typing import Any
 
 import torch
@@ -39,7 +40,7 @@ METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
-class PromptModule(nn.Module):
+class PromptModule(nn.Module, abc.ABC):
     """Base: frozen concept tokens C (1, 32, D) and valid (1, 32) of one FO's phrase."""
 
     method = "base"
@@ -55,9 +56,9 @@ class PromptModule(nn.Module):
     def dim(self) -> int:
         return int(self.concept.shape[-1])
 
+    @abc.abstractmethod
     def tokens(self) -> tuple[Tensor, Tensor]:
         """(tokens (1, 32, D), valid (1, 32) bool) to inject into `Segmenter.forward`."""
-        raise NotImplementedError
 
     def options(self) -> dict[str, Any]:
         """What `build` needs besides C to rebuild this module (stored in the bank)."""

@@ -50,7 +50,23 @@ def locate(
     image = read_image(image_path)
     seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])
     out_seg = seg.segment([image], [text])
-    dets = seg.detections(out_seg, threshold=threshold, out_size=image.shape[:2])[0]
+    return report(ws, image_path, image, seg, out_seg, threshold, out, text,
+                  {"phrase": text, "prompt": source})  # fmt: skip
+
+
+def report(
+    ws: Workspace,
+    image_path: Path,
+    image: np.ndarray,
+    seg: Any,
+    result: Any,
+    threshold: float,
+    out: Path | None,
+    label: str,
+    head: dict[str, Any],
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(summary, rows) of one locate query's SegOutput, and its overlay picture written."""
+    dets = seg.detections(result, threshold=threshold, out_size=image.shape[:2])[0]
     rows = [
         {
             "rank": i + 1,
@@ -63,15 +79,13 @@ def locate(
         for i, d in enumerate(dets)
     ]
     out = Path(out) if out else ws.report_dir("locate", f"{image_path.stem}.png")
-    write_image(out, draw(image, dets, text))
-    best = float(out_seg.scores[0].max())
+    write_image(out, draw(image, dets, label))
     summary = {
         "image": str(image_path),
-        "phrase": text,
-        "prompt": source,
+        **head,
         "detections": len(dets),
-        "presence": round(float(out_seg.presence[0]), 4),
-        "best_query_score": round(best, 4),
+        "presence": round(float(result.presence[0]), 4),
+        "best_query_score": round(float(result.scores[0].max()), 4),
         "threshold": threshold,
         "overlay": str(out),
         "segmenter": seg.checkpoint,

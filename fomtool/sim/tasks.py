@@ -18,6 +18,7 @@ paper map to these counts (`SETTINGS`).
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -169,7 +170,7 @@ def ready_pose(arm: Arm) -> tuple:
 # Tasks
 
 
-class Task:
+class Task(abc.ABC):
     name = ""
     description = ""
     active_category = ""
@@ -194,18 +195,21 @@ class Task:
             raise FomtoolError("the active and passive objects must differ")
 
     # -- placement ----------------------------------------------------------------------------
+    @abc.abstractmethod
     def draw_positions(
         self, active: ObjectSpec, passive: ObjectSpec, rng: np.random.Generator
     ) -> tuple:
         """((x, y, yaw) active, (x, y, yaw) passive) for one episode."""
-        raise NotImplementedError
+        ...
 
     # -- demonstration and success ---------------------------------------------------------
+    @abc.abstractmethod
     def script(self, scene: TaskScene, style: Style) -> Iterator[Motion]:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def success(self, scene: TaskScene) -> bool:
-        raise NotImplementedError
+        ...
 
     def describe(self, scene: TaskScene) -> dict:
         """Ground-truth numbers behind the success check (recorded in episode metadata)."""
