@@ -9,7 +9,6 @@ from typing import Any
 import torch
 
 from fomtool.data.images import read_image
-from fomtool.errors import FomtoolError
 from fomtool.memory import bank
 from fomtool.workspace import Workspace
 
@@ -28,14 +27,10 @@ def locate_memory(
     method: str = "fom",
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Every accepted detection of the FO's memory in one image, and an overlay picture."""
-    from fomtool.seg.locate import report
+    from fomtool.seg.locate import check_inputs, report
     from fomtool.seg.sam3 import Segmenter
 
-    image_path = Path(image_path)
-    if not image_path.is_file():
-        raise FomtoolError(f"image not found: {image_path}")
-    if not 0.0 <= threshold <= 1.0:
-        raise FomtoolError(f"--threshold {threshold}: give a score between 0 and 1")
+    image_path = check_inputs(image_path, threshold)
     card = ws.load_card(fo_id)
     image = read_image(image_path)
     seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])

@@ -29,6 +29,16 @@ def prompt_for(ws: Workspace, phrase: str | None, fo_id: str | None) -> tuple[st
     return ws.load_card(fo_id).phrase, f"card:{fo_id}"
 
 
+def check_inputs(image_path: Path, threshold: float) -> Path:
+    """The checks every locate does before loading a model: the image exists, 0 <= T <= 1."""
+    image_path = Path(image_path)
+    if not image_path.is_file():
+        raise FomtoolError(f"image not found: {image_path}")
+    if not 0.0 <= threshold <= 1.0:
+        raise FomtoolError(f"--threshold {threshold}: give a score between 0 and 1")
+    return image_path
+
+
 def locate(
     ws: Workspace,
     image_path: Path,
@@ -41,11 +51,7 @@ def locate(
     """Run the workspace's segmenter on one image. Returns (summary, one row per detection)."""
     from fomtool.seg.sam3 import Segmenter
 
-    image_path = Path(image_path)
-    if not image_path.is_file():
-        raise FomtoolError(f"image not found: {image_path}")
-    if not 0.0 <= threshold <= 1.0:
-        raise FomtoolError(f"--threshold {threshold}: give a score between 0 and 1")
+    image_path = check_inputs(image_path, threshold)
     text, source = prompt_for(ws, phrase, fo_id)
     image = read_image(image_path)
     seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])
