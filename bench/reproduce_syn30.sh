@@ -11,6 +11,8 @@
 #   WS=syn30-ws   EPOCHS=30   PRESENT=256   ABSENT=64   LR= (empty: 1e-4; never applied to m2c)
 #   CAPTURES=60   METHODS="fom text-token ptsam m2c"   LIMIT_S= LIMIT_C= (empty: every image)
 #   CHECKPOINT= (empty: the workspace default, the builtin; or a local SAM3 checkpoint dir)
+#   PHASE=all (or "prep": world, captures, cutouts and test sets, none of which depends on
+#   the segmenter; "learn": registration and evaluation on a workspace "prep" made)
 #   FOMTOOL=.venv/bin/fomtool   TORCHRUN=""  (e.g. "torchrun --nproc-per-node 4" on a GPU box,
 #   or "torchrun --nproc-per-node 2" with OMP_NUM_THREADS=1 on a 2-core CPU)
 #
@@ -32,6 +34,7 @@ LIMIT_S=${LIMIT_S:-}
 LIMIT_C=${LIMIT_C:-}
 FOMTOOL=${FOMTOOL:-.venv/bin/fomtool}
 TORCHRUN=${TORCHRUN:-}
+PHASE=${PHASE:-all}
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 
 TIMES="$WS/reproduce_times.tsv"
@@ -45,7 +48,9 @@ step() {  # step NAME CMD...: run, time, log
 }
 
 mkdir -p "$WS"
-printf 'step\tseconds\tcommand\n' > "$TIMES"
+[ -f "$TIMES" ] || printf 'step\tseconds\tcommand\n' > "$TIMES"
+
+if [ "$PHASE" != learn ]; then
 step init "$FOMTOOL" init "$WS" -q
 # The segmenter's own input size (the builtin: 168 px) for registration and evaluation.
 sed -i 's/^image_size = .*/image_size = 0/' "$WS/fomtool.toml"
@@ -59,6 +64,12 @@ step capture bash -c "for fo in $(echo $fos); do \"$FOMTOOL\" capture -w \"$WS\"
 step backgrounds "$FOMTOOL" capture -w "$WS" --backgrounds --camera sim --count 20 -q
 step cutout "$FOMTOOL" cutout -w "$WS" --all -q
 
+step testset-S "$FOMTOOL" sim testset SYN-30-S -w "$WS" --kind standard -q
+step testset-C "$FOMTOOL" sim testset SYN-30-C -w "$WS" --kind challenge -q
+
+fi
+[ "$PHASE" = prep ] && exit 0
+
 for m in $METHODS; do
   lr_flag=()  # LR for fom, text-token, ptsam; m2c keeps its own optimiser (5e-4 cosine)
   if [ -n "$LR" ] && [ "$m" != m2c ]; then lr_flag=(--lr "$LR"); fi
@@ -70,9 +81,6 @@ for m in $METHODS; do
       --epochs "$EPOCHS" --present "$PRESENT" --absent "$ABSENT" "${lr_flag[@]}" --resume -q
   fi
 done
-
-step testset-S "$FOMTOOL" sim testset SYN-30-S -w "$WS" --kind standard -q
-step testset-C "$FOMTOOL" sim testset SYN-30-C -w "$WS" --kind challenge -q
 
 eval_methods=(--method text)
 for m in $METHODS; do eval_methods+=(--method "$m"); done

@@ -79,10 +79,14 @@ class Recipe:
     # (the notes' 1.4x gain was on an idle machine); enable it where it measures faster
     bf16: bool = False
     aux_weight: float = 1.0  # box/class/presence losses on the earlier decoder layers
-    weights: LossWeights = field(
-        default_factory=lambda: LossWeights(class_focal=True, semantic=5.0)
-    )
+    # the official weighted BCE for query scores (pos_weight 10): a first 108-minute run with
+    # focal classification (alpha 0.25, gamma 2) left every query's score at 0.23-0.27, so
+    # nothing ever passed the 0.5 acceptance even where the mask was right
+    weights: LossWeights = field(default_factory=lambda: LossWeights(semantic=5.0))
     seed: int = 1000
+    # warm start: initial weights from an exported checkpoint (a fresh optimiser and schedule);
+    # its own history (steps, minutes) is recorded and counted in the card
+    init_from: str | None = None
     # bookkeeping
     ckpt_every_min: float = 5.0
     eval_every_min: float = 10.0
@@ -241,6 +245,31 @@ def build_segmenter(r: Recipe) -> Segmenter:
     return Segmenter(model, tok, r.image_size, sha256="untrained")
 
 
+def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
+    """Load an exported checkpoint's weights into the recipe's model (same config and
+    vocabulary, else a clear error); returns the source's recorded history."""
+    from safetensors.torch import load_file
+
+    ours = ConceptTokenizer.build_word_level(concept_words())
+    theirs = json.loads((source / "tokenizer.json").read_text())
+    if ours.vocab_size != len(theirs["model"]["vocab"]):
+        raise SystemExit(f"{source}: its vocabulary differs from the recipe's; cannot warm-start")
+    seg.model.load_state_dict(load_file(str(source / "model.safetensors")), strict=True)
+    meta = json.loads((source / "fomtool.json").read_text())
+    print(f"warm start from {source} ({meta.get('step')} steps, {meta.get('minutes')} min)")
+    return meta
+
+
+def source_history(r: Recipe) -> dict[str, Any] | None:
+    """What the warm-start checkpoint had already been trained for (None: from scratch)."""
+    if not r.init_from:
+        return None
+    meta = json.loads((Path(r.init_from) / "fomtool.json").read_text())
+    prior = meta.get("history") or {"steps": meta.get("step", 0), "minutes": meta.get("minutes", 0)}
+    return {"from": r.init_from, "steps": prior["steps"], "minutes": prior["minutes"],
+            "sha256": meta.get("sha256")}  # fmt: skip
+
+
 def lr_at(step: int, progress: float, r: Recipe) -> float:
     """Linear warm-up, then a cosine over the whole time budget down to min_lr_frac."""
     warm = min(1.0, (step + 1) / r.warmup_steps)
@@ -299,6 +328,8 @@ def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]
     print(f"data: {len(data)} training scenes, {len(held_out)} held-out scenes", flush=True)
 
     seg = build_segmenter(r)
+    if r.init_from and not (resume and (run / "last.pt").exists()):
+        warm_start(seg, Path(r.init_from))
     seg.model.train().requires_grad_(True)
     decay = [p for n, p in seg.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     other = [p for n, p in seg.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
@@ -314,7 +345,11 @@ def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]
         opt.load_state_dict(ck["opt"])
         state = ck["state"]
         print(f"resumed at step {state['step']}, {state['elapsed'] / 60:.1f} min", flush=True)
-    rng = np.random.default_rng(r.seed + state["step"])
+    if "prior" not in state:  # kept in last.pt: the export may overwrite the source
+        state["prior"] = source_history(r)
+    prior = state["prior"]
+    # a warm start draws other batches than the run it continues
+    rng = np.random.default_rng(r.seed + state["step"] + (prior["steps"] if prior else 0))
     budget = r.minutes * 60
     curve = run / "curve.jsonl"
     t_ckpt = t_eval = time.time()
@@ -379,7 +414,7 @@ def save_best(seg: Segmenter, path: Path, r: Recipe, state: dict, metrics: dict)
     seg.model.eval()
     seg.save(tmp)
     info = {"recipe": _jsonable(r), "step": state["step"], "minutes": state["elapsed"] / 60,
-            "metrics": metrics}  # fmt: skip
+            "metrics": metrics, "prior": state.get("prior")}  # fmt: skip
     atomic_write_json(tmp / "training.json", info)
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
@@ -487,6 +522,11 @@ def export(run: Path = RUN_DIR, dest: Path = BUILTIN_DIR) -> Path:
         os.replace(dest / f".{name}.tmp", dest / name)
     meta = json.loads((best / "fomtool.json").read_text())
     meta.update(step=info["step"], minutes=round(info["minutes"], 1), metrics=info["metrics"])
+    prior = info.get("prior") or {"steps": 0, "minutes": 0.0}
+    meta["history"] = {  # every run behind these weights, warm starts included
+        "steps": prior["steps"] + info["step"],
+        "minutes": round(prior["minutes"] + info["minutes"], 1),
+    }
     shards = sorted((run / "cache").glob("eval_*.npz"))
     if shards:  # lower acceptance thresholds on the same held-out scenes, for the card
         seg = Segmenter.load(best, device="cpu")
@@ -616,8 +656,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache-only", action="store_true", help="render the scene cache, stop")
     ap.add_argument("--export-only", action="store_true", help="export <run>/best, stop")
     ap.add_argument("--no-export", action="store_true")
+    ap.add_argument("--init-from", type=Path, help="warm start from an exported checkpoint dir")
     a = ap.parse_args(argv)
-    r = Recipe(minutes=a.minutes)
+    r = Recipe(minutes=a.minutes, init_from=str(a.init_from) if a.init_from else None)
     if a.export_only:
         print(f"exported to {export(a.run)}")
         return

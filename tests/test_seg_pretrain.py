@@ -1,0 +1,46 @@
+"""The pretraining recipe's warm start: same weights in, history carried, mismatches refused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from fomtool.seg import pretrain
+
+
+def _exported(tmp_path, seed: int, history: dict | None = None):
+    torch.manual_seed(seed)
+    seg = pretrain.build_segmenter(pretrain.Recipe(seed=seed))
+    meta = {"step": 120, "minutes": 3.5, **({"history": history} if history else {})}
+    return seg, seg.save(tmp_path / f"ckpt{seed}", meta)
+
+
+def test_warm_start_loads_the_exported_weights(tmp_path):
+    src, path = _exported(tmp_path, seed=1)
+    dst = pretrain.build_segmenter(pretrain.Recipe(seed=2))
+    before = dst.model.state_dict()["detr_decoder.query_embed.weight"].clone()
+    meta = pretrain.warm_start(dst, path)
+    assert meta["step"] == 120
+    for (k, a), b in zip(src.model.state_dict().items(), dst.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    assert not torch.equal(before, dst.model.state_dict()["detr_decoder.query_embed.weight"])
+
+
+def test_source_history_counts_every_earlier_run(tmp_path):
+    _, first = _exported(tmp_path, seed=1)
+    assert pretrain.source_history(pretrain.Recipe(init_from=str(first)))["steps"] == 120
+    _, second = _exported(tmp_path, seed=3, history={"steps": 900, "minutes": 40.0})
+    h = pretrain.source_history(pretrain.Recipe(init_from=str(second)))
+    assert (h["steps"], h["minutes"]) == (900, 40.0)
+    assert pretrain.source_history(pretrain.Recipe()) is None
+
+
+def test_warm_start_refuses_another_vocabulary(tmp_path):
+    _, path = _exported(tmp_path, seed=1)
+    tok = json.loads((path / "tokenizer.json").read_text())
+    tok["model"]["vocab"]["zebra"] = len(tok["model"]["vocab"])
+    (path / "tokenizer.json").write_text(json.dumps(tok))
+    with pytest.raises(SystemExit, match="vocabulary differs"):
+        pretrain.warm_start(pretrain.build_segmenter(pretrain.Recipe()), path)
