@@ -262,9 +262,7 @@ def capture_cmd(
 @command(app, "cutout")
 def cutout_cmd(
     fo: Annotated[str | None, typer.Option("--fo", help="FO id: cut out its captures.")] = None,
-    all_fos: Annotated[
-        bool, typer.Option("--all", help="Every FO that has captures.")
-    ] = False,
+    all_fos: Annotated[bool, typer.Option("--all", help="Every FO that has captures.")] = False,
     method: Annotated[
         str,
         typer.Option(
@@ -293,16 +291,18 @@ def cutout_cmd(
         r = cutout_fo(ws, fo_id, method)
         used = [it["method"] for it in r.items]
         agreements = [it["agreement"] for it in r.items if it["agreement"] is not None]
-        rows.append({
-            "fo": fo_id,
-            "cutouts": len(r.items),
-            "ok": r.ok,
-            "flagged": r.flagged,
-            "classic": used.count("classic"),
-            "u2netp": used.count("u2netp"),
-            "agreement": round(sum(agreements) / len(agreements), 3) if agreements else None,
-            "contact_sheet": str(r.out_dir / "contact_sheet.png"),
-        })
+        rows.append(
+            {
+                "fo": fo_id,
+                "cutouts": len(r.items),
+                "ok": r.ok,
+                "flagged": r.flagged,
+                "classic": used.count("classic"),
+                "u2netp": used.count("u2netp"),
+                "agreement": round(sum(agreements) / len(agreements), 3) if agreements else None,
+                "contact_sheet": str(r.out_dir / "contact_sheet.png"),
+            }
+        )
     summary = {
         "method": method,
         "fos": len(rows),
@@ -313,9 +313,13 @@ def cutout_cmd(
     if json_out:
         finish("cutout", summary, json_out, quiet, rows=rows)
     else:
-        finish("cutout", summary, json_out, quiet, rows=[
-            {k: v for k, v in r.items() if k != "contact_sheet"} for r in rows
-        ])
+        finish(
+            "cutout",
+            summary,
+            json_out,
+            quiet,
+            rows=[{k: v for k, v in r.items() if k != "contact_sheet"} for r in rows],
+        )
         if not quiet:
             for r in rows:
                 stdout.print(f"look: {r['contact_sheet']}")

@@ -60,8 +60,21 @@ def test_sharpness_and_duplicates():
 
 
 def test_capture_folder_card_numbering_meta(cli, ws, folder):
-    args = ("capture", "-w", ws.root, "--fo", "red_can_a", "--phrase", "red can",
-            "--category", "can", "--similar-group", "red_cans", "--camera", folder)
+    args = (
+        "capture",
+        "-w",
+        ws.root,
+        "--fo",
+        "red_can_a",
+        "--phrase",
+        "red can",
+        "--category",
+        "can",
+        "--similar-group",
+        "red_cans",
+        "--camera",
+        folder,
+    )
     r = cli(*args, "--count", "10", "--json")
     assert r.exit_code == 0, r.stderr
     out = json.loads(r.stdout)
@@ -80,7 +93,9 @@ def test_capture_folder_card_numbering_meta(cli, ws, folder):
     assert ws.load_card("red_can_a").phrase == "red can"
     meta = json.loads((cap / "meta.json").read_text())
     assert [run["files"] for run in meta["runs"]] == [
-        [f"{i:04d}.jpg" for i in range(5)], ["0005.jpg", "0006.jpg"]]
+        [f"{i:04d}.jpg" for i in range(5)],
+        ["0005.jpg", "0006.jpg"],
+    ]
     run = meta["runs"][0]
     assert run["source"]["kind"] == "folder" and run["resolution"] == [320, 240]
     assert run["settings"]["count"] == 10 and run["status"] == "ok"
@@ -91,7 +106,10 @@ def test_capture_backgrounds(cli, ws, folder):
     r = cli("capture", "-w", ws.root, "--backgrounds", "--camera", folder, "--count", "3", "-q")
     assert r.exit_code == 0, r.stderr
     assert sorted(p.name for p in ws.backgrounds_dir.glob("*.jpg")) == [
-        "0000.jpg", "0001.jpg", "0002.jpg"]
+        "0000.jpg",
+        "0001.jpg",
+        "0002.jpg",
+    ]
     assert json.loads((ws.backgrounds_dir / "meta.json").read_text())["runs"][0]["kept"] == 3
     assert not ws.fos_dir.exists()
 
@@ -106,8 +124,24 @@ def test_capture_video_file_interval(cli, ws, tmp_path):
         spec.center = (0.3 + 0.01 * i, 0.5)
         writer.write(cv2.cvtColor(photo(spec, 240, 320, rng)[0], cv2.COLOR_RGB2BGR))
     writer.release()
-    r = cli("capture", "-w", ws.root, "--fo", "box_a", "--phrase", "blue box", "--category",
-            "box", "--camera", path, "--count", "3", "--interval", "1.0", "--json")
+    r = cli(
+        "capture",
+        "-w",
+        ws.root,
+        "--fo",
+        "box_a",
+        "--phrase",
+        "blue box",
+        "--category",
+        "box",
+        "--camera",
+        path,
+        "--count",
+        "3",
+        "--interval",
+        "1.0",
+        "--json",
+    )
     assert r.exit_code == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["kept"] == 3 and out["source_kind"] == "video" and out["resolution"] == "320x240"
@@ -119,8 +153,19 @@ def test_capture_video_file_interval(cli, ws, tmp_path):
 
 @pytest.mark.parametrize("spec", ["7", "/dev/video99"])
 def test_camera_that_does_not_open(cli, ws, spec):
-    r = cli("capture", "-w", ws.root, "--fo", "x", "--phrase", "x", "--category", "can",
-            "--camera", spec)
+    r = cli(
+        "capture",
+        "-w",
+        ws.root,
+        "--fo",
+        "x",
+        "--phrase",
+        "x",
+        "--category",
+        "can",
+        "--camera",
+        spec,
+    )
     assert r.exit_code == 1 and _one_line(r.stderr)
     assert "cannot open camera" in r.stderr
     assert not ws.fos_dir.exists()
@@ -159,8 +204,10 @@ def test_corrupt_image_leaves_no_partial_output(cli, ws, tmp_path, folder):
     assert not ws.fo_dir("can_b").exists()  # neither photos nor card
 
     # An FO with photos: a failed run leaves its photos, metadata and card exactly as they were.
-    assert cli(*base, "--phrase", "red can", "--category", "can", "--camera", folder,
-               "-q").exit_code == 0
+    assert (
+        cli(*base, "--phrase", "red can", "--category", "can", "--camera", folder, "-q").exit_code
+        == 0
+    )
     cap = ws.captures_dir("can_b")
     before = {p.name: p.read_bytes() for p in ws.fo_dir("can_b").rglob("*") if p.is_file()}
     r = cli(*base, "--phrase", "green can", "--camera", bad)
@@ -173,8 +220,19 @@ def test_nothing_kept_is_an_error(cli, ws, tmp_path):
     blurred = tmp_path / "blurred"
     for i, im in enumerate(_photos(3)):
         write_image(blurred / f"{i}.jpg", cv2.GaussianBlur(im, (0, 0), 4))
-    r = cli("capture", "-w", ws.root, "--fo", "x", "--phrase", "x", "--category", "can",
-            "--camera", blurred)
+    r = cli(
+        "capture",
+        "-w",
+        ws.root,
+        "--fo",
+        "x",
+        "--phrase",
+        "x",
+        "--category",
+        "can",
+        "--camera",
+        blurred,
+    )
     assert r.exit_code == 1 and _one_line(r.stderr) and "no frame kept" in r.stderr
     assert "3 blurred" in r.stderr
     assert not ws.fos_dir.exists()
@@ -226,8 +284,9 @@ def test_live_camera_interval(ws, tmp_path):
     out = tmp_path / "caps"
     res = capture(ws, FakeLive(), out, count=4, interval=0.5)
     assert res.kept == 4
-    stamps = [f["timestamp"] for f in json.loads((out / "meta.json").read_text())["runs"][0][
-        "frames"]]
+    stamps = [
+        f["timestamp"] for f in json.loads((out / "meta.json").read_text())["runs"][0]["frames"]
+    ]
     assert np.allclose(np.diff(stamps), 0.5)
 
 

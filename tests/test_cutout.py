@@ -33,16 +33,37 @@ def test_classic_mean_iou():
     "name, spec",
     [
         # A white label on white paper splits the can in two: still one object.
-        ("white label", PhotoSpec(shape="can", colour=COLOURS["red"], stripe=(240, 240, 240),
-                                  background=BACKGROUNDS["white"])),
+        (
+            "white label",
+            PhotoSpec(
+                shape="can",
+                colour=COLOURS["red"],
+                stripe=(240, 240, 240),
+                background=BACKGROUNDS["white"],
+            ),
+        ),
         # A long, dark, soft shadow beside the object stays background.
-        ("strong shadow", PhotoSpec(shape="box", colour=COLOURS["green"], stripe=None,
-                                    shadow=0.5, shadow_offset=(0.2, 0.08))),
+        (
+            "strong shadow",
+            PhotoSpec(
+                shape="box",
+                colour=COLOURS["green"],
+                stripe=None,
+                shadow=0.5,
+                shadow_offset=(0.2, 0.08),
+            ),
+        ),
         # Pale yellow on beige: little contrast.
-        ("low contrast", PhotoSpec(shape="fruit", colour=(240, 220, 150), stripe=None,
-                                   background=BACKGROUNDS["beige"])),
-        ("dark paper", PhotoSpec(shape="bottle", colour=COLOURS["orange"],
-                                 background=BACKGROUNDS["dark"])),
+        (
+            "low contrast",
+            PhotoSpec(
+                shape="fruit", colour=(240, 220, 150), stripe=None, background=BACKGROUNDS["beige"]
+            ),
+        ),
+        (
+            "dark paper",
+            PhotoSpec(shape="bottle", colour=COLOURS["orange"], background=BACKGROUNDS["dark"]),
+        ),
     ],
 )
 def test_classic_hard_cases(name, spec):
@@ -69,8 +90,11 @@ def test_u2netp():
 
 def test_u2netp_missing_is_a_clear_error(monkeypatch):
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name in ("rembg", "onnxruntime") else real(name))
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name in ("rembg", "onnxruntime") else real(name),
+    )
     C._u2netp_session.cache_clear()
     try:
         assert not C.u2netp_available()
@@ -132,8 +156,17 @@ def test_cutout_stage_files_and_load_cutouts(cli, ws):
     folder = ws.cutouts_dir("red_can_a")
     index = json.loads((folder / "index.json").read_text())
     assert set(index) == {"method", "created", "items"} and index["method"] == "classic"
-    keys = {"file", "capture", "method", "area_share", "touches_border", "compactness",
-            "agreement", "flags", "ok"}
+    keys = {
+        "file",
+        "capture",
+        "method",
+        "area_share",
+        "touches_border",
+        "compactness",
+        "agreement",
+        "flags",
+        "ok",
+    }
     assert all(set(it) == keys for it in index["items"])
     assert [it["file"] for it in index["items"]] == [f"{i:04d}.png" for i in range(4)]
     assert index["items"][3]["flags"][0] == "touches_border" and not index["items"][3]["ok"]
@@ -156,16 +189,18 @@ def test_cutout_stage_files_and_load_cutouts(cli, ws):
 
 def test_failed_run_keeps_previous_cutouts(cli, ws):
     _fo_with_captures(ws, "can_b", [PhotoSpec(), PhotoSpec(center=(0.4, 0.5))])
-    assert cli("cutout", "-w", ws.root, "--fo", "can_b", "--method", "classic",
-               "-q").exit_code == 0
+    assert cli("cutout", "-w", ws.root, "--fo", "can_b", "--method", "classic", "-q").exit_code == 0
     folder = ws.cutouts_dir("can_b")
     before = {p.name: p.read_bytes() for p in folder.iterdir()}
     (ws.captures_dir("can_b") / "0001.jpg").write_bytes(b"\xff\xd8 not a jpeg")
     r = cli("cutout", "-w", ws.root, "--fo", "can_b", "--method", "classic")
     assert r.exit_code == 1 and "0001.jpg" in r.stderr.strip().splitlines()[-1]
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
-    assert sorted(p.name for p in ws.fo_dir("can_b").iterdir()) == ["captures", "cutouts",
-                                                                     "fo.json"]
+    assert sorted(p.name for p in ws.fo_dir("can_b").iterdir()) == [
+        "captures",
+        "cutouts",
+        "fo.json",
+    ]
 
 
 def test_cutout_bad_inputs(cli, ws):

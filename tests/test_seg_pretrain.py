@@ -23,8 +23,9 @@ def test_warm_start_loads_the_exported_weights(tmp_path):
     before = dst.model.state_dict()["detr_decoder.query_embed.weight"].clone()
     meta = pretrain.warm_start(dst, path)
     assert meta["step"] == 120
-    for (k, a), b in zip(src.model.state_dict().items(), dst.model.state_dict().values(), strict=True):
-        assert torch.equal(a, b), k
+    theirs = dst.model.state_dict()
+    for k, a in src.model.state_dict().items():
+        assert torch.equal(a, theirs[k]), k
     assert not torch.equal(before, dst.model.state_dict()["detr_decoder.query_embed.weight"])
 
 

@@ -17,12 +17,18 @@ from fomtool.sim import arm as A
 # piper_sdk 0.6.2 `C_PiperForwardKinematics(dh_is_offset=1).CalFK(q)[-1]`.
 SDK_VECTORS = [
     ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (56.127512, 0.0, 213.266268, 0.0, 85.0, 0.0)),
-    ((0.3, 1.2, -0.8, 0.4, -0.5, 1.0),
-     (260.410421, 62.770664, 357.628009, 81.213291, 10.570871, 94.679479)),
-    ((-1.0, 0.5, -1.5, -1.2, 0.9, -2.0),
-     (-100.780358, 33.991043, 562.549566, -52.513574, -46.568428, 130.091174)),
-    ((2.0, 2.5, -2.5, 1.5, 1.1, 0.3),
-     (-297.795757, 456.300962, 302.73392, 91.357738, -10.889597, -92.89014)),
+    (
+        (0.3, 1.2, -0.8, 0.4, -0.5, 1.0),
+        (260.410421, 62.770664, 357.628009, 81.213291, 10.570871, 94.679479),
+    ),
+    (
+        (-1.0, 0.5, -1.5, -1.2, 0.9, -2.0),
+        (-100.780358, 33.991043, 562.549566, -52.513574, -46.568428, 130.091174),
+    ),
+    (
+        (2.0, 2.5, -2.5, 1.5, 1.1, 0.3),
+        (-297.795757, 456.300962, 302.73392, 91.357738, -10.889597, -92.89014),
+    ),
 ]
 
 
@@ -74,8 +80,9 @@ def test_rpy_round_trip():
 def test_mjcf_flange_matches_vendor_fk(sim):
     _, _, arm = sim
     rng = np.random.default_rng(0)
-    qs = [np.array(q) for q, _ in SDK_VECTORS] + [rng.uniform(arm.lower, arm.upper)
-                                                  for _ in range(12)]
+    qs = [np.array(q) for q, _ in SDK_VECTORS] + [
+        rng.uniform(arm.lower, arm.upper) for _ in range(12)
+    ]
     for q in qs:
         arm.reset(q)
         xyz, rpy = arm.flange_pose()
@@ -89,7 +96,8 @@ def test_joint_limits_are_the_pipers(sim):
     # The SDK's radian table rounds the degree limits (j5 1.22 rad = 69.9 deg).
     deg = np.degrees(A.JOINT_LIMITS)
     np.testing.assert_allclose(
-        deg, [[-150, 150], [0, 180], [-170, 0], [-100, 100], [-70, 70], [-120, 120]], atol=0.11)
+        deg, [[-150, 150], [0, 180], [-170, 0], [-100, 100], [-70, 70], [-120, 120]], atol=0.11
+    )
     np.testing.assert_allclose(model.jnt_range[arm.joint_ids], A.JOINT_LIMITS)
     arm.set_joint_targets(np.full(6, 10.0), 1.0)
     np.testing.assert_allclose(arm.joint_targets(), A.JOINT_LIMITS[:, 1])
@@ -99,8 +107,17 @@ def test_joint_limits_are_the_pipers(sim):
 
 def test_fragments_are_prefixed_and_complete():
     frag = A.arm_fragments()
-    assert {"asset", "default", "worldbody", "actuator", "equality", "contact", "sensor",
-            "option", "compiler"} <= set(frag)
+    assert {
+        "asset",
+        "default",
+        "worldbody",
+        "actuator",
+        "equality",
+        "contact",
+        "sensor",
+        "option",
+        "compiler",
+    } <= set(frag)
     names = []
     for key in ("asset", "default", "worldbody", "actuator", "equality", "contact"):
         root = ET.fromstring(f"<{key}>{frag[key]}</{key}>")
@@ -131,8 +148,12 @@ def test_ik_reaches_the_table_workspace(sim):
     """Every point of a grid over the table workspace is reached within 2 mm with a 30, 45 or
     60 deg approach; where 30 deg fails, a joint is pinned at its limit (not a solver miss)."""
     _, _, arm = sim
-    grid = [(x, y, z) for x in np.linspace(0.2, 0.5, 4) for y in np.linspace(-0.2, 0.2, 5)
-            for z in np.linspace(0.05, 0.25, 5)]
+    grid = [
+        (x, y, z)
+        for x in np.linspace(0.2, 0.5, 4)
+        for y in np.linspace(-0.2, 0.2, 5)
+        for z in np.linspace(0.05, 0.25, 5)
+    ]
     reached_30 = 0
     for p in grid:
         for tilt in (30.0, 45.0, 60.0):
@@ -160,8 +181,9 @@ def test_ik_position_only_and_unreachable(sim):
     far = arm.ik([1.5, 0.0, 0.2], restarts=1)
     assert not far.success and far.pos_err > 0.5
     with pytest.raises(FomtoolError, match="no IK solution"):
-        arm.plan_cartesian(A.grasp_pose((0.3, 0, 0.1)), A.grasp_pose((1.2, 0, 0.1)), 5,
-                           q_init=A.READY_Q)
+        arm.plan_cartesian(
+            A.grasp_pose((0.3, 0, 0.1)), A.grasp_pose((1.2, 0, 0.1)), 5, q_init=A.READY_Q
+        )
 
 
 def test_servos_track_and_settle(sim):

@@ -25,15 +25,15 @@ def test_missing_workspace_is_a_clear_error(tmp_path):
 
 
 def test_settings_override_and_typo_rejected(tmp_path):
-    (tmp_path / "fomtool.toml").write_text('[segmenter]\nimage_size = 336\n')
+    (tmp_path / "fomtool.toml").write_text("[segmenter]\nimage_size = 336\n")
     assert Workspace.open(tmp_path).settings["segmenter"]["image_size"] == 336
-    (tmp_path / "fomtool.toml").write_text('[segmenter]\nimgsize = 336\n')
+    (tmp_path / "fomtool.toml").write_text("[segmenter]\nimgsize = 336\n")
     with pytest.raises(FomtoolError, match="unknown setting segmenter.imgsize"):
         Workspace.open(tmp_path)
     (tmp_path / "fomtool.toml").write_text('[segmenter]\nimage_size = "big"\n')
     with pytest.raises(FomtoolError, match="must be int"):
         Workspace.open(tmp_path)
-    (tmp_path / "fomtool.toml").write_text('[segmenter\n')
+    (tmp_path / "fomtool.toml").write_text("[segmenter\n")
     with pytest.raises(FomtoolError, match="not valid TOML"):
         Workspace.open(tmp_path)
 

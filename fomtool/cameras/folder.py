@@ -44,8 +44,12 @@ class ImageFolderCamera:
         image = read_image(path)
         if self.info["width"] is None:
             self.info["height"], self.info["width"] = image.shape[:2]
-        frame = Frame(image=image, timestamp=float(self._next), index=self._next,
-                      meta={"source_file": path.name})
+        frame = Frame(
+            image=image,
+            timestamp=float(self._next),
+            index=self._next,
+            meta={"source_file": path.name},
+        )
         self._next += 1
         return frame
 

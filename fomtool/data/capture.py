@@ -187,12 +187,20 @@ def capture(
         raise
     finally:
         if result.files:
-            _append_meta(out_dir, camera, started, status, frames, result, {
-                "count": count,
-                "interval": interval,
-                "blur_threshold": blur_threshold,
-                "duplicate_threshold": dup_threshold,
-            })
+            _append_meta(
+                out_dir,
+                camera,
+                started,
+                status,
+                frames,
+                result,
+                {
+                    "count": count,
+                    "interval": interval,
+                    "blur_threshold": blur_threshold,
+                    "duplicate_threshold": dup_threshold,
+                },
+            )
     if not result.files:
         raise FomtoolError(
             f"no frame kept from {camera.info.get('spec')!r}: {result.frames_read} read,"
@@ -227,20 +235,22 @@ def _append_meta(
 ) -> None:
     meta = _read_meta(out_dir)
     sizes = {(f["width"], f["height"]) for f in frames}
-    meta["runs"].append({
-        "started": started,
-        "finished": now_iso(),
-        "status": status,
-        "source": _jsonable(camera.info),
-        "resolution": [frames[0]["width"], frames[0]["height"]] if len(sizes) == 1 else None,
-        "settings": settings,
-        "kept": len(frames),
-        "skipped_blur": result.skipped_blur,
-        "skipped_duplicate": result.skipped_duplicate,
-        "frames_read": result.frames_read,
-        "files": [f["file"] for f in frames],
-        "frames": frames,
-    })
+    meta["runs"].append(
+        {
+            "started": started,
+            "finished": now_iso(),
+            "status": status,
+            "source": _jsonable(camera.info),
+            "resolution": [frames[0]["width"], frames[0]["height"]] if len(sizes) == 1 else None,
+            "settings": settings,
+            "kept": len(frames),
+            "skipped_blur": result.skipped_blur,
+            "skipped_duplicate": result.skipped_duplicate,
+            "frames_read": result.frames_read,
+            "files": [f["file"] for f in frames],
+            "frames": frames,
+        }
+    )
     atomic_write_json(out_dir / META_FILE, meta)
 
 
@@ -249,7 +259,7 @@ def _read_meta(out_dir: Path) -> dict[str, Any]:
     meta = read_json(path, "capture metadata") if path.exists() else {"runs": []}
     if not isinstance(meta, dict) or not isinstance(meta.get("runs"), list):
         raise FomtoolError(
-            f"malformed capture metadata {path}: expected {{\"runs\": [...]}}; fix or move it"
+            f'malformed capture metadata {path}: expected {{"runs": [...]}}; fix or move it'
         )
     return meta
 
@@ -278,7 +288,7 @@ def check_card_inputs(
     """Everything `upsert_card` would refuse, checked before the camera is even opened."""
     check_slug(fo_id)
     if phrase is not None and not phrase.strip():
-        raise FomtoolError("--phrase must not be empty (e.g. --phrase \"red can\")")
+        raise FomtoolError('--phrase must not be empty (e.g. --phrase "red can")')
     if category is not None and not SLUG.match(category):
         raise FomtoolError(
             f"invalid category {category!r}: one lower-case word, e.g. can, cup, lid, box"
@@ -333,7 +343,6 @@ def _restore(path: Path, old: bytes | None) -> None:
 def capture_backgrounds(ws: Workspace, camera: Camera, **capture_args: Any) -> CaptureResult:
     """Photos of the empty work scene into `backgrounds/`, for compose."""
     return capture(ws, camera, ws.backgrounds_dir, **capture_args)
-
 
 
 def run_capture(

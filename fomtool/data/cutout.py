@@ -387,8 +387,9 @@ def quality(mask: np.ndarray, other: np.ndarray | None = None) -> dict[str, Any]
 
 def compactness(mask: np.ndarray) -> float:
     """4*pi*area / perimeter^2 of the mask's outline: 1 for a disc, lower when ragged."""
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(
+        mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+    )
     perimeter = sum(cv2.arcLength(c, True) for c in contours)
     if perimeter == 0:
         return 0.0
@@ -471,11 +472,14 @@ def cutout_fo(ws: Workspace, fo_id: str, method: str = "auto") -> CutoutResult:
             result.items.append({"file": name, "capture": path.name, "method": used, **check})
             tiles.append(_tile(rgb, mask, check["ok"]))
             labels.append(f"{path.stem} {used} " + ("ok" if check["ok"] else check["flags"][0]))
-        atomic_write_json(tmp / "index.json", {
-            "method": method,
-            "created": now_iso(),
-            "items": result.items,
-        })
+        atomic_write_json(
+            tmp / "index.json",
+            {
+                "method": method,
+                "created": now_iso(),
+                "items": result.items,
+            },
+        )
         write_image(tmp / "contact_sheet.png", contact_sheet(tiles, labels, tile=200, cols=6))
     return result
 

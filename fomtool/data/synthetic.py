@@ -73,8 +73,13 @@ def random_spec(rng: np.random.Generator, low_contrast: bool = False) -> PhotoSp
     else:
         names = [n for n in COLOURS if not (bg_name == "dark" and n == "black")]
         colour = np.array(COLOURS[rng.choice(names)], float)
-    stripe = None if rng.random() < 0.3 else tuple(
-        int(v) for v in rng.choice([(240, 240, 240), (30, 30, 30), (230, 190, 40), (200, 30, 40)])
+    stripe = (
+        None
+        if rng.random() < 0.3
+        else tuple(
+            int(v)
+            for v in rng.choice([(240, 240, 240), (30, 30, 30), (230, 190, 40), (200, 30, 40)])
+        )
     )
     return PhotoSpec(
         shape=str(rng.choice(SHAPES)),
@@ -140,6 +145,7 @@ def photo(
 
 def _parts(shape: str, h: float, rng: np.random.Generator) -> list[tuple[np.ndarray, float]]:
     """Polygons (object space, centred at 0) with a brightness tone each."""
+
     def ellipse(cx: float, cy: float, rx: float, ry: float, a0=0, a1=360) -> np.ndarray:
         t = np.deg2rad(np.linspace(a0, a1, 72))
         return np.stack([cx + rx * np.cos(t), cy + ry * np.sin(t)], 1)
@@ -160,10 +166,18 @@ def _parts(shape: str, h: float, rng: np.random.Generator) -> list[tuple[np.ndar
         w, d = h * rng.uniform(0.5, 0.9), h * rng.uniform(0.15, 0.3)
         x0, y0 = -w / 2 - d / 4, -h / 2 + d / 2
         front = rect(x0, y0, x0 + w, h / 2)
-        top = np.array([[x0, y0], [x0 + d / 2, y0 - d / 2], [x0 + w + d / 2, y0 - d / 2],
-                        [x0 + w, y0]], float)
-        side = np.array([[x0 + w, y0], [x0 + w + d / 2, y0 - d / 2],
-                         [x0 + w + d / 2, h / 2 - d / 2], [x0 + w, h / 2]], float)
+        top = np.array(
+            [[x0, y0], [x0 + d / 2, y0 - d / 2], [x0 + w + d / 2, y0 - d / 2], [x0 + w, y0]], float
+        )
+        side = np.array(
+            [
+                [x0 + w, y0],
+                [x0 + w + d / 2, y0 - d / 2],
+                [x0 + w + d / 2, h / 2 - d / 2],
+                [x0 + w, h / 2],
+            ],
+            float,
+        )
         return [(front, 1.0), (top, 1.2), (side, 0.75)]
     if shape == "bottle":
         w = h * rng.uniform(0.3, 0.42)
@@ -204,7 +218,11 @@ def _shadow(cover: np.ndarray, obj_h: float, spec: PhotoSpec) -> np.ndarray:
 
 
 def _surface(
-    H: int, W: int, spec: PhotoSpec, colour: np.ndarray, silhouette: np.ndarray,
+    H: int,
+    W: int,
+    spec: PhotoSpec,
+    colour: np.ndarray,
+    silhouette: np.ndarray,
     rng: np.random.Generator,
 ) -> np.ndarray:
     """Object colour with cylinder-like shading, a label band or stripes, and some print."""
@@ -223,8 +241,16 @@ def _surface(
         org = (int(x0 + 0.18 * (x1 - x0)), int(y0 + 0.53 * (y1 - y0)))
         scale = (x1 - x0) / 260
         ink = tuple(float(v) for v in (255 - np.array(spec.stripe)) * 0.8)
-        cv2.putText(surf, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, ink,
-                    max(1, int(scale * 2)), cv2.LINE_AA)
+        cv2.putText(
+            surf,
+            text,
+            org,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            scale,
+            ink,
+            max(1, int(scale * 2)),
+            cv2.LINE_AA,
+        )
     return surf
 
 

@@ -204,12 +204,10 @@ class Task(abc.ABC):
 
     # -- demonstration and success ---------------------------------------------------------
     @abc.abstractmethod
-    def script(self, scene: TaskScene, style: Style) -> Iterator[Motion]:
-        ...
+    def script(self, scene: TaskScene, style: Style) -> Iterator[Motion]: ...
 
     @abc.abstractmethod
-    def success(self, scene: TaskScene) -> bool:
-        ...
+    def success(self, scene: TaskScene) -> bool: ...
 
     def describe(self, scene: TaskScene) -> dict:
         """Ground-truth numbers behind the success check (recorded in episode metadata)."""

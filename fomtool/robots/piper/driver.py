@@ -336,8 +336,7 @@ class _BusClient:
 
     def _lose(self, why: str) -> None:
         self._lost = (
-            f"{why}: stopped sending commands; check the arm's power and CAN cable, then "
-            "reconnect"
+            f"{why}: stopped sending commands; check the arm's power and CAN cable, then reconnect"
         )
         raise RobotLost(self._lost)
 

@@ -185,8 +185,14 @@ class PiperFollower:
         if low_speed:
             frames += [
                 P.encode_motor_low_speed(
-                    MotorLowSpeed(j + 1, self.voltage_dv, self.temperature_c, self.temperature_c,
-                                  (1 << P.ENABLED_BIT) if self.motors_enabled[j] else 0, 0)
+                    MotorLowSpeed(
+                        j + 1,
+                        self.voltage_dv,
+                        self.temperature_c,
+                        self.temperature_c,
+                        (1 << P.ENABLED_BIT) if self.motors_enabled[j] else 0,
+                        0,
+                    )
                 )  # fmt: skip
                 for j in range(6)
             ]
