@@ -54,8 +54,15 @@ demo: $(VENV)/.installed
 	$(FOMTOOL) demos validate -w $(DEMO) Collect_Can
 
 # --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
-# Renders runs/pretrain/cache, trains for PRETRAIN_MINUTES of wall time (resumes from
-# runs/pretrain/last.pt), evaluates on held-out worlds and exports fomtool/seg/builtin/.
-PRETRAIN_MINUTES ?= 78
+# The shipped checkpoint's recipe, three runs (each resumes from its own last.pt):
+#   1. from scratch, focal query scores, a 78-minute cosine;
+#   2. the same run resumed with a 108-minute budget (the cosine re-entered part-way);
+#   3. a warm start from 2's result with the official weighted-BCE query scores, 95 minutes.
+# Then the held-out evaluation and the export into fomtool/seg/builtin/ with MODEL_CARD.md.
+# Time-budgeted: on another machine the step counts differ (see the card for these).
 pretrain: $(VENV)/.installed
-	$(PY) -m fomtool.seg.pretrain --minutes $(PRETRAIN_MINUTES)
+	$(PY) -m fomtool.seg.pretrain --run runs/pretrain --minutes 78 --class-loss focal --no-export
+	$(PY) -m fomtool.seg.pretrain --run runs/pretrain --minutes 108 --class-loss focal --no-export
+	mkdir -p runs/pretrain-warm && ln -sfn ../pretrain/cache runs/pretrain-warm/cache
+	$(PY) -m fomtool.seg.pretrain --run runs/pretrain-warm --init-from runs/pretrain/best \
+	  --minutes 95 --class-loss bce

@@ -8,9 +8,10 @@
 # Every step's wall time goes to $WS/reproduce_times.tsv; the tables to
 # $WS/reports/eval-seg/syn_30_{s,c}/table.md. Knobs (environment), defaults = the paper's
 # recipe except where noted; never chosen by looking at the test sets:
-#   WS=syn30-ws   EPOCHS=30   PRESENT=256   ABSENT=64   LR= (empty: 1e-4; never applied to m2c)
+#   WS=syn30-ws   EPOCHS=30   PRESENT=256   ABSENT=64   VAL_PRESENT=32   VAL_ABSENT=16   LR= (empty: 1e-4; never applied to m2c)
 #   CAPTURES=60   METHODS="fom text-token ptsam m2c"   LIMIT_S= LIMIT_C= (empty: every image)
 #   CHECKPOINT= (empty: the workspace default, the builtin; or a local SAM3 checkpoint dir)
+#   CUTOUT=auto (classic: the fast colour-key method, exact enough on simulated photos)
 #   PHASE=all (or "prep": world, captures, cutouts and test sets, none of which depends on
 #   the segmenter; "learn": registration and evaluation on a workspace "prep" made)
 #   FOMTOOL=.venv/bin/fomtool   TORCHRUN=""  (e.g. "torchrun --nproc-per-node 4" on a GPU box,
@@ -26,6 +27,8 @@ WS=${WS:-syn30-ws}
 EPOCHS=${EPOCHS:-30}
 PRESENT=${PRESENT:-256}
 ABSENT=${ABSENT:-64}
+VAL_PRESENT=${VAL_PRESENT:-32}
+VAL_ABSENT=${VAL_ABSENT:-16}
 CAPTURES=${CAPTURES:-60}
 METHODS=${METHODS:-"fom text-token ptsam m2c"}
 LR=${LR:-}
@@ -35,6 +38,7 @@ LIMIT_C=${LIMIT_C:-}
 FOMTOOL=${FOMTOOL:-.venv/bin/fomtool}
 TORCHRUN=${TORCHRUN:-}
 PHASE=${PHASE:-all}
+CUTOUT=${CUTOUT:-auto}
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 
 TIMES="$WS/reproduce_times.tsv"
@@ -51,21 +55,32 @@ mkdir -p "$WS"
 [ -f "$TIMES" ] || printf 'step\tseconds\tcommand\n' > "$TIMES"
 
 if [ "$PHASE" != learn ]; then
-step init "$FOMTOOL" init "$WS" -q
-# The segmenter's own input size (the builtin: 168 px) for registration and evaluation.
-sed -i 's/^image_size = .*/image_size = 0/' "$WS/fomtool.toml"
-if [ -n "$CHECKPOINT" ]; then
-  sed -i "s|^checkpoint = .*|checkpoint = \"$CHECKPOINT\"|" "$WS/fomtool.toml"
+# Resumable: a step whose output is there is skipped, a partly captured FO is topped up.
+if [ ! -f "$WS/fomtool.toml" ]; then
+  step init "$FOMTOOL" init "$WS" -q
+  # The segmenter's own input size (the builtin: 168 px) for registration and evaluation.
+  sed -i 's/^image_size = .*/image_size = 0/' "$WS/fomtool.toml"
+  if [ -n "$CHECKPOINT" ]; then
+    sed -i "s|^checkpoint = .*|checkpoint = \"$CHECKPOINT\"|" "$WS/fomtool.toml"
+  fi
 fi
-step world "$FOMTOOL" sim world -w "$WS" --seed 0 -q
+[ -f "$WS/world/world.json" ] || step world "$FOMTOOL" sim world -w "$WS" --seed 0 -q
 
 fos=$(cd "$WS/fos" && ls -d */ | tr -d /)
-step capture bash -c "for fo in $(echo $fos); do \"$FOMTOOL\" capture -w \"$WS\" --fo \$fo --camera sim --count $CAPTURES -q || exit 1; done"
-step backgrounds "$FOMTOOL" capture -w "$WS" --backgrounds --camera sim --count 20 -q
-step cutout "$FOMTOOL" cutout -w "$WS" --all -q
+todo=""
+for fo in $fos; do
+  have=$( (ls "$WS/fos/$fo/captures/"*.jpg 2>/dev/null || true) | wc -l)
+  [ "$have" -lt "$CAPTURES" ] && todo="$todo $fo:$((CAPTURES - have))"
+done
+[ -n "$todo" ] && step capture bash -c "for t in $todo; do \"$FOMTOOL\" capture -w \"$WS\" --fo \${t%%:*} --camera sim --count \${t##*:} -q || exit 1; done"
+ls "$WS/backgrounds/"*.jpg >/dev/null 2>&1 ||
+  step backgrounds "$FOMTOOL" capture -w "$WS" --backgrounds --camera sim --count 20 -q
+step cutout "$FOMTOOL" cutout -w "$WS" --all --method "$CUTOUT" -q
 
-step testset-S "$FOMTOOL" sim testset SYN-30-S -w "$WS" --kind standard -q
-step testset-C "$FOMTOOL" sim testset SYN-30-C -w "$WS" --kind challenge -q
+[ -f "$WS/testsets/syn_30_s/annotations.json" ] ||
+  step testset-S "$FOMTOOL" sim testset SYN-30-S -w "$WS" --kind standard -q
+[ -f "$WS/testsets/syn_30_c/annotations.json" ] ||
+  step testset-C "$FOMTOOL" sim testset SYN-30-C -w "$WS" --kind challenge -q
 
 fi
 [ "$PHASE" = prep ] && exit 0
@@ -75,10 +90,12 @@ for m in $METHODS; do
   if [ -n "$LR" ] && [ "$m" != m2c ]; then lr_flag=(--lr "$LR"); fi
   if [ -n "$TORCHRUN" ]; then
     step "register-$m" $TORCHRUN -m fomtool.cli register -w "$WS" --all --method "$m" \
-      --epochs "$EPOCHS" --present "$PRESENT" --absent "$ABSENT" "${lr_flag[@]}" --resume -q
+      --epochs "$EPOCHS" --present "$PRESENT" --absent "$ABSENT" \
+      --val-present "$VAL_PRESENT" --val-absent "$VAL_ABSENT" "${lr_flag[@]}" --resume -q
   else
     step "register-$m" "$FOMTOOL" register -w "$WS" --all --method "$m" \
-      --epochs "$EPOCHS" --present "$PRESENT" --absent "$ABSENT" "${lr_flag[@]}" --resume -q
+      --epochs "$EPOCHS" --present "$PRESENT" --absent "$ABSENT" \
+      --val-present "$VAL_PRESENT" --val-absent "$VAL_ABSENT" "${lr_flag[@]}" --resume -q
   fi
 done
 

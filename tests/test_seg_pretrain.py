@@ -45,3 +45,25 @@ def test_warm_start_refuses_another_vocabulary(tmp_path):
     (path / "tokenizer.json").write_text(json.dumps(tok))
     with pytest.raises(SystemExit, match="vocabulary differs"):
         pretrain.warm_start(pretrain.build_segmenter(pretrain.Recipe()), path)
+
+
+def test_colour_near_misses_name_a_colour_of_the_scene_on_another_category():
+    import numpy as np
+
+    scene = [{"category": "cup", "colour": "red"}, {"category": "can", "colour": "blue"}]
+    r = pretrain.Recipe(absent_frac=1.0, colour_near_miss=1.0)
+    rng = np.random.default_rng(0)
+    phrases = [pretrain.sample_prompt(scene, rng, r) for _ in range(200)]
+    assert all(not pretrain.matching(scene, p) for p in phrases)
+    assert {p.split()[0] for p in phrases} <= {"red", "blue"}
+    assert "red cup" not in phrases and "blue can" not in phrases
+
+
+def test_a_resumed_run_with_other_data_settings_starts_a_phase(tmp_path):
+    state = {"step": 0, "elapsed": 0.0}
+    pretrain.record_phase(state, pretrain.Recipe(), tmp_path)
+    state.update(step=500, elapsed=600.0)
+    pretrain.record_phase(state, pretrain.Recipe(), tmp_path)  # same settings: same phase
+    pretrain.record_phase(state, pretrain.Recipe(absent_frac=0.5), tmp_path)
+    assert [(p["step"], p["absent_frac"]) for p in state["phases"]] == [(0, 0.25), (500, 0.5)]
+    assert json.loads((tmp_path / "recipe.json").read_text())["absent_frac"] == 0.5

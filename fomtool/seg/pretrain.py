@@ -66,6 +66,7 @@ class Recipe:
     n_objects: tuple[int, int] = (1, 5)
     absent_frac: float = 0.25
     category_only_frac: float = 0.25  # of present prompts
+    colour_near_miss: float = 0.0  # of absent prompts: a colour in the scene, another category
     # optimisation
     minutes: float = 78.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
@@ -198,8 +199,13 @@ def sample_prompt(instances: list[dict], rng: np.random.Generator, r: Recipe) ->
         if rng.random() < r.category_only_frac:
             return o["category"]
         return f"{o['colour']} {o['category']}"
+    colours = sorted({o["colour"] for o in instances})
     for _ in range(20):
-        if cats and rng.random() < 0.7:  # near miss: a present category in another colour
+        u = rng.random()
+        if colours and u < r.colour_near_miss:  # a present colour on another category
+            phrase = f"{rng.choice(colours)} {rng.choice(all_cats)}"
+        elif cats and u < r.colour_near_miss + 0.7 * (1 - r.colour_near_miss):
+            # a present category in another colour
             phrase = f"{rng.choice(COLOURS)} {rng.choice(cats)}"
         elif rng.random() < 0.8:
             phrase = f"{rng.choice(COLOURS)} {rng.choice(all_cats)}"
@@ -262,12 +268,14 @@ def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
 
 def source_history(r: Recipe) -> dict[str, Any] | None:
     """What the warm-start checkpoint had already been trained for (None: from scratch)."""
+    from fomtool.seg.sam3 import checkpoint_sha256
+
     if not r.init_from:
         return None
     meta = json.loads((Path(r.init_from) / "fomtool.json").read_text())
     prior = meta.get("history") or {"steps": meta.get("step", 0), "minutes": meta.get("minutes", 0)}
     return {"from": r.init_from, "steps": prior["steps"], "minutes": prior["minutes"],
-            "sha256": meta.get("sha256")}  # fmt: skip
+            "sha256": checkpoint_sha256(Path(r.init_from))}  # fmt: skip
 
 
 def lr_at(step: int, progress: float, r: Recipe) -> float:
@@ -312,7 +320,11 @@ def train_step(seg: Segmenter, batch: tuple, r: Recipe) -> dict[str, float]:
     return logs
 
 
-def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]:
+def train(
+    r: Recipe, run: Path = RUN_DIR, resume: bool = True, stop_after: float | None = None
+) -> dict[str, Any]:
+    """Train until the budget is spent, or until `stop_after` minutes (a pause: last.pt is
+    written and a later call resumes, possibly with another data recipe)."""
     # 1 thread: on the shared 2-core machine (load ~6) a step took 2.5 s on 1 thread and
     # 7-14 s on 2; set FOMTOOL_THREADS on an idle or bigger machine
     torch.set_num_threads(int(os.environ.get("FOMTOOL_THREADS", "1")))
@@ -345,6 +357,7 @@ def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]
         opt.load_state_dict(ck["opt"])
         state = ck["state"]
         print(f"resumed at step {state['step']}, {state['elapsed'] / 60:.1f} min", flush=True)
+    record_phase(state, r, run)
     if "prior" not in state:  # kept in last.pt: the export may overwrite the source
         state["prior"] = source_history(r)
     prior = state["prior"]
@@ -355,7 +368,8 @@ def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]
     t_ckpt = t_eval = time.time()
     t0, e0 = time.time(), state["elapsed"]
     running: dict[str, float] = {}
-    while state["elapsed"] < budget:
+    stop = min(budget, (stop_after or r.minutes) * 60)
+    while state["elapsed"] < stop:
         progress = state["elapsed"] / budget
         for g in opt.param_groups:
             g["lr"] = lr_at(state["step"], progress, r)
@@ -396,10 +410,28 @@ def train(r: Recipe, run: Path = RUN_DIR, resume: bool = True) -> dict[str, Any]
             t_eval = time.time()
             # the held-out pass is not training time
             t0, e0 = time.time(), state["elapsed"]
-        if done or time.time() - t_ckpt > r.ckpt_every_min * 60:
+        paused = state["elapsed"] >= stop
+        if done or paused or time.time() - t_ckpt > r.ckpt_every_min * 60:
             save_last(seg, opt, state, last)
             t_ckpt = time.time()
     return state
+
+
+PHASE_KEYS = ("absent_frac", "colour_near_miss", "category_only_frac", "weights", "lr")
+
+
+def record_phase(state: dict, r: Recipe, run: Path) -> None:
+    """Note in the state (and so in the card) each stretch of a run trained under other data
+    or loss settings; a run paused and resumed with new settings gets a new phase."""
+    now = {k: v for k, v in _jsonable(r).items() if k in PHASE_KEYS}
+    phases = state.setdefault("phases", [])
+    if not phases and state["step"] > 0 and (run / "recipe.json").exists():
+        # a run from before phases were recorded: its recipe.json holds what it began with
+        old = json.loads((run / "recipe.json").read_text())
+        phases.append({"step": 0, "minutes": 0.0, **{k: old.get(k) for k in PHASE_KEYS}})
+    if not phases or {k: phases[-1].get(k) for k in PHASE_KEYS} != now:
+        phases.append({"step": state["step"], "minutes": round(state["elapsed"] / 60, 2), **now})
+    atomic_write_json(run / "recipe.json", _jsonable(r))
 
 
 def save_last(seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path) -> None:
@@ -414,7 +446,8 @@ def save_best(seg: Segmenter, path: Path, r: Recipe, state: dict, metrics: dict)
     seg.model.eval()
     seg.save(tmp)
     info = {"recipe": _jsonable(r), "step": state["step"], "minutes": state["elapsed"] / 60,
-            "metrics": metrics, "prior": state.get("prior")}  # fmt: skip
+            "metrics": metrics, "prior": state.get("prior"),
+            "phases": state.get("phases", [])}  # fmt: skip
     atomic_write_json(tmp / "training.json", info)
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
@@ -523,6 +556,10 @@ def export(run: Path = RUN_DIR, dest: Path = BUILTIN_DIR) -> Path:
     meta = json.loads((best / "fomtool.json").read_text())
     meta.update(step=info["step"], minutes=round(info["minutes"], 1), metrics=info["metrics"])
     prior = info.get("prior") or {"steps": 0, "minutes": 0.0}
+    if info.get("prior") and not prior.get("sha256") and Path(prior["from"]).is_dir():
+        from fomtool.seg.sam3 import checkpoint_sha256
+
+        prior["sha256"] = checkpoint_sha256(Path(prior["from"]))
     meta["history"] = {  # every run behind these weights, warm starts included
         "steps": prior["steps"] + info["step"],
         "minutes": round(prior["minutes"] + info["minutes"], 1),
@@ -582,8 +619,15 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
         f"(budget {r['minutes']} min), batch {r['batch_scenes']} scenes x "
         f"{r['prompts_per_scene']} prompts, AdamW lr {r['lr']} (warm-up {r['warmup_steps']} "
         f"steps, cosine over the whole budget), {'bf16 autocast' if r['bf16'] else 'fp32'}, clip "
-        f"{r['clip']}; SAM3 losses (`fomtool/seg/losses.py`) with focal classification, "
-        "presence and box/class losses on every decoder layer, plus the semantic head.",
+        f"{r['clip']}; SAM3 losses (`fomtool/seg/losses.py`) with "
+        + (
+            "focal"
+            if r["weights"]["class_focal"]
+            else f"weighted-BCE (pos_weight {r['weights']['class_pos_weight']})"
+        )
+        + " query scores, presence and box/class losses on every decoder layer, plus the "
+        "semantic head.",
+        *_history_lines(info),
         "",
         "## Measured quality (held-out scenes, colour + category prompts, threshold 0.5)",
         "",
@@ -641,6 +685,32 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
     return "\n".join(lines)
 
 
+def _history_lines(info: dict) -> list[str]:
+    lines = []
+    phases = info.get("phases", [])
+    if len(phases) > 1:
+        lines.append("- this run in phases (resumed with other settings):")
+        for k, ph in enumerate(phases):
+            end = phases[k + 1]["step"] if k + 1 < len(phases) else info["step"]
+            w = ph.get("weights") or {}
+            lines.append(
+                f"  - steps {ph['step']}-{end} (from minute {ph['minutes']}): absent prompts "
+                f"{ph.get('absent_frac')}, of them colour near misses "
+                f"{ph.get('colour_near_miss') or 0}; query scores "
+                f"{'focal' if w.get('class_focal') else 'weighted BCE'}"
+            )
+    prior = info.get("prior")
+    if not prior:
+        return lines
+    return lines + [
+        f"- warm-started from `{prior['from']}` (sha256 `{str(prior.get('sha256'))[:12]}`...), "
+        f"itself trained for {prior['steps']} steps in {prior['minutes']:.1f} min; with this "
+        f"run's {info['step']} steps: {prior['steps'] + info['step']} steps in "
+        f"{prior['minutes'] + info['minutes']:.1f} min of training in all. The curve below is "
+        "this run's; the earlier runs' curves and recipes are in `docs/pretrain/`.",
+    ]
+
+
 def _param_count(path: Path) -> int:
     from safetensors import safe_open
 
@@ -657,19 +727,37 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--export-only", action="store_true", help="export <run>/best, stop")
     ap.add_argument("--no-export", action="store_true")
     ap.add_argument("--init-from", type=Path, help="warm start from an exported checkpoint dir")
+    ap.add_argument("--stop-after", type=float, help="pause after M minutes (resumable)")
+    ap.add_argument("--absent-frac", type=float, default=Recipe.absent_frac)
+    ap.add_argument(
+        "--colour-near-miss", type=float, default=Recipe.colour_near_miss,
+        help="share of absent prompts naming a colour in the scene on another category",
+    )  # fmt: skip
+    ap.add_argument(
+        "--class-loss", choices=("bce", "focal"), default="bce",
+        help="query-score loss: the official weighted BCE, or focal (the first runs)",
+    )  # fmt: skip
     a = ap.parse_args(argv)
-    r = Recipe(minutes=a.minutes, init_from=str(a.init_from) if a.init_from else None)
+    r = Recipe(
+        minutes=a.minutes,
+        init_from=str(a.init_from) if a.init_from else None,
+        weights=LossWeights(semantic=5.0, class_focal=a.class_loss == "focal"),
+        absent_frac=a.absent_frac,
+        colour_near_miss=a.colour_near_miss,
+    )
     if a.export_only:
         print(f"exported to {export(a.run)}")
         return
     a.run.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(a.run / "recipe.json", _jsonable(r))
     if a.cache_only:
         c = a.run / "cache"
         render_cache(c, "train", r.train_worlds, r.scenes_per_world, r.image_size, r.n_objects)
         render_cache(c, "eval", r.eval_worlds, r.eval_scenes_per_world, r.image_size, r.n_objects)
         return
-    state = train(r, a.run, resume=not a.fresh)
+    state = train(r, a.run, resume=not a.fresh, stop_after=a.stop_after)
+    if state["elapsed"] < r.minutes * 60:
+        print(f"paused at {state['elapsed'] / 60:.1f} min, step {state['step']}")
+        return
     print(
         f"done: {state['step']} steps, best score {state['best_score']:.3f} at {state['best_step']}"
     )
