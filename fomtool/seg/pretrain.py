@@ -610,7 +610,13 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
         "varied lighting, the arm in view); augmentation: flips, brightness.",
         f"- prompts: colour + category phrases and category nouns ({r['category_only_frac']:.0%} "
         f"of present prompts); {r['absent_frac']:.0%} absent concepts, mostly near misses "
-        "(a category in the scene, another colour).",
+        "(a category in the scene in another colour"
+        + (
+            f"; {r['colour_near_miss']:.0%} of them a colour in the scene on another category"
+            if r.get("colour_near_miss")
+            else ""
+        )
+        + ").",
         f"- held out: worlds {r['eval_worlds'][0]}..{r['eval_worlds'][1] - 1}, "
         f"{r['eval_scenes_per_world']} scenes each; never seed 0 (SYN-30).",
         "",
@@ -648,12 +654,10 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
     if below:
         lines += [
             f"**Below the quality bar** on {', '.join(below)}: the best checkpoint of the "
-            "budget is shipped with its measured curve. The masks form first (best-query "
-            "recall), the presence and object scores lag: thresholds below give what a lower "
-            "acceptance would find. More training time is the first lever (loss and presence "
-            "AUC were still improving at the end): `python -m fomtool.seg.pretrain --minutes M` "
-            "with M above the budget resumes from runs/pretrain/last.pt, restarting the cosine "
-            "part-way.",
+            "budget is shipped with its measured curve (the thresholds below give what a lower "
+            "acceptance would find). Loss and held-out metrics were still improving at the "
+            "end; more training is the first lever: `python -m fomtool.seg.pretrain --run "
+            "runs/more --init-from fomtool/seg/builtin --minutes M`.",
             "",
         ]
     for t, sm in info.get("sweep", {}).items():
@@ -681,7 +685,11 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
             f"| {s} (eval, {e['scenes']} scenes) | {mins} | | | | {e['best_query_recall']:.3f} | "
             f"{e['recall']:.3f} | {e['precision']:.3f} | {e['presence_auc']:.3f} |"
         )
-    lines += ["", "Reproduce: `make pretrain` (resumes from runs/pretrain/last.pt).", ""]
+    lines += [
+        "",
+        "Reproduce: `make pretrain` (every run of the recipe; each resumes from its own last.pt).",
+        "",
+    ]
     return "\n".join(lines)
 
 
