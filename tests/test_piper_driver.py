@@ -349,8 +349,9 @@ def test_leader_sniffer_action_and_observation():
         assert wait_for(lambda: np.allclose(sniffer.observation().joints_rad, q, atol=2e-3))
         # the host sent nothing: everything the follower received came from the leader
         leader_ids = {0x471} | P.LEADER_CONTROL_IDS
-        assert {m.arbitration_id for m in follower.received} <= leader_ids
-        assert follower.counts[0x157] == 100
+        # the follower's thread may still be reading the last frames on a loaded machine
+        assert wait_for(lambda: follower.counts[0x157] == 100)
+        assert {m.arbitration_id for m in list(follower.received)} <= leader_ids
     finally:
         sniffer.close()
         follower.stop()
