@@ -556,10 +556,6 @@ def export(run: Path = RUN_DIR, dest: Path = BUILTIN_DIR) -> Path:
     meta = json.loads((best / "fomtool.json").read_text())
     meta.update(step=info["step"], minutes=round(info["minutes"], 1), metrics=info["metrics"])
     prior = info.get("prior") or {"steps": 0, "minutes": 0.0}
-    if info.get("prior") and not prior.get("sha256") and Path(prior["from"]).is_dir():
-        from fomtool.seg.sam3 import checkpoint_sha256
-
-        prior["sha256"] = checkpoint_sha256(Path(prior["from"]))
     meta["history"] = {  # every run behind these weights, warm starts included
         "steps": prior["steps"] + info["step"],
         "minutes": round(prior["minutes"] + info["minutes"], 1),
