@@ -67,3 +67,38 @@ def test_a_resumed_run_with_other_data_settings_starts_a_phase(tmp_path):
     pretrain.record_phase(state, pretrain.Recipe(absent_frac=0.5), tmp_path)
     assert [(p["step"], p["absent_frac"]) for p in state["phases"]] == [(0, 0.25), (500, 0.5)]
     assert json.loads((tmp_path / "recipe.json").read_text())["absent_frac"] == 0.5
+
+
+def test_pattern_prompts_name_an_instances_artwork_and_near_misses_name_none():
+    import numpy as np
+
+    scene = [
+        {"category": "can", "colour": "white", "pattern": "dotted"},
+        {"category": "can", "colour": "white", "pattern": "zigzag"},
+        {"category": "block", "colour": "red", "pattern": None},
+    ]
+    rng = np.random.default_rng(0)
+    r = pretrain.Recipe(absent_frac=0.0, category_only_frac=0.0, pattern_frac=1.0)
+    named = {pretrain.sample_prompt(scene, rng, r) for _ in range(100)}
+    assert named == {"dotted white can", "zigzag white can", "red block"}
+    assert pretrain.matching(scene, "zigzag white can") == [2]
+    assert pretrain.matching(scene, "white can") == [1, 2]
+    near = pretrain.Recipe(absent_frac=1.0, pattern_near_miss=1.0)
+    misses = [pretrain.sample_prompt(scene, rng, near) for _ in range(100)]
+    assert all(not pretrain.matching(scene, p) for p in misses)
+    three = [p for p in misses if len(p.split()) == 3]
+    assert len(three) > 50 and all(p.split()[0] in pretrain.ARTWORK for p in three)
+    assert not {"dotted white can", "zigzag white can"} & set(three)
+
+
+def test_warm_start_into_the_pattern_vocabulary_keeps_every_known_word(tmp_path):
+    src, path = _exported(tmp_path, seed=1)
+    dst = pretrain.build_segmenter(pretrain.Recipe(seed=2, pattern_frac=0.4))
+    key = "text_encoder.text_model.embeddings.token_embedding.weight"
+    old = src.model.state_dict()[key]
+    assert dst.model.state_dict()[key].shape[0] == old.shape[0] + 6  # "striped" was known
+    pretrain.warm_start(dst, path)
+    new = dst.model.state_dict()[key]
+    assert torch.equal(new[: len(old)], old)
+    assert torch.allclose(new[len(old) :], old.mean(0).expand(6, -1))
+    assert dst.tokenizer.tok.token_to_id("dotted") == len(old)

@@ -41,7 +41,7 @@ from fomtool.seg.sam3 import (
     Segmenter,
     resolve_device,
 )
-from fomtool.seg.vocabulary import COLOURS, concept_words
+from fomtool.seg.vocabulary import COLOURS, PATTERN_WORDS, concept_words
 from fomtool.workspace import atomic_write_json, atomic_write_text
 
 RUN_DIR = Path("runs/pretrain")
@@ -67,6 +67,12 @@ class Recipe:
     absent_frac: float = 0.25
     category_only_frac: float = 0.25  # of present prompts
     colour_near_miss: float = 0.0  # of absent prompts: a colour in the scene, another category
+    # Label artwork: the vision features must keep it for a memory to tell look-alikes apart
+    # (a probe on the shipped builtin's features tells group mates apart no better than their
+    # mean colour: bench/probe_lookalikes.py). With either share > 0 the tokenizer gains the
+    # artwork adjectives (PATTERN_WORDS) and prompts may name an instance's artwork.
+    pattern_frac: float = 0.0  # of colour + category prompts: "<artwork> <colour> <category>"
+    pattern_near_miss: float = 0.0  # of absent prompts: a present colour + category, other artwork
     # optimisation
     minutes: float = 78.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
@@ -115,9 +121,35 @@ def render_world_scenes(seed: int, n: int, size: int, n_objects: tuple[int, int]
             if m.sum() < MIN_PIXELS:
                 continue
             inst.append({k: str(obj[k]) for k in ("fo_id", "phrase", "category", "colour")})
+            inst[-1]["pattern"] = pattern_of(spec, obj["fo_id"])
             ids[m & (ids == 0)] = len(inst)
         out.append({"image": s["image"], "ids": ids, "instances": inst})
     return out
+
+
+def pattern_of(spec: Any, fo_id: str) -> str | None:
+    """The artwork adjective of an object of the world (None: no artwork, or not an FO)."""
+    try:
+        family = spec.get(fo_id).pattern
+    except (KeyError, AttributeError, ValueError):
+        return None
+    return PATTERN_WORDS.get(family) if family else None
+
+
+def attach_patterns(data: SceneSet, worlds: tuple[int, int], per_world: int) -> None:
+    """Fill in the artwork of a cache rendered before it was recorded: shards hold the worlds
+    in seed order, `per_world` scenes each, so scene i comes from world lo + i // per_world."""
+    from fomtool.sim import world
+
+    if all("pattern" in o for inst in data.instances for o in inst):
+        return
+    specs: dict[int, Any] = {}
+    for i, inst in enumerate(data.instances):
+        seed = worlds[0] + i // per_world
+        if seed not in specs:
+            specs[seed] = world.generate_world(seed)
+        for o in inst:
+            o.setdefault("pattern", pattern_of(specs[seed], o["fo_id"]))
 
 
 def render_cache(
@@ -174,19 +206,27 @@ class SceneSet:
 # Prompts: what a phrase names in a scene
 
 
-def concept_of(phrase: str) -> tuple[str | None, str]:
+ARTWORK = tuple(PATTERN_WORDS.values())
+
+
+def concept_of(phrase: str) -> tuple[str | None, str, str | None]:
+    """(colour or None, category, artwork or None) of a prompt phrase."""
     words = phrase.split()
     colour = next((w for w in words if w in COLOURS), None)
-    return colour, words[-1]
+    artwork = next((w for w in words[:-1] if w in ARTWORK), None)
+    return colour, words[-1], artwork
 
 
 def matching(instances: list[dict], phrase: str) -> list[int]:
-    """1-based instance ids a phrase names: same category, and same colour if it has one."""
-    colour, category = concept_of(phrase)
+    """1-based instance ids a phrase names: same category, and same colour and artwork if it
+    names them."""
+    colour, category, artwork = concept_of(phrase)
     return [
         i + 1
         for i, o in enumerate(instances)
-        if o["category"] == category and (colour is None or o["colour"] == colour)
+        if o["category"] == category
+        and (colour is None or o["colour"] == colour)
+        and (artwork is None or o.get("pattern") == artwork)
     ]
 
 
@@ -198,7 +238,17 @@ def sample_prompt(instances: list[dict], rng: np.random.Generator, r: Recipe) ->
         o = instances[int(rng.integers(len(instances)))]
         if rng.random() < r.category_only_frac:
             return o["category"]
+        if r.pattern_frac and o.get("pattern") and rng.random() < r.pattern_frac:
+            return f"{o['pattern']} {o['colour']} {o['category']}"
         return f"{o['colour']} {o['category']}"
+    if r.pattern_near_miss and instances and rng.random() < r.pattern_near_miss:
+        # the scene's own colour + category with artwork none of its instances wears
+        o = instances[int(rng.integers(len(instances)))]
+        others = [
+            w for w in ARTWORK if not matching(instances, f"{w} {o['colour']} {o['category']}")
+        ]
+        if others:
+            return f"{rng.choice(others)} {o['colour']} {o['category']}"
     colours = sorted({o["colour"] for o in instances})
     for _ in range(20):
         u = rng.random()
@@ -244,23 +294,35 @@ def build_segmenter(r: Recipe) -> Segmenter:
 
     from fomtool.seg.config import small_config
 
-    tok = ConceptTokenizer.build_word_level(concept_words())
+    tok = ConceptTokenizer.build_word_level(concept_words(uses_patterns(r)))
     torch.manual_seed(r.seed)
     model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size, **r.model))
     model.to(resolve_device("auto"))  # the same recipe runs on a GPU where there is one
     return Segmenter(model, tok, r.image_size, sha256="untrained")
 
 
+def uses_patterns(r: Recipe) -> bool:
+    return r.pattern_frac > 0 or r.pattern_near_miss > 0
+
+
 def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
-    """Load an exported checkpoint's weights into the recipe's model (same config and
-    vocabulary, else a clear error); returns the source's recorded history."""
+    """Load an exported checkpoint's weights into the recipe's model (same config; the same
+    vocabulary, or one that only adds words after the checkpoint's: their embeddings start at
+    the mean of the known ones). Else a clear error; returns the source's recorded history."""
     from safetensors.torch import load_file
 
-    ours = ConceptTokenizer.build_word_level(concept_words())
-    theirs = json.loads((source / "tokenizer.json").read_text())
-    if ours.vocab_size != len(theirs["model"]["vocab"]):
+    ours = seg.tokenizer.tok.get_vocab()
+    theirs = json.loads((source / "tokenizer.json").read_text())["model"]["vocab"]
+    if any(ours.get(w) != i for w, i in theirs.items()):
         raise SystemExit(f"{source}: its vocabulary differs from the recipe's; cannot warm-start")
-    seg.model.load_state_dict(load_file(str(source / "model.safetensors")), strict=True)
+    weights = load_file(str(source / "model.safetensors"))
+    own = seg.model.state_dict()
+    for k, v in weights.items():
+        if k in own and v.shape != own[k].shape and v.shape[0] == len(theirs) < own[k].shape[0]:
+            grown = v.mean(0, keepdim=True).repeat(own[k].shape[0], *([1] * (v.ndim - 1)))
+            grown[: len(theirs)] = v
+            weights[k] = grown
+    seg.model.load_state_dict(weights, strict=True)
     meta = json.loads((source / "fomtool.json").read_text())
     print(f"warm start from {source} ({meta.get('step')} steps, {meta.get('minutes')} min)")
     return meta
@@ -337,6 +399,9 @@ def train(
         cache, "eval", r.eval_worlds, r.eval_scenes_per_world, r.image_size, n_obj
     )
     data, held_out = SceneSet.load(train_shards), SceneSet.load(eval_shards)
+    if uses_patterns(r):
+        attach_patterns(data, r.train_worlds, r.scenes_per_world)
+        attach_patterns(held_out, r.eval_worlds, r.eval_scenes_per_world)
     print(f"data: {len(data)} training scenes, {len(held_out)} held-out scenes", flush=True)
 
     seg = build_segmenter(r)
@@ -417,7 +482,10 @@ def train(
     return state
 
 
-PHASE_KEYS = ("absent_frac", "colour_near_miss", "category_only_frac", "weights", "lr")
+PHASE_KEYS = (
+    "absent_frac", "colour_near_miss", "category_only_frac", "pattern_frac", "pattern_near_miss",
+    "weights", "lr",
+)  # fmt: skip
 
 
 def record_phase(state: dict, r: Recipe, run: Path) -> None:
@@ -738,6 +806,14 @@ def main(argv: list[str] | None = None) -> None:
         help="share of absent prompts naming a colour in the scene on another category",
     )  # fmt: skip
     ap.add_argument(
+        "--pattern-frac", type=float, default=Recipe.pattern_frac,
+        help="share of colour + category prompts that also name the instance's artwork",
+    )  # fmt: skip
+    ap.add_argument(
+        "--pattern-near-miss", type=float, default=Recipe.pattern_near_miss,
+        help="share of absent prompts naming a present colour + category with other artwork",
+    )  # fmt: skip
+    ap.add_argument(
         "--class-loss", choices=("bce", "focal"), default="bce",
         help="query-score loss: the official weighted BCE, or focal (the first runs)",
     )  # fmt: skip
@@ -748,6 +824,8 @@ def main(argv: list[str] | None = None) -> None:
         weights=LossWeights(semantic=5.0, class_focal=a.class_loss == "focal"),
         absent_frac=a.absent_frac,
         colour_near_miss=a.colour_near_miss,
+        pattern_frac=a.pattern_frac,
+        pattern_near_miss=a.pattern_near_miss,
     )
     if a.export_only:
         print(f"exported to {export(a.run)}")

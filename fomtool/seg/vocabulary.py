@@ -16,12 +16,22 @@ COLOURS = (
 # A few words a user may put in a phrase; the pretraining recipe uses some of them as fillers.
 MODIFIERS = ("a", "the", "small", "large", "dark", "light", "striped", "plain")
 SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[BOS]", "[EOS]")
+# The simulated world's label-artwork families (`fomtool.sim.textures.FAMILIES`) as adjectives.
+# Only a pretraining recipe with pattern prompts puts them in the tokenizer (after every other
+# word, so a checkpoint without them warm-starts into one with them); FO phrases never carry
+# them, so the text prompt of an FO cannot name its artwork.
+PATTERN_WORDS = {
+    "dots": "dotted", "stripes": "striped", "chevron": "zigzag", "checker": "checkered",
+    "bands": "banded", "logo": "logo", "two_tone": "twotone",
+}  # fmt: skip
 
 
-def concept_words() -> list[str]:
-    """Every word of the builtin tokenizer, specials excluded, in a fixed order."""
+def concept_words(patterns: bool = False) -> list[str]:
+    """Every word of the builtin tokenizer, specials excluded, in a fixed order; with
+    `patterns`, the artwork adjectives at the end."""
     words: list[str] = []
-    for w in (*CATEGORIES, *COLOURS, *MODIFIERS, *_sim_words()):
+    extra = PATTERN_WORDS.values() if patterns else ()
+    for w in (*CATEGORIES, *COLOURS, *MODIFIERS, *_sim_words(), *extra):
         if w not in words:
             words.append(w)
     return words

@@ -29,8 +29,9 @@ SYN30_SEED = 0
 FO_CATEGORIES = ("can", "cup", "lid", "box")
 DISTRACTOR_CATEGORIES = ("bottle", "apple", "lemon", "block")
 PASSIVE_CATEGORIES = ("basket", "pad", "coaster")
-# Every word a phrase may use: a colour word + a category noun. The segmenter's tokenizer is
-# built from this list, so a phrase never carries a word that names label artwork.
+# Every word an FO phrase uses: a colour word + a category noun, never a word that names
+# label artwork (a pretraining recipe with pattern prompts adds artwork adjectives to the
+# segmenter's tokenizer, but FO phrases and so the text prompts stay without them).
 CONCEPT_VOCABULARY: tuple[str, ...] = (
     tuple(COLOURS) + FO_CATEGORIES + DISTRACTOR_CATEGORIES + PASSIVE_CATEGORIES
 )

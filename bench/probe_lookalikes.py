@@ -1,0 +1,137 @@
+"""Can a segmenter's frozen vision features tell an FO from its look-alikes at all?
+
+An FO memory only re-words the prompt of a frozen SAM3: if the vision features under an FO's
+mask carry nothing that tells it from its similar-group mates, no memory can. This probe
+answers that before any registration: on rendered test images (exact masks), a linear
+classifier over the 30 FOs is trained on the features mask-pooled at the FPN levels x4, x2,
+x1 of 60 % of the images and scored on the rest, counting only the choice among the true
+FO's group mates (chance = 1 / group size). Two controls on the same instances: the mean RGB
+under the mask (colour alone), and a raw 12 x 20 RGB crop of the instance's box (what the
+pixels hold at the test image's own resolution).
+
+    .venv/bin/python bench/probe_lookalikes.py -w syn30-ws SYN-30-DEV SYN-30-DEV-C \
+        [--checkpoint builtin|DIR] [--size PX] [--json]
+
+Render probe sets with other seeds than the test sets (`fomtool sim testset SYN-30-DEV
+--images 150 --seed 11`), so that nothing is read off a test set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+CROP = (12, 20)  # w, h of the raw-pixel control
+TEST_SHARE = 0.4
+
+
+def instances(ws, seg, names: list[str]) -> dict:
+    """Per annotated instance: pooled features, mean RGB, raw crop, FO index, image key."""
+    from fomtool.data.images import read_image
+    from fomtool.evaluation.eval_seg import gt_mask, load_testset
+
+    rows: dict[str, list] = {"feat": [], "rgb": [], "crop": [], "fo": [], "image": []}
+    fo_ids: list[str] = []
+    groups: dict[str, str | None] = {}
+    for name in names:
+        ts = load_testset(ws, name)
+        fo_ids = fo_ids or ts.fo_ids
+        if ts.fo_ids != fo_ids:
+            raise SystemExit(f"test set {name} has other FOs than {names[0]}")
+        groups.update(ts.groups)
+        for im in ts.images:
+            rgb = read_image(ts.path / "images" / im["file_name"])
+            with torch.no_grad():
+                vis = seg.vision(seg.preprocess([rgb]))
+            for fo, rles in ts.masks.get(im["id"], {}).items():
+                mask = gt_mask(rles)
+                m = torch.from_numpy(mask).float()[None, None]
+                pooled = []
+                for f in vis.fpn[:3]:
+                    w = F.interpolate(m, size=f.shape[-2:], mode="area")[0, 0]
+                    pooled.append((f[0] * w).sum((1, 2)) / w.sum().clamp_min(1e-6))
+                ys, xs = np.nonzero(mask)
+                crop = rgb[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
+                rows["feat"].append(torch.cat(pooled))
+                rows["rgb"].append(torch.from_numpy(rgb[mask].mean(0) / 255.0).float())
+                small = cv2.resize(crop, CROP, interpolation=cv2.INTER_AREA)
+                rows["crop"].append(torch.from_numpy(small.reshape(-1) / 255.0).float())
+                rows["fo"].append(fo_ids.index(fo))
+                rows["image"].append(f"{name}/{im['id']}")
+    return {"rows": rows, "fo_ids": fo_ids, "groups": [groups[f] for f in fo_ids]}
+
+
+def probe(z: torch.Tensor, y: torch.Tensor, test: torch.Tensor, groups: list, seed: int = 0):
+    """Within-group accuracy of a linear probe trained on ~test, scored on test."""
+    torch.manual_seed(seed)
+    z = (z - z[~test].mean(0)) / (z[~test].std(0) + 1e-6)
+    lin = torch.nn.Linear(z.shape[1], len(groups))
+    opt = torch.optim.AdamW(lin.parameters(), 1e-2, weight_decay=1e-2)
+    for _ in range(500):
+        opt.zero_grad()
+        F.cross_entropy(lin(z[~test]), y[~test]).backward()
+        opt.step()
+    with torch.no_grad():
+        logits = lin(z[test])
+    hits, chance, n = 0, 0.0, 0
+    for row, label in zip(logits, y[test].tolist(), strict=True):
+        mates = [i for i, g in enumerate(groups) if g is not None and g == groups[label]]
+        if len(mates) < 2:
+            continue  # an FO without look-alikes says nothing here
+        n += 1
+        chance += 1 / len(mates)
+        hits += int(mates[int(row[mates].argmax())] == label)
+    return {"accuracy": round(hits / max(n, 1), 3), "chance": round(chance / max(n, 1), 3), "n": n}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("testsets", nargs="+")
+    ap.add_argument("-w", "--workspace", default=".")
+    ap.add_argument("--checkpoint", default=None, help="default: the workspace's segmenter")
+    ap.add_argument("--size", type=int, default=0, help="image size (0: the checkpoint's own)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    from fomtool.seg.sam3 import Segmenter
+    from fomtool.workspace import Workspace
+
+    ws = Workspace.open(a.workspace)
+    settings = dict(ws.settings["segmenter"], device="cpu")
+    if a.checkpoint:
+        settings["checkpoint"] = a.checkpoint
+    if a.size:
+        settings["image_size"] = a.size
+    seg = Segmenter.from_settings(settings)
+    data = instances(ws, seg, a.testsets)
+    r = data["rows"]
+    y = torch.tensor(r["fo"])
+    images = sorted(set(r["image"]))
+    rng = np.random.default_rng(0)
+    held = set(rng.choice(images, round(len(images) * TEST_SHARE), replace=False).tolist())
+    test = torch.tensor([i in held for i in r["image"]])
+    out = {
+        "checkpoint": settings["checkpoint"],
+        "sha256": seg.sha256[:12],
+        "image_size": seg.image_size,
+        "instances": {"train": int((~test).sum()), "test": int(test.sum())},
+        "features": probe(torch.stack(r["feat"]), y, test, data["groups"]),
+        "mean_rgb": probe(torch.stack(r["rgb"]), y, test, data["groups"]),
+        "raw_crop": probe(torch.stack(r["crop"]), y, test, data["groups"]),
+    }
+    if a.json:
+        print(json.dumps(out))
+        return
+    print(f"{out['checkpoint']} ({out['sha256']}) at {out['image_size']} px, {out['instances']}")
+    for k in ("features", "mean_rgb", "raw_crop"):
+        p = out[k]
+        print(f"  {k:9s} within-group accuracy {p['accuracy']:.3f} (chance {p['chance']:.3f}, "
+              f"n={p['n']})")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
