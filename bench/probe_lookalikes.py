@@ -5,9 +5,10 @@ mask carry nothing that tells it from its similar-group mates, no memory can. Th
 answers that before any registration: on rendered test images (exact masks), a linear
 classifier over the 30 FOs is trained on the features mask-pooled at the FPN levels x4, x2,
 x1 of 60 % of the images and scored on the rest, counting only the choice among the true
-FO's group mates (chance = 1 / group size). Two controls on the same instances: the mean RGB
-under the mask (colour alone), and a raw 12 x 20 RGB crop of the instance's box (what the
-pixels hold at the test image's own resolution).
+FO's group mates (chance = 1 / group size). Controls on the same instances: the mean RGB
+under the mask (colour alone), and a raw 12 x 20 RGB crop of the instance's box, cut from
+the test image at its own resolution and from the image resized to the segmenter's input
+(what the pixels the model sees hold).
 
     .venv/bin/python bench/probe_lookalikes.py -w syn30-ws SYN-30-DEV SYN-30-DEV-C \
         [--checkpoint builtin|DIR] [--size PX] [--json]
@@ -35,7 +36,7 @@ def instances(ws, seg, names: list[str]) -> dict:
     from fomtool.data.images import read_image
     from fomtool.evaluation.eval_seg import gt_mask, load_testset
 
-    rows: dict[str, list] = {"feat": [], "rgb": [], "crop": [], "fo": [], "image": []}
+    rows: dict[str, list] = {k: [] for k in ("feat", "rgb", "crop", "seen", "fo", "image")}
     fo_ids: list[str] = []
     groups: dict[str, str | None] = {}
     for name in names:
@@ -61,6 +62,18 @@ def instances(ws, seg, names: list[str]) -> dict:
                 rows["rgb"].append(torch.from_numpy(rgb[mask].mean(0) / 255.0).float())
                 small = cv2.resize(crop, CROP, interpolation=cv2.INTER_AREA)
                 rows["crop"].append(torch.from_numpy(small.reshape(-1) / 255.0).float())
+                # the same crop from the image as the segmenter sees it (resized to its input)
+                k = seg.image_size / rgb.shape[0]
+                seen = cv2.resize(
+                    rgb, (seg.image_size, seg.image_size), interpolation=cv2.INTER_AREA
+                )
+                y0, x0 = int(ys.min() * k), int(xs.min() * k)
+                y1, x1 = (
+                    max(y0 + 1, round((ys.max() + 1) * k)),
+                    max(x0 + 1, round((xs.max() + 1) * k)),
+                )
+                small = cv2.resize(seen[y0:y1, x0:x1], CROP, interpolation=cv2.INTER_AREA)
+                rows["seen"].append(torch.from_numpy(small.reshape(-1) / 255.0).float())
                 rows["fo"].append(fo_ids.index(fo))
                 rows["image"].append(f"{name}/{im['id']}")
     return {"rows": rows, "fo_ids": fo_ids, "groups": [groups[f] for f in fo_ids]}
@@ -122,14 +135,15 @@ def main() -> None:
         "features": probe(torch.stack(r["feat"]), y, test, data["groups"]),
         "mean_rgb": probe(torch.stack(r["rgb"]), y, test, data["groups"]),
         "raw_crop": probe(torch.stack(r["crop"]), y, test, data["groups"]),
+        "raw_crop_model_input": probe(torch.stack(r["seen"]), y, test, data["groups"]),
     }
     if a.json:
         print(json.dumps(out))
         return
     print(f"{out['checkpoint']} ({out['sha256']}) at {out['image_size']} px, {out['instances']}")
-    for k in ("features", "mean_rgb", "raw_crop"):
+    for k in ("features", "mean_rgb", "raw_crop", "raw_crop_model_input"):
         p = out[k]
-        print(f"  {k:9s} within-group accuracy {p['accuracy']:.3f} (chance {p['chance']:.3f}, "
+        print(f"  {k:20s} within-group accuracy {p['accuracy']:.3f} (chance {p['chance']:.3f}, "
               f"n={p['n']})")  # fmt: skip
 
 

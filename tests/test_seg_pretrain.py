@@ -102,3 +102,49 @@ def test_warm_start_into_the_pattern_vocabulary_keeps_every_known_word(tmp_path)
     assert torch.equal(new[: len(old)], old)
     assert torch.allclose(new[len(old) :], old.mean(0).expand(6, -1))
     assert dst.tokenizer.tok.token_to_id("dotted") == len(old)
+
+
+def test_artwork_auc_pairs_each_worn_artwork_with_one_nobody_wears():
+    """A scripted model whose presence is 0.9 for the worn artwork's phrase: AUC exactly 1."""
+    import numpy as np
+
+    class Out:
+        def __init__(self, p):
+            self.presence = torch.tensor(p)
+
+    class Scripted:
+        model = torch.nn.Linear(1, 1)
+        asked: list = []
+
+        def concept_tokens(self, phrases):
+            self.asked.append(phrases)
+            return phrases, None
+
+        def preprocess(self, images):
+            return images
+
+        def vision(self, pixels):
+            class V:
+                def select(self, idx):
+                    return idx
+
+            return V()
+
+        def forward(self, vis, phrases, valid):
+            return Out([0.9 if p.startswith("dotted") else 0.2 for p in phrases])
+
+    scenes = [
+        [{"category": "can", "colour": "white", "pattern": "dotted"}],
+        [{"category": "block", "colour": "red", "pattern": None}],  # wears none: skipped
+        [{"category": "can", "colour": "white", "pattern": "dotted"},
+         {"category": "can", "colour": "white", "pattern": "zigzag"}],
+    ]  # fmt: skip
+    data = pretrain.SceneSet(np.zeros((3, 8, 8, 3), np.uint8), np.zeros((3, 8, 8)), scenes)
+    seg = Scripted()
+    auc = pretrain.artwork_auc(seg, data)
+    assert len(seg.asked) == 2
+    for (worn, other), scene in zip(seg.asked, [scenes[0], scenes[2]], strict=True):
+        assert pretrain.matching(scene, worn) and not pretrain.matching(scene, other)
+        assert worn.endswith("white can") and other.endswith("white can")
+    assert seg.asked[1][0] in ("dotted white can", "zigzag white can")
+    assert auc == (1.0 if all(a[0].startswith("dotted") for a in seg.asked) else 0.75)

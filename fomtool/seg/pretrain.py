@@ -458,6 +458,8 @@ def train(
         if done or time.time() - t_eval > r.eval_every_min * 60:
             n = len(held_out) if done else r.quick_eval_scenes
             metrics = evaluate(seg, held_out, limit=n)
+            if uses_patterns(r):
+                metrics["artwork_auc"] = artwork_auc(seg, held_out, limit=n)
             rec = {
                 "step": state["step"],
                 "minutes": round(state["elapsed"] / 60, 2),
@@ -600,6 +602,32 @@ def evaluate(
 
 
 QUALITY_BAR = {"best_query_recall": 0.8, "recall": 0.6, "precision": 0.6, "presence_auc": 0.9}
+
+
+@torch.no_grad()
+def artwork_auc(seg: Segmenter, data: SceneSet, limit: int | None = None) -> float:
+    """Presence AUC of "<its artwork> <colour> <category>" for an instance of each scene that
+    wears artwork, against the same colour + category with artwork no instance wears: does
+    the model see label artwork at all? (0.5: not at all.)"""
+    seg.model.eval()
+    rng = np.random.default_rng(0)
+    pos, neg = [], []
+    for i in range(len(data) if limit is None else min(limit, len(data))):
+        inst = data.instances[i]
+        worn = [o for o in inst if o.get("pattern")]
+        if not worn:
+            continue
+        o = worn[int(rng.integers(len(worn)))]
+        cc = f"{o['colour']} {o['category']}"
+        others = [w for w in ARTWORK if not matching(inst, f"{w} {cc}")]
+        if not others:
+            continue
+        tokens, valid = seg.concept_tokens([f"{o['pattern']} {cc}", f"{rng.choice(others)} {cc}"])
+        vis = seg.vision(seg.preprocess([data.images[i]])).select([0, 0])
+        p = seg.forward(vis, tokens, valid).presence.tolist()
+        pos.append(p[0])
+        neg.append(p[1])
+    return presence_auc(pos, neg)
 
 
 def presence_auc(pos: list[float], neg: list[float]) -> float:
