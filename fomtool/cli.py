@@ -367,7 +367,7 @@ def compose_cmd(
     from fomtool.data.compose import compose_all, compose_fo
 
     if bool(fo) == all_fos:
-        raise FomtoolError("give --fo ID or --all (one of them)")
+        raise FomtoolError("give --fo ID or --all (one of them; --fo may repeat)")
     ws = Workspace.open(workspace)
     if all_fos:
         totals, rows = compose_all(ws, present, absent, seed, size, include_flagged)
@@ -534,7 +534,10 @@ MethodOpt = Annotated[
 
 @command(app, "register")
 def register_cmd(
-    fo: Annotated[str | None, typer.Option("--fo", help="FO id to register.")] = None,
+    fo: Annotated[
+        list[str] | None,
+        typer.Option("--fo", help="FO id to register; repeat for several (one shared pool)."),
+    ] = None,
     all_fos: Annotated[
         bool, typer.Option("--all", help="Every FO; scenes' vision passes are shared.")
     ] = False,
@@ -591,14 +594,14 @@ def register_cmd(
     from fomtool.memory.register import RegisterConfig, register
 
     if bool(fo) == all_fos:
-        raise FomtoolError("give --fo ID or --all (one of them)")
+        raise FomtoolError("give --fo ID or --all (one of them; --fo may repeat)")
     cfg = RegisterConfig.for_method(
         method, epochs=epochs, present=present, absent=absent, lr=lr,
         weight_decay=weight_decay, batch=batch, clip=clip, absent_weight=absent_weight,
         affine=affine or None, seed=seed, val_present=val_present, val_absent=val_absent,
     )  # fmt: skip
     ws = Workspace.open(workspace)
-    totals, rows = register(ws, None if all_fos else [fo], cfg, resume=resume)
+    totals, rows = register(ws, None if all_fos else list(dict.fromkeys(fo)), cfg, resume=resume)
     import os
 
     if int(os.environ.get("RANK", "0") or 0) == 0:

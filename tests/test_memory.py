@@ -249,12 +249,12 @@ def _one_line_error(r, *words):
 def test_cli_register_and_memory_commands(cli, ws):
     args = ["-w", ws.root, "--epochs", "1", "--present", "4", "--absent", "2",
             "--val-present", "2", "--val-absent", "1", "--json"]  # fmt: skip
-    r = cli("register", "--fo", "blue_cup", *args)
+    r = cli("register", "--fo", "blue_cup", "--fo", "red_can_a", "--fo", "blue_cup", *args)
     assert r.exit_code == 0, r.stderr
-    out = json.loads(r.stdout)
-    assert out["fos"] == 1 and out["items"][0]["fo_id"] == "blue_cup"
+    out = json.loads(r.stdout)  # a repeated id registers once
+    assert out["fos"] == 2 and [i["fo_id"] for i in out["items"]] == ["blue_cup", "red_can_a"]
     r = cli("memory", "list", "-w", ws.root, "--json")
-    assert [i["fo_id"] for i in json.loads(r.stdout)["items"]] == ["blue_cup"]
+    assert [i["fo_id"] for i in json.loads(r.stdout)["items"]] == ["blue_cup", "red_can_a"]
     r = cli("memory", "show", "blue_cup", "-w", ws.root, "--json")
     info = json.loads(r.stdout)
     assert info["config"]["epochs"] == 1 and info["phrase"] == "blue cup"
