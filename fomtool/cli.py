@@ -536,7 +536,9 @@ MethodOpt = Annotated[
 def register_cmd(
     fo: Annotated[
         list[str] | None,
-        typer.Option("--fo", help="FO id to register; repeat for several (one shared pool)."),
+        typer.Option(
+            "--fo", metavar="ID", help="FO id to register; repeat for several (one shared pool)."
+        ),
     ] = None,
     all_fos: Annotated[
         bool, typer.Option("--all", help="Every FO; scenes' vision passes are shared.")
@@ -691,6 +693,7 @@ def eval_seg_cmd(
         list[str] | None,
         typer.Option(
             "--method",
+            metavar="METHOD",
             help="fom, text, text-token, ptsam, m2c; repeat for several [default: fom, text].",
         ),
     ] = None,
