@@ -4,7 +4,8 @@ An FO memory only re-words the prompt of a frozen SAM3: if the vision features u
 mask carry nothing that tells it from its similar-group mates, no memory can. This probe
 answers that before any registration: on rendered test images (exact masks), a linear
 classifier over the 30 FOs is trained on the features mask-pooled at the FPN levels x4, x2,
-x1 of 60 % of the images and scored on the rest, counting only the choice among the true
+x1 (and, keeping where on the object, the x4 map over the instance's box on a 5 x 3 grid) of
+60 % of the images and scored on the rest, counting only the choice among the true
 FO's group mates (chance = 1 / group size). Controls on the same instances: the mean RGB
 under the mask (colour alone), and a raw 12 x 20 RGB crop of the instance's box, cut from
 the test image at its own resolution and from the image resized to the segmenter's input
@@ -36,7 +37,7 @@ def instances(ws, seg, names: list[str]) -> dict:
     from fomtool.data.images import read_image
     from fomtool.evaluation.eval_seg import gt_mask, load_testset
 
-    rows: dict[str, list] = {k: [] for k in ("feat", "rgb", "crop", "seen", "fo", "image")}
+    rows: dict[str, list] = {k: [] for k in ("feat", "grid", "rgb", "crop", "seen", "fo", "image")}
     fo_ids: list[str] = []
     groups: dict[str, str | None] = {}
     for name in names:
@@ -59,6 +60,16 @@ def instances(ws, seg, names: list[str]) -> dict:
                 ys, xs = np.nonzero(mask)
                 crop = rgb[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
                 rows["feat"].append(torch.cat(pooled))
+                # the x4 map over the box on a 5 x 3 grid: where on the object, not just what
+                f = vis.fpn[0][0]
+                k = f.shape[-1] / rgb.shape[1]
+                y0, x0 = int(ys.min() * k), int(xs.min() * k)
+                y1, x1 = (
+                    max(y0 + 1, round((ys.max() + 1) * k)),
+                    max(x0 + 1, round((xs.max() + 1) * k)),
+                )
+                grid = F.adaptive_avg_pool2d(f[:, y0:y1, x0:x1], (5, 3))
+                rows["grid"].append(grid.flatten())
                 rows["rgb"].append(torch.from_numpy(rgb[mask].mean(0) / 255.0).float())
                 small = cv2.resize(crop, CROP, interpolation=cv2.INTER_AREA)
                 rows["crop"].append(torch.from_numpy(small.reshape(-1) / 255.0).float())
@@ -133,6 +144,7 @@ def main() -> None:
         "image_size": seg.image_size,
         "instances": {"train": int((~test).sum()), "test": int(test.sum())},
         "features": probe(torch.stack(r["feat"]), y, test, data["groups"]),
+        "features_box_grid": probe(torch.stack(r["grid"]), y, test, data["groups"]),
         "mean_rgb": probe(torch.stack(r["rgb"]), y, test, data["groups"]),
         "raw_crop": probe(torch.stack(r["crop"]), y, test, data["groups"]),
         "raw_crop_model_input": probe(torch.stack(r["seen"]), y, test, data["groups"]),
@@ -141,7 +153,7 @@ def main() -> None:
         print(json.dumps(out))
         return
     print(f"{out['checkpoint']} ({out['sha256']}) at {out['image_size']} px, {out['instances']}")
-    for k in ("features", "mean_rgb", "raw_crop", "raw_crop_model_input"):
+    for k in ("features", "features_box_grid", "mean_rgb", "raw_crop", "raw_crop_model_input"):
         p = out[k]
         print(f"  {k:20s} within-group accuracy {p['accuracy']:.3f} (chance {p['chance']:.3f}, "
               f"n={p['n']})")  # fmt: skip
