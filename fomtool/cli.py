@@ -367,7 +367,7 @@ def compose_cmd(
     from fomtool.data.compose import compose_all, compose_fo
 
     if bool(fo) == all_fos:
-        raise FomtoolError("give --fo ID or --all (one of them; --fo may repeat)")
+        raise FomtoolError("give --fo ID or --all (one of them)")
     ws = Workspace.open(workspace)
     if all_fos:
         totals, rows = compose_all(ws, present, absent, seed, size, include_flagged)

@@ -148,3 +148,16 @@ def test_artwork_auc_pairs_each_worn_artwork_with_one_nobody_wears():
         assert worn.endswith("white can") and other.endswith("white can")
     assert seg.asked[1][0] in ("dotted white can", "zigzag white can")
     assert auc == (1.0 if all(a[0].startswith("dotted") for a in seg.asked) else 0.75)
+
+
+def test_a_phase_recorded_before_the_artwork_keys_is_not_a_new_phase(tmp_path):
+    state = {"step": 0, "elapsed": 0.0}
+    pretrain.record_phase(state, pretrain.Recipe(), tmp_path)
+    for p in state["phases"]:  # as a run from before the artwork prompts recorded it
+        p.pop("pattern_frac")
+        p.pop("pattern_near_miss")
+    state.update(step=300, elapsed=60.0)
+    pretrain.record_phase(state, pretrain.Recipe(), tmp_path)
+    assert len(state["phases"]) == 1
+    pretrain.record_phase(state, pretrain.Recipe(pattern_frac=0.4), tmp_path)
+    assert [p["step"] for p in state["phases"]] == [0, 300]

@@ -495,11 +495,15 @@ def record_phase(state: dict, r: Recipe, run: Path) -> None:
     or loss settings; a run paused and resumed with new settings gets a new phase."""
     now = {k: v for k, v in _jsonable(r).items() if k in PHASE_KEYS}
     phases = state.setdefault("phases", [])
+    # a key missing from a phase or an old recipe.json is newer than they are: at its default
+    default = _jsonable(Recipe())
     if not phases and state["step"] > 0 and (run / "recipe.json").exists():
         # a run from before phases were recorded: its recipe.json holds what it began with
         old = json.loads((run / "recipe.json").read_text())
-        phases.append({"step": 0, "minutes": 0.0, **{k: old.get(k) for k in PHASE_KEYS}})
-    if not phases or {k: phases[-1].get(k) for k in PHASE_KEYS} != now:
+        phases.append(
+            {"step": 0, "minutes": 0.0, **{k: old.get(k, default[k]) for k in PHASE_KEYS}}
+        )
+    if not phases or {k: phases[-1].get(k, default[k]) for k in PHASE_KEYS} != now:
         phases.append({"step": state["step"], "minutes": round(state["elapsed"] / 60, 2), **now})
     atomic_write_json(run / "recipe.json", _jsonable(r))
 
