@@ -32,6 +32,15 @@ CROP = (12, 20)  # w, h of the raw-pixel control
 TEST_SHARE = 0.4
 
 
+def _box(mask: np.ndarray, scale: float) -> tuple[slice, slice]:
+    """The mask's bounding box, scaled to another resolution (at least one pixel)."""
+    ys, xs = np.nonzero(mask)
+    y0, x0 = int(ys.min() * scale), int(xs.min() * scale)
+    y1 = max(y0 + 1, round((ys.max() + 1) * scale))
+    x1 = max(x0 + 1, round((xs.max() + 1) * scale))
+    return slice(y0, y1), slice(x0, x1)
+
+
 def instances(ws, seg, names: list[str]) -> dict:
     """Per annotated instance: pooled features, mean RGB, raw crop, FO index, image key."""
     from fomtool.data.images import read_image
@@ -50,6 +59,10 @@ def instances(ws, seg, names: list[str]) -> dict:
             rgb = read_image(ts.path / "images" / im["file_name"])
             with torch.no_grad():
                 vis = seg.vision(seg.preprocess([rgb]))
+            x4 = vis.fpn[0][0]
+            # the image as the segmenter sees it (resized to its input), for the crop control
+            s = seg.image_size
+            seen = cv2.resize(rgb, (s, s), interpolation=cv2.INTER_AREA)
             for fo, rles in ts.masks.get(im["id"], {}).items():
                 mask = gt_mask(rles)
                 m = torch.from_numpy(mask).float()[None, None]
@@ -57,33 +70,18 @@ def instances(ws, seg, names: list[str]) -> dict:
                 for f in vis.fpn[:3]:
                     w = F.interpolate(m, size=f.shape[-2:], mode="area")[0, 0]
                     pooled.append((f[0] * w).sum((1, 2)) / w.sum().clamp_min(1e-6))
-                ys, xs = np.nonzero(mask)
-                crop = rgb[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
                 rows["feat"].append(torch.cat(pooled))
                 # the x4 map over the box on a 5 x 3 grid: where on the object, not just what
-                f = vis.fpn[0][0]
-                k = f.shape[-1] / rgb.shape[1]
-                y0, x0 = int(ys.min() * k), int(xs.min() * k)
-                y1, x1 = (
-                    max(y0 + 1, round((ys.max() + 1) * k)),
-                    max(x0 + 1, round((xs.max() + 1) * k)),
+                grid = F.adaptive_avg_pool2d(
+                    x4[(slice(None), *_box(mask, x4.shape[-1] / rgb.shape[1]))], (5, 3)
                 )
-                grid = F.adaptive_avg_pool2d(f[:, y0:y1, x0:x1], (5, 3))
                 rows["grid"].append(grid.flatten())
                 rows["rgb"].append(torch.from_numpy(rgb[mask].mean(0) / 255.0).float())
-                small = cv2.resize(crop, CROP, interpolation=cv2.INTER_AREA)
+                small = cv2.resize(rgb[_box(mask, 1.0)], CROP, interpolation=cv2.INTER_AREA)
                 rows["crop"].append(torch.from_numpy(small.reshape(-1) / 255.0).float())
-                # the same crop from the image as the segmenter sees it (resized to its input)
-                k = seg.image_size / rgb.shape[0]
-                seen = cv2.resize(
-                    rgb, (seg.image_size, seg.image_size), interpolation=cv2.INTER_AREA
+                small = cv2.resize(
+                    seen[_box(mask, s / rgb.shape[0])], CROP, interpolation=cv2.INTER_AREA
                 )
-                y0, x0 = int(ys.min() * k), int(xs.min() * k)
-                y1, x1 = (
-                    max(y0 + 1, round((ys.max() + 1) * k)),
-                    max(x0 + 1, round((xs.max() + 1) * k)),
-                )
-                small = cv2.resize(seen[y0:y1, x0:x1], CROP, interpolation=cv2.INTER_AREA)
                 rows["seen"].append(torch.from_numpy(small.reshape(-1) / 255.0).float())
                 rows["fo"].append(fo_ids.index(fo))
                 rows["image"].append(f"{name}/{im['id']}")
