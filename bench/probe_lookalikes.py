@@ -65,12 +65,7 @@ def instances(ws, seg, names: list[str]) -> dict:
             seen = cv2.resize(rgb, (s, s), interpolation=cv2.INTER_AREA)
             for fo, rles in ts.masks.get(im["id"], {}).items():
                 mask = gt_mask(rles)
-                m = torch.from_numpy(mask).float()[None, None]
-                pooled = []
-                for f in vis.fpn[:3]:
-                    w = F.interpolate(m, size=f.shape[-2:], mode="area")[0, 0]
-                    pooled.append((f[0] * w).sum((1, 2)) / w.sum().clamp_min(1e-6))
-                rows["feat"].append(torch.cat(pooled))
+                rows["feat"].append(vis.mask_pooled(torch.from_numpy(mask)[None], [0])[0])
                 # the x4 map over the box on a 5 x 3 grid: where on the object, not just what
                 grid = F.adaptive_avg_pool2d(
                     x4[(slice(None), *_box(mask, x4.shape[-1] / rgb.shape[1]))], (5, 3)

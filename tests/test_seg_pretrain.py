@@ -161,3 +161,56 @@ def test_a_phase_recorded_before_the_artwork_keys_is_not_a_new_phase(tmp_path):
     assert len(state["phases"]) == 1
     pretrain.record_phase(state, pretrain.Recipe(pattern_frac=0.4), tmp_path)
     assert [p["step"] for p in state["phases"]] == [0, 300]
+
+
+def test_instance_loss_is_low_for_separated_objects_and_log_n_for_identical_features():
+    import math
+
+    labels = ["a", "a", "b", "b", "c", "c"]
+    apart = torch.eye(3).repeat_interleave(2, 0)  # each object its own direction
+    assert pretrain.instance_loss(apart, labels, 0.1) < 1e-3
+    same = torch.ones(6, 4)  # nothing tells the objects apart: 1 view among 5 others
+    assert pretrain.instance_loss(same, labels, 0.1) == pytest.approx(math.log(5), abs=1e-5)
+    # no object seen twice: nothing to pull together, and no gradient either
+    z = torch.randn(3, 4, requires_grad=True)
+    loss = pretrain.instance_loss(z, ["a", "b", "c"], 0.1)
+    loss.backward()
+    assert float(loss.detach()) == 0.0 and torch.all(z.grad == 0)
+
+
+def test_mask_pooled_averages_each_level_under_the_mask():
+    from fomtool.seg.sam3 import VisionFeatures
+
+    fpn = tuple(torch.zeros(2, 3, s, s) for s in (8, 4, 2, 1))
+    for f in fpn:
+        f[1, :, : f.shape[-1] // 2] = 2.0  # image 1: top half 2, bottom half 0
+    vis = VisionFeatures(fpn, tuple(torch.zeros(1, 3, s, s) for s in (8, 4, 2, 1)))
+    top = torch.zeros(16, 16, dtype=torch.bool)
+    top[:8] = True
+    z = vis.mask_pooled(torch.stack([top, top, torch.ones(16, 16, dtype=torch.bool)]), [1, 0, 1])
+    assert z.shape == (3, 9)
+    assert torch.allclose(z[0], torch.full((9,), 2.0))
+    assert torch.allclose(z[1], torch.zeros(9))
+    assert torch.allclose(z[2], torch.ones(9))
+
+
+def test_instance_batches_come_from_one_world_and_label_every_visible_instance():
+    import numpy as np
+
+    per_world, size = 4, 16
+    ids = np.zeros((8, size, size), np.uint8)
+    instances = []
+    for i in range(8):
+        ids[i, :4, :4], ids[i, 8:, 8:] = 1, 2
+        instances.append([{"fo_id": f"w{i // per_world}_x"}, {"fo_id": f"w{i // per_world}_y"}])
+    data = pretrain.SceneSet(np.zeros((8, size, size, 3), np.uint8), ids, instances)
+    r = pretrain.Recipe(scenes_per_world=per_world, instance_scenes=3, image_size=14)
+    seg = pretrain.build_segmenter(r)
+    for seed in range(5):
+        pixels, masks, scene_of, labels = pretrain.instance_batch(
+            data, seg, np.random.default_rng(seed), r
+        )
+        assert pixels.shape[0] == 3 and masks.shape == (6, size, size)
+        assert scene_of == [0, 0, 1, 1, 2, 2]
+        assert len({lab.split("_")[0] for lab in labels}) == 1  # one world
+        assert all(int(m.sum()) in (16, 64) for m in masks)

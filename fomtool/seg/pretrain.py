@@ -73,6 +73,14 @@ class Recipe:
     # artwork adjectives (PATTERN_WORDS) and prompts may name an instance's artwork.
     pattern_frac: float = 0.0  # of colour + category prompts: "<artwork> <colour> <category>"
     pattern_near_miss: float = 0.0  # of absent prompts: a present colour + category, other artwork
+    # Instance contrast: each step also pools the features under every instance of
+    # `instance_scenes` scenes of one world and pulls the same object seen in other scenes
+    # together, away from everything else there, its group mates included (a supervised
+    # contrastive loss, temperature `instance_temperature`). It asks the features directly for
+    # what tells look-alikes apart, which no colour + category prompt does.
+    instance_weight: float = 0.0
+    instance_scenes: int = 8
+    instance_temperature: float = 0.1
     # optimisation
     minutes: float = 78.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
@@ -353,11 +361,8 @@ def make_batch(
     idx = rng.integers(len(data), size=r.batch_scenes)
     images, scene_of, phrases, targets = [], [], [], []
     for j, i in enumerate(idx):
-        im, ids = data.images[i], data.ids[i]
-        if rng.random() < 0.5:  # horizontal flip
-            im, ids = im[:, ::-1], ids[:, ::-1]
-        gain = rng.uniform(0.85, 1.15)  # brightness only: hue is the concept
-        images.append(np.clip(im.astype(np.float32) * gain, 0, 255).astype(np.uint8))
+        im, ids = augment(data.images[i], data.ids[i], rng)
+        images.append(im)
         for _ in range(r.prompts_per_scene):
             phrase = sample_prompt(data.instances[i], rng, r)
             scene_of.append(j)
@@ -366,16 +371,76 @@ def make_batch(
     return seg.preprocess(images), scene_of, phrases, targets
 
 
-def train_step(seg: Segmenter, batch: tuple, r: Recipe) -> dict[str, float]:
+def augment(
+    image: np.ndarray, ids: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random horizontal flip and brightness gain (brightness only: hue is the concept)."""
+    if rng.random() < 0.5:
+        image, ids = image[:, ::-1], ids[:, ::-1]
+    gain = rng.uniform(0.85, 1.15)
+    return np.clip(image.astype(np.float32) * gain, 0, 255).astype(np.uint8), ids
+
+
+def instance_batch(
+    data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe
+) -> tuple[torch.Tensor, torch.Tensor, list[int], list[str]]:
+    """Up to `instance_scenes` augmented scenes of one random world, and every instance's
+    mask, scene and object id: the same object recurs across scenes, its mates beside it."""
+    worlds = len(data) // r.scenes_per_world
+    first = int(rng.integers(worlds)) * r.scenes_per_world
+    picked = rng.permutation(r.scenes_per_world)[: r.instance_scenes]
+    images, masks, scene_of, labels = [], [], [], []
+    for j, i in enumerate(first + picked):
+        im, ids = augment(data.images[i], data.ids[i], rng)
+        images.append(im)
+        for k, o in enumerate(data.instances[i], start=1):
+            m = ids == k
+            if m.sum() >= MIN_PIXELS:
+                masks.append(m)
+                scene_of.append(j)
+                labels.append(o["fo_id"])
+    stacked = torch.from_numpy(np.stack(masks)) if masks else torch.zeros(0, 1, 1, dtype=bool)
+    return seg.preprocess(images), stacked, scene_of, labels
+
+
+def instance_loss(z: torch.Tensor, labels: list[str], temperature: float) -> torch.Tensor:
+    """Supervised contrastive loss (Khosla et al. 2020) over L2-normalised features: for each
+    instance with another view of its object, -log of its views' share of the similarity mass
+    (itself excluded). Zero when no object recurs."""
+    if len(labels) < 2:
+        return z.sum() * 0.0
+    z = F.normalize(z.float(), dim=1)
+    names = {n: i for i, n in enumerate(dict.fromkeys(labels))}
+    y = torch.tensor([names[n] for n in labels], device=z.device)
+    eye = torch.eye(len(y), dtype=torch.bool, device=z.device)
+    pos = (y[:, None] == y[None, :]) & ~eye
+    anchors = pos.any(1)
+    if not anchors.any():
+        return z.sum() * 0.0
+    logits = (z @ z.T / temperature).masked_fill(eye, float("-inf"))
+    log_prob = logits - logits.logsumexp(1, keepdim=True)
+    per_anchor = -(log_prob.masked_fill(~pos, 0).sum(1) / pos.sum(1).clamp_min(1))
+    return per_anchor[anchors].mean()
+
+
+def train_step(
+    seg: Segmenter, batch: tuple, r: Recipe, instances: tuple | None = None
+) -> dict[str, float]:
     pixels, scene_of, phrases, targets = batch
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.bf16 and seg.device.type == "cpu"):
         vis = seg.vision(pixels).select(scene_of)
         tokens, valid = seg.concept_tokens(phrases)
         out = seg.forward(vis, tokens, valid)
+        if instances is not None:
+            inst_pixels, masks, inst_scene, labels = instances
+            z = seg.vision(inst_pixels).mask_pooled(masks, inst_scene)
     terms = sam3_loss(out, targets, r.weights)
     loss = terms["loss"]
     for layer in layer_outputs(out):
         loss = loss + r.aux_weight * sam3_loss(layer, targets, r.weights)["loss"]
+    if instances is not None:
+        terms["instance"] = instance_loss(z, labels, r.instance_temperature)
+        loss = loss + r.instance_weight * terms["instance"]
     loss.backward()
     logs = {k: float(v.detach()) for k, v in terms.items() if v.ndim == 0}
     logs["total"] = float(loss.detach())
@@ -439,7 +504,8 @@ def train(
         for g in opt.param_groups:
             g["lr"] = lr_at(state["step"], progress, r)
         seg.model.train()
-        logs = train_step(seg, make_batch(data, seg, rng, r), r)
+        inst = instance_batch(data, seg, rng, r) if r.instance_weight > 0 else None
+        logs = train_step(seg, make_batch(data, seg, rng, r), r, inst)
         torch.nn.utils.clip_grad_norm_(seg.model.parameters(), r.clip)
         opt.step()
         opt.zero_grad(set_to_none=True)
@@ -486,7 +552,7 @@ def train(
 
 PHASE_KEYS = (
     "absent_frac", "colour_near_miss", "category_only_frac", "pattern_frac", "pattern_near_miss",
-    "weights", "lr",
+    "instance_weight", "instance_scenes", "instance_temperature", "weights", "lr",
 )  # fmt: skip
 
 
@@ -846,6 +912,10 @@ def main(argv: list[str] | None = None) -> None:
         help="share of absent prompts naming a present colour + category with other artwork",
     )  # fmt: skip
     ap.add_argument(
+        "--instance-weight", type=float, default=Recipe.instance_weight,
+        help="weight of the instance-contrast term on mask-pooled features (0: off)",
+    )  # fmt: skip
+    ap.add_argument(
         "--class-loss", choices=("bce", "focal"), default="bce",
         help="query-score loss: the official weighted BCE, or focal (the first runs)",
     )  # fmt: skip
@@ -858,6 +928,7 @@ def main(argv: list[str] | None = None) -> None:
         colour_near_miss=a.colour_near_miss,
         pattern_frac=a.pattern_frac,
         pattern_near_miss=a.pattern_near_miss,
+        instance_weight=a.instance_weight,
     )
     if a.export_only:
         print(f"exported to {export(a.run)}")

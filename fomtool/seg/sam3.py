@@ -85,6 +85,17 @@ class VisionFeatures:
         levels = zip(*(v.fpn for v in items), strict=True)
         return VisionFeatures(tuple(torch.cat(level, 0) for level in levels), items[0].pos)
 
+    def mask_pooled(self, masks: Tensor, image_of: list[int] | Tensor) -> Tensor:
+        """(N, 3 D): the x4, x2 and x1 maps averaged under each of N masks ((N, H, W) at any
+        resolution; mask n lies on image `image_of[n]`), the levels side by side."""
+        m = masks.float()[:, None]
+        idx = torch.as_tensor(image_of, dtype=torch.long, device=self.fpn[0].device)
+        pooled = []
+        for f in self.fpn[:3]:
+            w = F.interpolate(m, size=f.shape[-2:], mode="area").to(f)
+            pooled.append((f.index_select(0, idx) * w).sum((2, 3)) / w.sum((2, 3)).clamp_min(1e-6))
+        return torch.cat(pooled, 1)
+
 
 # ---------------------------------------------------------------------------------------------
 # Outputs
