@@ -898,23 +898,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-export", action="store_true")
     ap.add_argument("--init-from", type=Path, help="warm start from an exported checkpoint dir")
     ap.add_argument("--stop-after", type=float, help="pause after M minutes (resumable)")
-    ap.add_argument("--absent-frac", type=float, default=Recipe.absent_frac)
-    ap.add_argument(
-        "--colour-near-miss", type=float, default=Recipe.colour_near_miss,
-        help="share of absent prompts naming a colour in the scene on another category",
-    )  # fmt: skip
-    ap.add_argument(
-        "--pattern-frac", type=float, default=Recipe.pattern_frac,
-        help="share of colour + category prompts that also name the instance's artwork",
-    )  # fmt: skip
-    ap.add_argument(
-        "--pattern-near-miss", type=float, default=Recipe.pattern_near_miss,
-        help="share of absent prompts naming a present colour + category with other artwork",
-    )  # fmt: skip
-    ap.add_argument(
-        "--instance-weight", type=float, default=Recipe.instance_weight,
-        help="weight of the instance-contrast term on mask-pooled features (0: off)",
-    )  # fmt: skip
+    for name, text in (
+        ("absent_frac", "share of absent prompts"),
+        ("colour_near_miss", "share of absent prompts: a colour of the scene, another category"),
+        ("pattern_frac", "share of colour + category prompts also naming the instance's artwork"),
+        ("pattern_near_miss", "share of absent prompts: a present concept with other artwork"),
+        ("instance_weight", "weight of the instance-contrast term on pooled features (0: off)"),
+    ):  # fmt: skip
+        flag = "--" + name.replace("_", "-")
+        ap.add_argument(flag, type=float, default=getattr(Recipe, name), help=text)
     ap.add_argument(
         "--class-loss", choices=("bce", "focal"), default="bce",
         help="query-score loss: the official weighted BCE, or focal (the first runs)",
