@@ -214,3 +214,35 @@ def test_instance_batches_come_from_one_world_and_label_every_visible_instance()
         assert scene_of == [0, 0, 1, 1, 2, 2]
         assert len({lab.split("_")[0] for lab in labels}) == 1  # one world
         assert all(int(m.sum()) in (16, 64) for m in masks)
+
+
+def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_backbone():
+    import numpy as np
+
+    per_world, size = 4, 56
+    ids = np.zeros((8, size, size), np.uint8)
+    instances = []
+    for i in range(8):
+        ids[i, 4:24, 4:20], ids[i, 30:50, 30:46] = 1, 2
+        w = i // per_world
+        instances.append([
+            {"fo_id": f"red_can_{w}1", "phrase": "red can", "category": "can", "colour": "red"},
+            {"fo_id": f"red_can_{w}2", "phrase": "red can", "category": "can", "colour": "red"},
+        ])  # fmt: skip
+    images = np.random.default_rng(0).integers(0, 255, (8, size, size, 3), dtype=np.uint8)
+    data = pretrain.SceneSet(images, ids, instances)
+    r = pretrain.Recipe(scenes_per_world=per_world, instance_scenes=2, image_size=size,
+                        batch_scenes=1, prompts_per_scene=1)  # fmt: skip
+    seg = pretrain.build_segmenter(r)
+    seg.model.train().requires_grad_(True)
+    rng = np.random.default_rng(0)
+    batch = pretrain.make_batch(data, seg, rng, r)
+    without = pretrain.train_step(seg, batch, r)
+    assert "instance" not in without
+    seg.model.zero_grad()
+    r.instance_weight = 1.0
+    logs = pretrain.train_step(seg, batch, r, pretrain.instance_batch(data, seg, rng, r))
+    assert logs["instance"] > 0
+    assert logs["total"] == pytest.approx(without["total"] + logs["instance"], rel=1e-4)
+    patch = seg.model.vision_encoder.backbone.embeddings.patch_embeddings.projection.weight
+    assert patch.grad is not None and patch.grad.abs().sum() > 0

@@ -399,7 +399,7 @@ def instance_batch(
                 masks.append(m)
                 scene_of.append(j)
                 labels.append(o["fo_id"])
-    stacked = torch.from_numpy(np.stack(masks)) if masks else torch.zeros(0, 1, 1, dtype=bool)
+    stacked = torch.from_numpy(np.stack(masks)) if masks else torch.zeros(0, *ids.shape, dtype=bool)
     return seg.preprocess(images), stacked, scene_of, labels
 
 
@@ -431,14 +431,15 @@ def train_step(
         vis = seg.vision(pixels).select(scene_of)
         tokens, valid = seg.concept_tokens(phrases)
         out = seg.forward(vis, tokens, valid)
-        if instances is not None:
+        contrast = instances is not None and len(instances[3]) >= 2
+        if contrast:
             inst_pixels, masks, inst_scene, labels = instances
             z = seg.vision(inst_pixels).mask_pooled(masks, inst_scene)
     terms = sam3_loss(out, targets, r.weights)
     loss = terms["loss"]
     for layer in layer_outputs(out):
         loss = loss + r.aux_weight * sam3_loss(layer, targets, r.weights)["loss"]
-    if instances is not None:
+    if contrast:
         terms["instance"] = instance_loss(z, labels, r.instance_temperature)
         loss = loss + r.instance_weight * terms["instance"]
     loss.backward()
