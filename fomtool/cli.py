@@ -603,7 +603,7 @@ def register_cmd(
         affine=affine or None, seed=seed, val_present=val_present, val_absent=val_absent,
     )  # fmt: skip
     ws = Workspace.open(workspace)
-    totals, rows = register(ws, None if all_fos else list(dict.fromkeys(fo)), cfg, resume=resume)
+    totals, rows = register(ws, None if all_fos else fo, cfg, resume=resume)
     import os
 
     if int(os.environ.get("RANK", "0") or 0) == 0:

@@ -539,7 +539,7 @@ def register(
     all_ids = ws.fo_ids()
     if not all_ids:
         raise FomtoolError(f"no FOs in {ws.root}; capture one with `fomtool capture --fo ID ...`")
-    targets = list(all_ids if fo_ids is None else fo_ids)
+    targets = list(dict.fromkeys(all_ids if fo_ids is None else fo_ids))  # a repeat counts once
     for fo in targets:
         ws.load_card(fo)  # unknown FO -> a clear error
     no_cutouts = [fo for fo in targets if not _has_cutouts(ws, fo)]
