@@ -54,15 +54,11 @@ demo: $(VENV)/.installed
 	$(FOMTOOL) demos validate -w $(DEMO) Collect_Can
 
 # --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
-# The shipped checkpoint's recipe, three runs (each resumes from its own last.pt):
-#   1. from scratch, focal query scores, a 78-minute cosine;
-#   2. the same run resumed with a 108-minute budget (the cosine re-entered part-way);
-#   3. a warm start from 2's result with the official weighted-BCE query scores, 95 minutes.
-# Then the held-out evaluation and the export into fomtool/seg/builtin/ with MODEL_CARD.md.
-# Time-budgeted: on another machine the step counts differ (see the card for these).
+# The shipped checkpoint's recipe (the Recipe defaults): SAM3's heads and a trained FPN neck over
+# the frozen EfficientNet-Lite0 from its package, 336 px (the CNN sees 384), concept + artwork
+# prompts; renders its scene cache and the backbone's maps once (resumable), trains for a
+# 70-minute budget (resumes from runs/pretrain-v2/last.pt), then evaluates on held-out worlds and
+# exports into fomtool/seg/builtin/ with MODEL_CARD.md. Time-budgeted: elsewhere the step
+# counts differ (the card has this machine's).
 pretrain: $(VENV)/.installed
-	$(PY) -m fomtool.seg.pretrain --run runs/pretrain --minutes 78 --class-loss focal --no-export
-	$(PY) -m fomtool.seg.pretrain --run runs/pretrain --minutes 108 --class-loss focal --no-export
-	mkdir -p runs/pretrain-warm && ln -sfn ../pretrain/cache runs/pretrain-warm/cache
-	$(PY) -m fomtool.seg.pretrain --run runs/pretrain-warm --init-from runs/pretrain/best \
-	  --minutes 95 --class-loss bce
+	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --run runs/pretrain-v2 --minutes 70

@@ -1,5 +1,7 @@
 """Segmenter speed, measured in one run: text-prompt vs preloaded-memory latency per image,
-the vision pass vs the heads, and throughput for N prompts sharing one vision pass.
+the vision pass vs the heads, throughput for N prompts sharing one vision pass, and the vision
+pass against the first-generation embedded model (a 96-d x 4 ViT at 168 px, timed with random
+weights: its speed does not depend on them).
 
     .venv/bin/python bench/bench_seg.py [--checkpoint builtin|DIR] [--size PX] [--reps N]
 
@@ -52,6 +54,20 @@ def load(checkpoint: str, size: int | None):
     return S(seg.model, seg.tokenizer, seg.image_size, "random"), "random (builtin architecture)"
 
 
+def first_generation():
+    """The first embedded model's architecture (shipped until 2026-12-17), random weights."""
+    from transformers import Sam3Model
+
+    from fomtool.seg.config import small_config
+    from fomtool.seg.sam3 import ConceptTokenizer, Segmenter
+    from fomtool.seg.vocabulary import concept_words
+
+    tok = ConceptTokenizer.build_word_level(concept_words())
+    dims = {"vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
+            "decoder_layers": 3, "queries": 10, "text_dim": 96, "text_layers": 2}  # fmt: skip
+    return Segmenter(Sam3Model(small_config(tok.vocab_size, 168, **dims)), tok, 168, "random")
+
+
 @torch.no_grad()
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -97,6 +113,14 @@ def main() -> None:
     print(
         f"vision pass {v_ms:.1f} +- {v_sd:.1f} ms; heads {h_ms:.1f} +- {h_sd:.1f} ms; "
         f"text encoder {t_ms:.2f} +- {t_sd:.2f} ms; vision share {v_ms / (v_ms + h_ms):.2f}"
+    )
+
+    old = first_generation()
+    opx = old.preprocess([image])
+    o_ms, o_sd = timed(lambda: old.vision(opx), a.reps)
+    print(
+        f"vision pass of the first-generation builtin (ViT 96-d x 4, 168 px): {o_ms:.1f} +- "
+        f"{o_sd:.1f} ms; this model's / it: {v_ms / o_ms:.2f}"
     )
 
     for n in (1, 4, 16):

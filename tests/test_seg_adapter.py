@@ -1,7 +1,9 @@
-"""The SAM3 adapter on tiny random models (no checkpoint, no download)."""
+"""The SAM3 adapter on tiny random models (no checkpoint, no download), through both vision
+towers: SAM3's own ViT (as the real SAM3) and the embedded model's packaged CNN + neck."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -21,9 +23,9 @@ from fomtool.seg.sam3 import (
 )
 
 
-@pytest.fixture(scope="module")
-def seg() -> Segmenter:
-    return tiny_segmenter(seed=0)
+@pytest.fixture(scope="module", params=["vit", "cnn"])
+def seg(request) -> Segmenter:
+    return tiny_segmenter(seed=0, tower=request.param)
 
 
 def images(n: int, seed: int = 0, size: tuple[int, int] = (60, 80)) -> list[np.ndarray]:
@@ -35,7 +37,7 @@ def test_preprocess_resizes_and_normalises(seg):
     white = np.full((30, 90, 3), 255, np.uint8)
     black = np.zeros((200, 100, 3), np.uint8)
     px = seg.preprocess([white, black])
-    assert px.shape == (2, 3, seg.image_size, seg.image_size)
+    assert px.shape == (2, 3, seg.pixel_size, seg.pixel_size)
     assert torch.allclose(px[0], torch.ones_like(px[0]))
     assert torch.allclose(px[1], -torch.ones_like(px[1]))
     with pytest.raises(FomtoolError):
@@ -145,7 +147,10 @@ def test_save_load_round_trip(seg, tmp_path):
     assert again.sha256 == checkpoint_sha256(tmp_path / "ck") == seg.sha256
     assert len(again.sha256) == 64
     sidecar = json.loads((tmp_path / "ck" / "model.safetensors.sha256").read_text())
-    assert sidecar["sha256"] == again.sha256
+    weights = (tmp_path / "ck" / "model.safetensors").read_bytes()
+    assert sidecar["sha256"] == hashlib.sha256(weights).hexdigest()
+    if seg.tower is None:  # a CNN tower's identity also covers its packaged backbone
+        assert sidecar["sha256"] == again.sha256
     px = seg.preprocess(images(1))
     c0, v0 = seg.concept_tokens(["yellow box"])
     c1, v1 = again.concept_tokens(["yellow box"])

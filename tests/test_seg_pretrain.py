@@ -12,14 +12,15 @@ from fomtool.seg import pretrain
 
 def _exported(tmp_path, seed: int, history: dict | None = None):
     torch.manual_seed(seed)
-    seg = pretrain.build_segmenter(pretrain.Recipe(seed=seed))
+    # the vocabulary without the artwork words, so a warm start can grow it
+    seg = pretrain.build_segmenter(pretrain.Recipe(seed=seed, pattern_frac=0, pattern_near_miss=0))
     meta = {"step": 120, "minutes": 3.5, **({"history": history} if history else {})}
     return seg, seg.save(tmp_path / f"ckpt{seed}", meta)
 
 
 def test_warm_start_loads_the_exported_weights(tmp_path):
     src, path = _exported(tmp_path, seed=1)
-    dst = pretrain.build_segmenter(pretrain.Recipe(seed=2))
+    dst = pretrain.build_segmenter(pretrain.Recipe(seed=2, pattern_frac=0, pattern_near_miss=0))
     before = dst.model.state_dict()["detr_decoder.query_embed.weight"].clone()
     meta = pretrain.warm_start(dst, path)
     assert meta["step"] == 120
@@ -51,7 +52,7 @@ def test_colour_near_misses_name_a_colour_of_the_scene_on_another_category():
     import numpy as np
 
     scene = [{"category": "cup", "colour": "red"}, {"category": "can", "colour": "blue"}]
-    r = pretrain.Recipe(absent_frac=1.0, colour_near_miss=1.0)
+    r = pretrain.Recipe(absent_frac=1.0, colour_near_miss=1.0, pattern_near_miss=0.0)
     rng = np.random.default_rng(0)
     phrases = [pretrain.sample_prompt(scene, rng, r) for _ in range(200)]
     assert all(not pretrain.matching(scene, p) for p in phrases)
@@ -65,7 +66,7 @@ def test_a_resumed_run_with_other_data_settings_starts_a_phase(tmp_path):
     state.update(step=500, elapsed=600.0)
     pretrain.record_phase(state, pretrain.Recipe(), tmp_path)  # same settings: same phase
     pretrain.record_phase(state, pretrain.Recipe(absent_frac=0.5), tmp_path)
-    assert [(p["step"], p["absent_frac"]) for p in state["phases"]] == [(0, 0.25), (500, 0.5)]
+    assert [(p["step"], p["absent_frac"]) for p in state["phases"]] == [(0, 0.4), (500, 0.5)]
     assert json.loads((tmp_path / "recipe.json").read_text())["absent_frac"] == 0.5
 
 
@@ -216,7 +217,7 @@ def test_instance_batches_come_from_one_world_and_label_every_visible_instance()
         assert all(int(m.sum()) in (16, 64) for m in masks)
 
 
-def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_backbone():
+def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_neck_only():
     import numpy as np
 
     per_world, size = 4, 56
@@ -244,5 +245,43 @@ def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_backbone
     logs = pretrain.train_step(seg, batch, r, pretrain.instance_batch(data, seg, rng, r))
     assert logs["instance"] > 0
     assert logs["total"] == pytest.approx(without["total"] + logs["instance"], rel=1e-4)
-    patch = seg.model.vision_encoder.backbone.embeddings.patch_embeddings.projection.weight
-    assert patch.grad is not None and patch.grad.abs().sum() > 0
+    neck = seg.tower.neck.lateral[1].weight  # the stride-8 lateral: what the pooling reads
+    assert neck.grad is not None and neck.grad.abs().sum() > 0
+    assert all(p.grad is None for p in seg.tower.backbone.parameters())  # frozen
+
+
+def test_cached_backbone_maps_train_the_neck_and_heads_like_pixels_do(tmp_path):
+    """The backbone's maps cached per scene give the same features as the pixel path, and a
+    step on them trains the neck and heads (the frozen backbone is never run again)."""
+    import numpy as np
+
+    size = 32  # a 28 px segmenter input: the CNN sees 32 px
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (3, size, size, 3), dtype=np.uint8)
+    ids = np.zeros((3, size, size), np.uint8)
+    ids[:, 4:20, 6:18] = 1
+    inst = [[{"fo_id": "red_can_1", "category": "can", "colour": "red", "phrase": "red can"}]] * 3
+    shard = tmp_path / "train_0000.npz"
+    np.savez(shard, images=images, ids=ids, instances=np.array(json.dumps(inst)))
+    r = pretrain.Recipe(image_size=28, batch_scenes=2, prompts_per_scene=1)
+    assert pretrain.render_size(r) == size
+    seg = pretrain.build_segmenter(r)
+    maps = pretrain.map_cache(seg, [shard])
+    assert all(p.exists() for p in maps[0])
+    mtimes = [p.stat().st_mtime_ns for p in maps[0]]
+    assert pretrain.map_cache(seg, [shard]) == maps  # kept: resumable
+    assert [p.stat().st_mtime_ns for p in maps[0]] == mtimes
+    data = pretrain.SceneSet.load([shard], maps)
+    cached = pretrain.vision_of(seg, tuple(torch.from_numpy(m[:1].astype(np.float32))
+                                           for m in data.maps))  # fmt: skip
+    direct = seg.vision(seg.preprocess([images[0]]))
+    for a, b in zip(cached.fpn, direct.fpn, strict=True):
+        assert torch.allclose(a, b, atol=2e-2 * b.abs().max())  # fp16 cache
+    seg.model.train().requires_grad_(True)
+    seg.tower.backbone.requires_grad_(False)
+    batch = pretrain.make_batch(data, seg, np.random.default_rng(1), r)
+    assert isinstance(batch[0], tuple) and batch[0][0].shape[0] == 2
+    logs = pretrain.train_step(seg, batch, r)
+    assert np.isfinite(logs["total"])
+    assert seg.tower.neck.lateral[2].weight.grad.abs().sum() > 0
+    assert seg.model.detr_decoder.query_embed.weight.grad.abs().sum() > 0

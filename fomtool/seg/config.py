@@ -75,6 +75,16 @@ def small_config(
     )  # fmt: skip
 
 
+def embedded_config(vocab_size: int, image_size: int = 336, dim: int = 128, **heads: Any) -> Any:
+    """The Sam3Config of the embedded segmenter's heads and text encoder. Its vision encoder is
+    replaced by a CNN tower (`fomtool.seg.tower.attach`), so the ViT it names is a placeholder
+    of the smallest size, never trained, run nor saved."""
+    return small_config(
+        vocab_size, image_size=image_size, vit_dim=16, vit_layers=1, vit_heads=1, dim=dim,
+        text_dim=heads.pop("text_dim", dim), **heads,
+    )  # fmt: skip
+
+
 def tiny_config(vocab_size: int, image_size: int = 56) -> Any:
     """The smallest working model, for tests: ~0.3 M parameters, milliseconds per forward."""
     cfg = small_config(
@@ -88,8 +98,12 @@ def tiny_config(vocab_size: int, image_size: int = 56) -> Any:
     return cfg
 
 
-def tiny_segmenter(seed: int = 0, image_size: int = 56, words: list[str] | None = None):
-    """A random tiny Segmenter over the concept vocabulary: for tests (no checkpoint needed)."""
+def tiny_segmenter(
+    seed: int = 0, image_size: int = 56, words: list[str] | None = None, tower: str = "vit"
+):
+    """A random tiny Segmenter over the concept vocabulary: for tests (no checkpoint needed).
+    tower "vit": SAM3's own tower, as the real SAM3; "cnn": the embedded model's packaged
+    (pretrained, frozen) CNN under a random neck and heads."""
     import torch
     from transformers import Sam3Model
 
@@ -99,4 +113,8 @@ def tiny_segmenter(seed: int = 0, image_size: int = 56, words: list[str] | None 
     tok = ConceptTokenizer.build_word_level(words or concept_words())
     torch.manual_seed(seed)
     model = Sam3Model(tiny_config(tok.vocab_size, image_size=image_size))
-    return Segmenter(model, tok, image_size, sha256=f"random-tiny-{seed}")
+    if tower == "cnn":
+        from fomtool.seg.tower import attach
+
+        attach(model, {"backbone": "efficientnet-lite0", "dim": 32})
+    return Segmenter(model, tok, image_size, sha256=f"random-tiny-{tower}-{seed}")

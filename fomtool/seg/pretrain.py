@@ -50,29 +50,31 @@ MIN_PIXELS = 12  # instances with fewer visible pixels are dropped from the targ
 
 @dataclass
 class Recipe:
-    # model (see small_config)
+    # model: SAM3's heads (see embedded_config) over a frozen packaged CNN and a trained neck
+    # (fomtool.seg.tower); tower "" = the first generation's ViT from scratch (small_config)
     image_size: int = BUILTIN_IMAGE_SIZE
+    tower: str = "efficientnet-lite0"
     model: dict[str, Any] = field(
         default_factory=lambda: {
-            "vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
-            "decoder_layers": 3, "queries": 10, "text_dim": 96, "text_layers": 2,
+            "dim": 64, "encoder_layers": 2, "decoder_layers": 3, "queries": 10,
+            "text_dim": 64, "text_layers": 2,
         }
     )  # fmt: skip
     # data
-    train_worlds: tuple[int, int] = (1000, 1300)  # world seeds [lo, hi)
+    train_worlds: tuple[int, int] = (1000, 1150)  # world seeds [lo, hi)
     scenes_per_world: int = 10
     eval_worlds: tuple[int, int] = (5000, 5100)
     eval_scenes_per_world: int = 2
     n_objects: tuple[int, int] = (1, 5)
-    absent_frac: float = 0.25
+    absent_frac: float = 0.4
     category_only_frac: float = 0.25  # of present prompts
-    colour_near_miss: float = 0.0  # of absent prompts: a colour in the scene, another category
+    colour_near_miss: float = 0.4  # of absent prompts: a colour in the scene, another category
     # Label artwork: the vision features must keep it for a memory to tell look-alikes apart
     # (a probe on the shipped builtin's features tells group mates apart no better than their
     # mean colour: bench/probe_lookalikes.py). With either share > 0 the tokenizer gains the
     # artwork adjectives (PATTERN_WORDS) and prompts may name an instance's artwork.
-    pattern_frac: float = 0.0  # of colour + category prompts: "<artwork> <colour> <category>"
-    pattern_near_miss: float = 0.0  # of absent prompts: a present colour + category, other artwork
+    pattern_frac: float = 0.5  # of colour + category prompts: "<artwork> <colour> <category>"
+    pattern_near_miss: float = 0.5  # of absent prompts: a present colour + category, other artwork
     # Instance contrast: each step also pools the features under every instance of
     # `instance_scenes` scenes of one world and pulls the same object seen in other scenes
     # together, away from everything else there, its group mates included (a supervised
@@ -82,7 +84,7 @@ class Recipe:
     instance_scenes: int = 8
     instance_temperature: float = 0.1
     # optimisation
-    minutes: float = 78.0  # training wall-time budget; the lr schedule spans it
+    minutes: float = 70.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
     prompts_per_scene: int = 2
     lr: float = 4e-4
@@ -195,16 +197,22 @@ class SceneSet:
     images: np.ndarray  # (N, S, S, 3) uint8
     ids: np.ndarray  # (N, S, S) uint8, 0 background, k = instance k
     instances: list[list[dict]]
+    maps: tuple[np.ndarray, ...] | None = None  # the frozen backbone's maps, fp16 per level
 
     @classmethod
-    def load(cls, shards: list[Path]) -> SceneSet:
+    def load(cls, shards: list[Path], maps: list[list[Path]] | None = None) -> SceneSet:
         ims, ids, inst = [], [], []
         for p in shards:
             z = np.load(p)
             ims.append(z["images"])
             ids.append(z["ids"])
             inst += json.loads(str(z["instances"]))
-        return cls(np.concatenate(ims), np.concatenate(ids), inst)
+        levels = None
+        if maps:
+            levels = tuple(
+                np.concatenate([np.load(m[k], mmap_mode="r") for m in maps]) for k in range(4)
+            )
+        return cls(np.concatenate(ims), np.concatenate(ids), inst, levels)
 
     def __len__(self) -> int:
         return len(self.images)
@@ -300,13 +308,48 @@ def target_for(ids: np.ndarray, instances: list[dict], phrase: str) -> Target:
 def build_segmenter(r: Recipe) -> Segmenter:
     from transformers import Sam3Model
 
-    from fomtool.seg.config import small_config
+    from fomtool.seg.config import embedded_config, small_config
 
     tok = ConceptTokenizer.build_word_level(concept_words(uses_patterns(r)))
     torch.manual_seed(r.seed)
-    model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size, **r.model))
+    if r.tower:
+        model = Sam3Model(embedded_config(tok.vocab_size, image_size=r.image_size, **r.model))
+        from fomtool.seg.tower import attach
+
+        attach(model, {"backbone": r.tower, "dim": r.model["dim"]})
+    else:
+        model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size, **r.model))
     model.to(resolve_device("auto"))  # the same recipe runs on a GPU where there is one
     return Segmenter(model, tok, r.image_size, sha256="untrained")
+
+
+def render_size(r: Recipe) -> int:
+    """The side the scene cache is rendered at: the tower's input (no resampling later)."""
+    return r.image_size // 14 * 16 if r.tower else r.image_size
+
+
+def map_cache(seg: Segmenter, shards: list[Path], batch: int = 16) -> list[list[Path]]:
+    """The frozen backbone's maps of every cached scene, fp16, one `.npy` per shard and level
+    beside the shard (memory-mapped when loaded); existing ones are kept (resumable)."""
+    from fomtool.progress import track
+
+    out = []
+    for shard in track(shards, "backbone maps"):
+        paths = [shard.with_suffix(f".s{s}.npy") for s in (4, 8, 16, 32)]
+        out.append(paths)
+        if all(p.exists() for p in paths):
+            continue
+        images = np.load(shard)["images"]
+        levels: list[list[np.ndarray]] = [[], [], [], []]
+        for lo in range(0, len(images), batch):
+            maps = seg.tower.backbone_maps(seg.preprocess(list(images[lo : lo + batch])))
+            for k, m in enumerate(maps):
+                levels[k].append(m.half().cpu().numpy())
+        for p, chunks in zip(paths, levels, strict=True):
+            tmp = p.with_suffix(f".{os.getpid()}.tmp.npy")  # a second process may race us
+            np.save(tmp, np.concatenate(chunks))
+            os.replace(tmp, p)
+    return out
 
 
 def uses_patterns(r: Recipe) -> bool:
@@ -330,6 +373,8 @@ def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
             grown = v.mean(0, keepdim=True).repeat(own[k].shape[0], *([1] * (v.ndim - 1)))
             grown[: len(theirs)] = v
             weights[k] = grown
+    # a CNN tower's backbone ships in its package, not in the checkpoint
+    weights.update({k: v for k, v in own.items() if k.startswith("vision_encoder.backbone.")})
     seg.model.load_state_dict(weights, strict=True)
     meta = json.loads((source / "fomtool.json").read_text())
     print(f"warm start from {source} ({meta.get('step')} steps, {meta.get('minutes')} min)")
@@ -359,16 +404,27 @@ def make_batch(
     data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe
 ) -> tuple[torch.Tensor, list[int], list[str], list[Target]]:
     idx = rng.integers(len(data), size=r.batch_scenes)
-    images, scene_of, phrases, targets = [], [], [], []
+    images, flips, scene_of, phrases, targets = [], [], [], [], []
     for j, i in enumerate(idx):
-        im, ids = augment(data.images[i], data.ids[i], rng)
-        images.append(im)
+        if data.maps is None:
+            im, ids = augment(data.images[i], data.ids[i], rng)
+            images.append(im)
+        else:  # cached backbone maps: a flip of the maps stands in for a flip of the image
+            flips.append(bool(rng.random() < 0.5))
+            ids = data.ids[i][:, ::-1] if flips[-1] else data.ids[i]
         for _ in range(r.prompts_per_scene):
             phrase = sample_prompt(data.instances[i], rng, r)
             scene_of.append(j)
             phrases.append(phrase)
             targets.append(target_for(np.ascontiguousarray(ids), data.instances[i], phrase))
-    return seg.preprocess(images), scene_of, phrases, targets
+    if data.maps is None:
+        return seg.preprocess(images), scene_of, phrases, targets
+    maps = []
+    for level in data.maps:
+        m = torch.from_numpy(np.stack([level[i] for i in idx]).astype(np.float32))
+        flip = torch.tensor(flips)[:, None, None, None]
+        maps.append(torch.where(flip, m.flip(-1), m).to(seg.device))
+    return tuple(maps), scene_of, phrases, targets
 
 
 def augment(
@@ -423,12 +479,23 @@ def instance_loss(z: torch.Tensor, labels: list[str], temperature: float) -> tor
     return per_anchor[anchors].mean()
 
 
+def vision_of(seg: Segmenter, inputs: torch.Tensor | tuple) -> Any:
+    """The FPN features of a batch: from pixels, or from cached backbone maps (a tuple)."""
+    if isinstance(inputs, tuple):
+        from fomtool.seg.sam3 import VisionFeatures
+
+        v = seg.tower.from_maps(inputs)
+        pos = tuple(p[:1] for p in v.fpn_position_encoding)
+        return VisionFeatures(tuple(v.fpn_hidden_states), pos)
+    return seg.vision(inputs)
+
+
 def train_step(
     seg: Segmenter, batch: tuple, r: Recipe, instances: tuple | None = None
 ) -> dict[str, float]:
     pixels, scene_of, phrases, targets = batch
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.bf16 and seg.device.type == "cpu"):
-        vis = seg.vision(pixels).select(scene_of)
+        vis = vision_of(seg, pixels).select(scene_of)
         tokens, valid = seg.concept_tokens(phrases)
         out = seg.forward(vis, tokens, valid)
         contrast = instances is not None and len(instances[3]) >= 2
@@ -457,25 +524,27 @@ def train(
     # 7-14 s on 2; set FOMTOOL_THREADS on an idle or bigger machine
     torch.set_num_threads(int(os.environ.get("FOMTOOL_THREADS", "1")))
     cache = run / "cache"
-    n_obj = r.n_objects
-    train_shards = render_cache(
-        cache, "train", r.train_worlds, r.scenes_per_world, r.image_size, n_obj
-    )
+    n_obj, size = r.n_objects, render_size(r)
+    train_shards = render_cache(cache, "train", r.train_worlds, r.scenes_per_world, size, n_obj)
     eval_shards = render_cache(
-        cache, "eval", r.eval_worlds, r.eval_scenes_per_world, r.image_size, n_obj
+        cache, "eval", r.eval_worlds, r.eval_scenes_per_world, size, n_obj
     )
-    data, held_out = SceneSet.load(train_shards), SceneSet.load(eval_shards)
+    seg = build_segmenter(r)
+    maps = map_cache(seg, train_shards) if seg.tower is not None else None
+    data, held_out = SceneSet.load(train_shards, maps), SceneSet.load(eval_shards)
     if uses_patterns(r):
         attach_patterns(data, r.train_worlds, r.scenes_per_world)
         attach_patterns(held_out, r.eval_worlds, r.eval_scenes_per_world)
     print(f"data: {len(data)} training scenes, {len(held_out)} held-out scenes", flush=True)
 
-    seg = build_segmenter(r)
     if r.init_from and not (resume and (run / "last.pt").exists()):
         warm_start(seg, Path(r.init_from))
     seg.model.train().requires_grad_(True)
-    decay = [p for n, p in seg.model.named_parameters() if p.ndim >= 2 and "embed" not in n]
-    other = [p for n, p in seg.model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
+    if seg.tower is not None:
+        seg.tower.backbone.requires_grad_(False)  # frozen: only the neck and the heads learn
+    params = [(n, p) for n, p in seg.model.named_parameters() if p.requires_grad]
+    decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
+    other = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": r.weight_decay}, {"params": other, "weight_decay": 0}],
         lr=r.lr,
@@ -738,7 +807,6 @@ def export(run: Path = RUN_DIR, dest: Path = BUILTIN_DIR) -> Path:
 
 
 def model_card(info: dict, curve_path: Path, dest: Path) -> str:
-    from fomtool.seg.sam3 import checkpoint_sha256
 
     r, m = info["recipe"], info["metrics"]
     cfg = json.loads((dest / "config.json").read_text())
@@ -750,27 +818,24 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
     lines = [
         "# The embedded segmenter (builtin)",
         "",
-        "A small `transformers.Sam3Model` (same class as SAM3), trained from scratch by",
-        "`make pretrain` (`fomtool/seg/pretrain.py`) on scenes rendered from random simulated",
-        'worlds. It finds a concept ("red can"); like SAM3 it cannot tell look-alikes of one',
-        "concept apart - that is the FO memory's job.",
+        "SAM3's heads (`transformers.Sam3Model`: fusion encoder, DETR decoder, presence and",
+        "scoring heads, mask decoder) and a small text encoder, trained by `make pretrain`",
+        "(`fomtool/seg/pretrain.py`) on scenes rendered from random simulated worlds, over a",
+        "frozen",
+        "ImageNet-pretrained CNN with a trained FPN neck (`fomtool/seg/tower.py`). It finds a",
+        'concept ("red can"); telling look-alikes of one concept apart is the FO memory\'s job,',
+        "which the pretrained features make possible (the look-alike probe, README).",
         "",
         "## Model",
-        f"- parameters: {params / 1e6:.2f} M, weights fp32, `model.safetensors` "
-        f"{(dest / 'model.safetensors').stat().st_size / 1e6:.1f} MB, sha256 "
-        f"`{checkpoint_sha256(dest)}`",
-        f"- input {r['image_size']} px; ViT {r['model']['vit_dim']}-d x "
-        f"{r['model']['vit_layers']} layers, DETR {r['model']['dim']}-d (encoder "
-        f"{r['model']['encoder_layers']}, decoder {r['model']['decoder_layers']} layers, "
-        f"{r['model']['queries']} queries), text encoder {r['model']['text_dim']}-d x "
-        f"{r['model']['text_layers']} over a word-level vocabulary of "
-        f"{cfg['text_config']['vocab_size']} tokens (`tokenizer.json`).",
+        *_model_lines(r, cfg, params, dest),
         "",
         "## Data",
         f"- training: worlds of seeds {r['train_worlds'][0]}..{r['train_worlds'][1] - 1}, "
         f"{r['scenes_per_world']} scenes each, {r['n_objects'][0]}-{r['n_objects'][1]} objects, "
-        f"{r['image_size']} px renders (the static camera and random robot-like views, "
-        "varied lighting, the arm in view); augmentation: flips, brightness.",
+        f"{render_size(_recipe_of(r))} px renders (the static camera and random robot-like views, "
+        "varied lighting, the arm in view); augmentation: "
+        + ("horizontal flips of the cached backbone maps." if r.get("tower") else
+           "flips, brightness."),
         f"- prompts: colour + category phrases and category nouns ({r['category_only_frac']:.0%} "
         f"of present prompts); {r['absent_frac']:.0%} absent concepts, mostly near misses "
         "(a category in the scene in another colour"
@@ -856,6 +921,42 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
     return "\n".join(lines)
 
 
+def _model_lines(r: dict, cfg: dict, params: int, dest: Path) -> list[str]:
+    from fomtool.seg.sam3 import checkpoint_sha256
+
+    m = r["model"]
+    size = (dest / "model.safetensors").stat().st_size / 1e6
+    heads = (
+        f"DETR {m['dim']}-d (encoder {m['encoder_layers']}, decoder {m['decoder_layers']} "
+        f"layers, {m['queries']} queries), text encoder {m['text_dim']}-d x {m['text_layers']} "
+        f"over a word-level vocabulary of {cfg['text_config']['vocab_size']} tokens "
+        "(`tokenizer.json`)"
+    )
+    lines = [
+        f"- shipped weights (heads, neck, text encoder): {params / 1e6:.2f} M parameters, fp32, "
+        f"`model.safetensors` {size:.1f} MB; identity (sha256 of these weights and the "
+        f"backbone's together, what a memory records): `{checkpoint_sha256(dest)}`",
+    ]
+    if not r.get("tower"):
+        return lines + [f"- input {r['image_size']} px; ViT {m.get('vit_dim')}-d x "
+                        f"{m.get('vit_layers')} layers, {heads}."]  # fmt: skip
+    from fomtool.seg.efficientnet_lite import PACKAGE, weights_path
+    from fomtool.seg.sam3 import file_sha256
+
+    grid = r["image_size"] // 14
+    return lines + [
+        f"- input {r['image_size']} px (a {grid} x {grid} grid of SAM3's stride 14); the tower "
+        f"sees {grid * 16} px, so the CNN's strides 4 / 8 / 16 / 32 give SAM3's FPN levels "
+        f"x4 / x2 / x1 / x0.5 ({4 * grid}, {2 * grid}, {grid}, {grid // 2}).",
+        f"- backbone: {r['tower']}, ImageNet weights, frozen (not in `model.safetensors`): from "
+        f"the pip package `{PACKAGE}` 0.1.0 (Apache-2.0, ML Illustrated), file "
+        f"`{weights_path().name}`, sha256 `{file_sha256(weights_path())}`.",
+        f"- neck: 1x1 laterals to {m['dim']} channels, top-down pathway, 3x3 smoothing on the x2, "
+        "x1 and x0.5 levels; the x1 level also receives the stride-8 map folded into channels.",
+        f"- heads: {heads}.",
+    ]
+
+
 def _history_lines(info: dict) -> list[str]:
     lines = []
     phases = info.get("phases", [])
@@ -880,6 +981,11 @@ def _history_lines(info: dict) -> list[str]:
         f"{prior['minutes'] + info['minutes']:.1f} min of training in all. The curve below is "
         "this run's; the earlier runs' curves and recipes are in `docs/pretrain/`.",
     ]
+
+
+def _recipe_of(d: dict) -> Recipe:
+    known = {f.name for f in dataclasses.fields(Recipe)}
+    return Recipe(**{k: v for k, v in d.items() if k in known and k != "weights"})
 
 
 def _param_count(path: Path) -> int:
@@ -929,8 +1035,9 @@ def main(argv: list[str] | None = None) -> None:
     a.run.mkdir(parents=True, exist_ok=True)
     if a.cache_only:
         c = a.run / "cache"
-        render_cache(c, "train", r.train_worlds, r.scenes_per_world, r.image_size, r.n_objects)
-        render_cache(c, "eval", r.eval_worlds, r.eval_scenes_per_world, r.image_size, r.n_objects)
+        size = render_size(r)
+        render_cache(c, "train", r.train_worlds, r.scenes_per_world, size, r.n_objects)
+        render_cache(c, "eval", r.eval_worlds, r.eval_scenes_per_world, size, r.n_objects)
         return
     state = train(r, a.run, resume=not a.fresh, stop_after=a.stop_after)
     if state["elapsed"] < r.minutes * 60:

@@ -32,7 +32,7 @@ from fomtool.errors import FomtoolError
 BUILTIN_DIR = Path(__file__).parent / "builtin"
 MAX_TOKENS = 32  # SAM3 pads every prompt to 32 text tokens
 REAL_SAM3_IMAGE_SIZE = 504  # default input size for a real SAM3 checkpoint (evaluation)
-BUILTIN_IMAGE_SIZE = 168  # the embedded model's pretraining size (fomtool.seg.pretrain)
+BUILTIN_IMAGE_SIZE = 336  # the embedded model's input size (its CNN sees 384 px: seg/tower.py)
 FOMTOOL_META = "fomtool.json"  # written beside a checkpoint pretrained by fomtool
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
@@ -289,13 +289,22 @@ def file_sha256(path: Path) -> str:
 
 
 def checkpoint_sha256(path: Path) -> str:
+    """The identity of a checkpoint's weights; for fomtool's own models with a packaged
+    backbone, of the checkpoint's file and the backbone's weights together."""
     files = weight_files(Path(path))
     if len(files) == 1:
-        return file_sha256(files[0])
-    h = hashlib.sha256()
-    for f in files:
-        h.update(file_sha256(f).encode())
-    return h.hexdigest()
+        digest = file_sha256(files[0])
+    else:
+        h = hashlib.sha256()
+        for f in files:
+            h.update(file_sha256(f).encode())
+        digest = h.hexdigest()
+    if "tower" in _read_meta(Path(path)):
+        from fomtool.seg.efficientnet_lite import weights_path
+        from fomtool.seg.tower import combined_sha256
+
+        digest = combined_sha256(digest, file_sha256(weights_path()))
+    return digest
 
 
 def image_size_for(settings: dict[str, Any]) -> int:
@@ -341,6 +350,14 @@ class Segmenter:
         self.sha256 = sha256
         self.checkpoint = checkpoint
         self.hidden_size = int(model.config.detr_encoder_config.hidden_size)
+        from fomtool.seg.tower import PX_PER_CELL, CnnTower
+
+        # the vision tower: SAM3's own ViT, or (fomtool's embedded model) a CNN + neck that
+        # reads PX_PER_CELL pixels per cell of the same stride-14 grid
+        tower = model.vision_encoder
+        self.tower = tower if isinstance(tower, CnnTower) else None
+        grid = self.image_size // 14
+        self.pixel_size = grid * PX_PER_CELL if self.tower is not None else self.image_size
         p = next(model.parameters())
         self.device, self.dtype = p.device, p.dtype
 
@@ -367,11 +384,19 @@ class Segmenter:
             raise FomtoolError(f"segmenter image_size {size} must be a multiple of {patch}")
         config.image_size = size
         tokenizer = ConceptTokenizer.from_dir(path)
-        with _quiet_transformers():
-            model = Sam3Model.from_pretrained(
-                str(path), config=config, local_files_only=True, dtype=DTYPES[dtype]
-            )
-        model.to(resolve_device(device))
+        if "tower" in meta:  # fomtool's own: SAM3's heads over a packaged CNN + trained neck
+            from fomtool.seg import tower
+
+            model = Sam3Model(config)
+            tower.attach(model, meta["tower"])
+            tower.load_weights(model, weight_files(path)[0])
+            model.to(resolve_device(device), DTYPES[dtype])
+        else:
+            with _quiet_transformers():
+                model = Sam3Model.from_pretrained(
+                    str(path), config=config, local_files_only=True, dtype=DTYPES[dtype]
+                )
+            model.to(resolve_device(device))
         return cls(model, tokenizer, size, checkpoint_sha256(path), str(checkpoint))
 
     @classmethod
@@ -388,11 +413,20 @@ class Segmenter:
         """Write a checkpoint directory `load` reads back (config, weights, tokenizer)."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        with _quiet_transformers():
-            self.model.save_pretrained(str(path))
+        info = {"image_size": self.image_size, "tokenizer": "word-level", **(meta or {})}
+        if self.tower is not None:
+            from safetensors.torch import save_file
+
+            from fomtool.seg.tower import tower_state
+
+            self.model.config.to_json_file(str(path / "config.json"))
+            save_file(tower_state(self.model), str(path / "model.safetensors"))
+            info["tower"] = self.tower.spec()
+        else:
+            with _quiet_transformers():
+                self.model.save_pretrained(str(path))
         self.tokenizer.save(path)
         if self.tokenizer.word_level:
-            info = {"image_size": self.image_size, "tokenizer": "word-level", **(meta or {})}
             (path / FOMTOOL_META).write_text(json.dumps(info, indent=2) + "\n")
         self.sha256 = checkpoint_sha256(path)
         return path
@@ -400,8 +434,10 @@ class Segmenter:
     # -- the pipeline -----------------------------------------------------------------------
 
     def preprocess(self, images: list[np.ndarray]) -> Tensor:
-        """RGB uint8 (H, W, 3) images -> pixel_values (B, 3, S, S): resize, /255, mean=std=0.5."""
-        s = self.image_size
+        """RGB uint8 (H, W, 3) images -> pixel_values (B, 3, P, P): resize, /255, mean=std=0.5.
+        P is the tower's input size: `image_size` for SAM3's ViT (14 px per grid cell), 16 px
+        per cell for the embedded CNN tower."""
+        s = self.pixel_size
         out = np.empty((len(images), s, s, 3), dtype=np.float32)
         for i, im in enumerate(images):
             if im.ndim != 3 or im.shape[2] != 3:
@@ -413,7 +449,8 @@ class Segmenter:
         return pixels.to(self.device, self.dtype)
 
     def vision(self, pixel_values: Tensor) -> VisionFeatures:
-        """The vision pass (ViT + FPN neck). No gradients reach the frozen backbone."""
+        """The vision pass (the tower: ViT or CNN, + FPN neck). No gradients reach a frozen
+        model."""
         v = self.model.vision_encoder(pixel_values.to(self.device, self.dtype))
         return VisionFeatures(
             tuple(v.fpn_hidden_states), tuple(p[:1] for p in v.fpn_position_encoding)

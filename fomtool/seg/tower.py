@@ -1,0 +1,151 @@
+"""The embedded segmenter's vision tower: a frozen ImageNet CNN and a small trained FPN neck that
+yields what SAM3's heads expect from SAM3's own ViT + neck.
+
+SAM3's heads (DETR encoder and decoder, presence and scoring heads, mask decoder, all from
+`transformers.Sam3Model`) read four FPN levels at x4, x2, x1 and x0.5 of a stride-14 grid, with
+sine position encodings. This tower feeds the CNN an input of 16 px per grid cell, so its
+stride-4, 8, 16 and 32 maps land exactly on those levels (a 336 px segmenter input: the CNN
+sees 384 px; levels 96, 48, 24, 12). The real SAM3 keeps its own tower; this one only
+replaces `Sam3Model.vision_encoder` in fomtool's own checkpoints, so `Sam3Model.forward`,
+`get_vision_features` and the adapter run unchanged over it.
+
+Why the neck looks like this: the look-alike probe (bench/probe_lookalikes.py) finds label
+artwork best in the CNN's stride-8 map, but SAM3's fusion encoder and decoder only read the x1
+(stride-16) level; so the x1 level also receives the stride-8 map folded losslessly into
+channels (pixel-unshuffle), not only a blurred down-sample of it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fomtool.seg.efficientnet_lite import EfficientNetLite0, weights_path
+
+PX_PER_CELL = 16  # CNN input pixels per grid cell (the CNN's stride 16 = SAM3's stride 14)
+BACKBONES = {"efficientnet-lite0": EfficientNetLite0}
+
+
+class FpnNeck(nn.Module):
+    """CNN maps (strides 4, 8, 16, 32) -> D-channel maps at x4, x2, x1, x0.5 of the grid:
+    1x1 laterals, a top-down pathway, a 3x3 smoothing on the three coarse levels (the x4 level,
+    96 x 96 at 336 px, keeps only its lateral: a 3x3 there would cost more than all the heads)."""
+
+    def __init__(self, channels: tuple[int, ...], dim: int):
+        super().__init__()
+        c4, c8, c16, c32 = channels
+        self.lateral = nn.ModuleList(
+            [nn.Conv2d(c4, dim, 1), nn.Conv2d(c8, dim, 1), nn.Conv2d(c16 + 4 * c8, dim, 1),
+             nn.Conv2d(c32, dim, 1)]
+        )  # fmt: skip
+        self.smooth = nn.ModuleList([nn.Conv2d(dim, dim, 3, padding=1) for _ in range(3)])
+
+    def forward(self, maps: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+        s4, s8, s16, s32 = maps
+        folded = F.pixel_unshuffle(s8[..., : 2 * s16.shape[-2], : 2 * s16.shape[-1]], 2)
+        p32 = self.lateral[3](s32)
+        p16 = self.lateral[2](torch.cat([s16, folded], 1)) + _up(p32, s16)
+        p8 = self.lateral[1](s8) + _up(p16, s8)
+        p4 = self.lateral[0](s4) + _up(p8, s4)
+        return p4, self.smooth[0](p8), self.smooth[1](p16), self.smooth[2](p32)
+
+
+def _up(x: Tensor, like: Tensor) -> Tensor:
+    return F.interpolate(x, size=like.shape[-2:], mode="nearest")
+
+
+class CnnTower(nn.Module):
+    """`pixel_values` (SAM3's normalisation, mean = std = 0.5, at `PX_PER_CELL` px per grid cell)
+    -> `Sam3VisionEncoderOutput` with `fpn_hidden_states` and `fpn_position_encoding`.
+
+    The backbone is frozen and stays in eval mode (its batch-norm statistics are ImageNet's);
+    only the neck trains. `backbone_maps` and `from_maps` split the pass so that pretraining can
+    cache the backbone's maps once per scene."""
+
+    def __init__(self, backbone: str = "efficientnet-lite0", dim: int = 128, pretrained=True):
+        super().__init__()
+        from transformers.models.sam3.modeling_sam3 import Sam3SinePositionEmbedding
+
+        if backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {backbone!r}: one of {', '.join(BACKBONES)}")
+        net = BACKBONES[backbone]
+        self.backbone_name = backbone
+        self.backbone = net.pretrained() if pretrained else net().eval().requires_grad_(False)
+        self.neck = FpnNeck(net.channels, dim)
+        # SAM3's own position encoding of its FPN levels (same class, same settings)
+        self.position_encoding = Sam3SinePositionEmbedding(dim // 2, normalize=True)
+
+    def train(self, mode: bool = True) -> CnnTower:
+        super().train(mode)
+        self.backbone.eval()  # frozen: ImageNet statistics, never updated
+        return self
+
+    @torch.no_grad()
+    def backbone_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
+        # SAM3 normalises to (p / 255 - 0.5) / 0.5; the Lite weights expect (p - 127) / 128
+        x = (pixel_values * 127.5 + 127.5 - 127.0) / 128.0
+        return self.backbone(x.to(next(self.backbone.parameters()).dtype))
+
+    def from_maps(self, maps: tuple[Tensor, ...]) -> Any:
+        from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
+
+        dtype = self.neck.lateral[0].weight.dtype
+        fpn = self.neck(tuple(m.to(dtype) for m in maps))
+        pos = tuple(self.position_encoding(f.shape, f.device, f.dtype) for f in fpn)
+        return Sam3VisionEncoderOutput(
+            last_hidden_state=fpn[2], fpn_hidden_states=fpn, fpn_position_encoding=pos
+        )
+
+    def forward(self, pixel_values: Tensor, **_: Any) -> Any:
+        return self.from_maps(self.backbone_maps(pixel_values))
+
+    def backbone_sha256(self) -> str:
+        """Checksum of the pretrained weights file this backbone loads (part of the
+        segmenter's identity: a memory learned over other features is refused)."""
+        from fomtool.seg.sam3 import file_sha256
+
+        return file_sha256(weights_path())
+
+    def spec(self) -> dict[str, Any]:
+        return {"backbone": self.backbone_name, "dim": int(self.neck.smooth[0].out_channels)}
+
+
+def tower_state(model: nn.Module) -> dict[str, Tensor]:
+    """The weights a fomtool checkpoint ships: everything but the packaged backbone."""
+    return {
+        k: v.contiguous()
+        for k, v in model.state_dict().items()
+        if not k.startswith("vision_encoder.backbone.")
+    }
+
+
+def combined_sha256(weights_sha: str, backbone_sha: str) -> str:
+    """One identity for heads + neck (the checkpoint's file) and the packaged backbone."""
+    return hashlib.sha256(f"{weights_sha}+{backbone_sha}".encode()).hexdigest()
+
+
+def attach(model: nn.Module, spec: dict[str, Any], pretrained: bool = True) -> CnnTower:
+    """Put a CNN tower in place of a Sam3Model's vision encoder (fomtool's own models only)."""
+    tower = CnnTower(spec["backbone"], int(spec["dim"]), pretrained=pretrained)
+    p = next(model.parameters())
+    model.vision_encoder = tower.to(device=p.device, dtype=p.dtype)
+    return tower
+
+
+def load_weights(model: nn.Module, path: Path) -> None:
+    """Load a checkpoint's heads + neck; the backbone's weights come from its package."""
+    from safetensors.torch import load_file
+
+    state = load_file(str(path), device=str(next(model.parameters()).device))
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("vision_encoder.backbone.")]
+    if missing or unexpected:
+        raise ValueError(
+            f"{path}: weights do not match the model (missing {missing[:3]}, unexpected "
+            f"{unexpected[:3]})"
+        )

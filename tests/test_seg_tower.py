@@ -1,0 +1,89 @@
+"""The embedded segmenter's vision tower: the packaged EfficientNet-Lite0, the FPN neck, and the
+identity of a checkpoint that ships without the backbone's weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fomtool.errors import FomtoolError
+from fomtool.seg.config import tiny_segmenter
+from fomtool.seg.efficientnet_lite import EfficientNetLite0, weights_path
+from fomtool.seg.sam3 import Segmenter, checkpoint_sha256, file_sha256
+from fomtool.seg.tower import CnnTower, combined_sha256
+
+
+def test_backbone_loads_offline_from_its_package_and_is_frozen():
+    state = torch.load(weights_path(), map_location="cpu", weights_only=True)
+    net = EfficientNetLite0.pretrained()
+    own = net.state_dict()
+    # every trunk tensor of the package is used, with its values
+    trunk = {k: v for k, v in state.items() if not k.startswith(("_conv_head", "_bn1", "_fc"))}
+    assert set(trunk) == set(own)
+    assert all(torch.equal(trunk[k], own[k]) for k in own)
+    assert not net.training and not any(p.requires_grad for p in net.parameters())
+    maps = net(torch.zeros(1, 3, 64, 96))
+    assert [m.shape[1] for m in maps] == [24, 40, 112, 320]
+    assert [m.shape[-2:] for m in maps] == [(16, 24), (8, 12), (4, 6), (2, 3)]
+
+
+def test_pretrained_features_differ_from_random_ones():
+    # ImageNet weights give a structured response: an image and its colour-inverted copy map to
+    # clearly different stride-8 features, while the first block's maps are not all zero
+    x = torch.rand(1, 3, 64, 64) * 2 - 1
+    net = EfficientNetLite0.pretrained()
+    a, b = net(x)[1], net(-x)[1]
+    assert a.abs().mean() > 0 and (a - b).abs().mean() > 0.1 * a.abs().mean()
+
+
+def test_tower_levels_sit_on_sam3s_grid_with_sam3s_position_encoding():
+    from transformers.models.sam3.modeling_sam3 import Sam3SinePositionEmbedding
+
+    tower = CnnTower(dim=32)
+    grid = 6  # a 84 px segmenter input: the CNN sees 96 px
+    out = tower(torch.zeros(2, 3, 16 * grid, 16 * grid))
+    sizes = [grid * 4, grid * 2, grid, grid // 2]
+    assert [f.shape for f in out.fpn_hidden_states] == [(2, 32, s, s) for s in sizes]
+    ref = Sam3SinePositionEmbedding(16, normalize=True)
+    for f, p in zip(out.fpn_hidden_states, out.fpn_position_encoding, strict=True):
+        assert torch.equal(p, ref(f.shape, f.device, f.dtype))
+
+
+def test_training_mode_keeps_the_backbone_in_eval():
+    seg = tiny_segmenter(tower="cnn")
+    seg.model.train()
+    assert seg.tower.neck.training and not seg.tower.backbone.training
+
+
+def test_checkpoint_ships_without_the_backbone_and_its_identity_covers_both(tmp_path):
+    seg = tiny_segmenter(tower="cnn")
+    seg.save(tmp_path / "ck")
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "ck" / "model.safetensors"), "pt") as f:
+        keys = list(f.keys())
+    assert not any(k.startswith("vision_encoder.backbone.") for k in keys)
+    assert any(k.startswith("vision_encoder.neck.") for k in keys)
+    again = Segmenter.load(tmp_path / "ck", device="cpu")
+    assert again.tower is not None and again.pixel_size == 16 * (again.image_size // 14)
+    expected = combined_sha256(
+        file_sha256(tmp_path / "ck" / "model.safetensors"), file_sha256(weights_path())
+    )
+    assert again.sha256 == checkpoint_sha256(tmp_path / "ck") == expected
+    im = np.random.default_rng(0).integers(0, 256, (50, 70, 3), dtype=np.uint8)
+    a, b = seg.segment([im], ["red can"]), again.segment([im], ["red can"])
+    assert torch.allclose(a.mask_logits, b.mask_logits, atol=1e-5)
+
+
+def test_a_memory_of_another_tower_is_refused(tmp_path):
+    """A memory learned on the first-generation (ViT) model is refused by a CNN-tower model."""
+    from fomtool.memory import bank
+    from fomtool.memory.bank import Memory
+
+    vit, cnn = tiny_segmenter(tower="vit"), tiny_segmenter(tower="cnn")
+    assert vit.sha256 != cnn.sha256
+    mem = Memory.__new__(Memory)
+    mem.backbone_sha256, mem.image_size, mem.fo_id = vit.sha256, vit.image_size, "red_can_1"
+    with pytest.raises(FomtoolError, match="backbone"):
+        bank.check_backbone(mem, cnn)
