@@ -43,7 +43,7 @@ def test_builtin_quick_quality_bar():
     seg = Segmenter.load("builtin", device="cpu")
     scenes = []
     for seed in range(*QUICK_WORLDS):
-        scenes += render_world_scenes(seed, SCENES_PER_WORLD, seg.image_size, (1, 5))
+        scenes += render_world_scenes(seed, SCENES_PER_WORLD, seg.pixel_size, (1, 5))
     data = SceneSet(
         images=np.stack([s["image"] for s in scenes]),
         ids=np.stack([s["ids"] for s in scenes]),

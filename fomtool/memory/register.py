@@ -566,7 +566,8 @@ def register(
         rank, world = 0, 1
     start = time.perf_counter()
     seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])
-    composer = SceneComposer.from_workspace(ws, None, size=seg.image_size)
+    # composed at the tower's own input size, so that no resampling blurs the label artwork
+    composer = SceneComposer.from_workspace(ws, None, size=seg.pixel_size)
     mates = {fo: composer.group_mates(fo) for fo in targets}
 
     todo = []

@@ -84,7 +84,7 @@ class Recipe:
     instance_scenes: int = 8
     instance_temperature: float = 0.1
     # optimisation
-    minutes: float = 70.0  # training wall-time budget; the lr schedule spans it
+    minutes: float = 60.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
     prompts_per_scene: int = 2
     lr: float = 4e-4
@@ -844,7 +844,15 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
             if r.get("colour_near_miss")
             else ""
         )
-        + ").",
+        + ")."
+        + (
+            f" Artwork: {r.get('pattern_frac', 0):.0%} of colour + category prompts also name "
+            "the instance's label artwork (\"dotted white can\"), and "
+            f"{r.get('pattern_near_miss', 0):.0%} of absent prompts name a colour + category "
+            "of the scene with artwork none of its instances wears."
+            if r.get("pattern_frac") or r.get("pattern_near_miss")
+            else ""
+        ),
         f"- held out: worlds {r['eval_worlds'][0]}..{r['eval_worlds'][1] - 1}, "
         f"{r['eval_scenes_per_world']} scenes each; never seed 0 (SYN-30).",
         "",
