@@ -57,8 +57,9 @@ demo: $(VENV)/.installed
 # The shipped checkpoint's recipe (the Recipe defaults): SAM3's heads and a trained FPN neck over
 # the frozen EfficientNet-Lite0 from its package, 336 px (the CNN sees 384), concept + artwork
 # prompts; renders its scene cache and the backbone's maps once (resumable), trains for a
-# 60-minute budget (resumes from runs/pretrain-v2/last.pt), then evaluates on held-out worlds and
+# 75-minute budget (resumes from runs/pretrain-v2/last.pt; the shipped run was started with 60
+# and extended to 75 at minute 30), then evaluates on held-out worlds and
 # exports into fomtool/seg/builtin/ with MODEL_CARD.md. Time-budgeted: elsewhere the step
 # counts differ (the card has this machine's).
 pretrain: $(VENV)/.installed
-	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --run runs/pretrain-v2 --minutes 60
+	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --run runs/pretrain-v2 --minutes 75

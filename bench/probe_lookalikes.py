@@ -9,7 +9,8 @@ x1 (and, keeping where on the object, the x4 map over the instance's box on a 5 
 FO's group mates (chance = 1 / group size). Controls on the same instances: the mean RGB
 under the mask (colour alone), and a raw 12 x 20 RGB crop of the instance's box, cut from
 the test image at its own resolution and from the image resized to the segmenter's input
-(what the pixels the model sees hold).
+(what the pixels the model sees hold). The pooled features are also probed one FPN level at a
+time (x4, x2, x1).
 
     .venv/bin/python bench/probe_lookalikes.py -w syn30-ws SYN-30-DEV SYN-30-DEV-C \
         [--checkpoint builtin|DIR] [--size PX] [--json]
@@ -61,7 +62,7 @@ def instances(ws, seg, names: list[str]) -> dict:
                 vis = seg.vision(seg.preprocess([rgb]))
             x4 = vis.fpn[0][0]
             # the image as the segmenter sees it (resized to its input), for the crop control
-            s = seg.image_size
+            s = seg.pixel_size
             seen = cv2.resize(rgb, (s, s), interpolation=cv2.INTER_AREA)
             for fo, rles in ts.masks.get(im["id"], {}).items():
                 mask = gt_mask(rles)
@@ -131,6 +132,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     held = set(rng.choice(images, round(len(images) * TEST_SHARE), replace=False).tolist())
     test = torch.tensor([i in held for i in r["image"]])
+    z = torch.stack(r["feat"])
+    d = z.shape[1] // 3  # mask_pooled puts the x4, x2 and x1 levels side by side
     out = {
         "checkpoint": settings["checkpoint"],
         "sha256": seg.sha256[:12],
@@ -138,6 +141,10 @@ def main() -> None:
         "instances": {"train": int((~test).sum()), "test": int(test.sum())},
         "features": probe(torch.stack(r["feat"]), y, test, data["groups"]),
         "features_box_grid": probe(torch.stack(r["grid"]), y, test, data["groups"]),
+        **{
+            f"features_{level}": probe(z[:, k * d : (k + 1) * d], y, test, data["groups"])
+            for k, level in enumerate(("x4", "x2", "x1"))
+        },
         "mean_rgb": probe(torch.stack(r["rgb"]), y, test, data["groups"]),
         "raw_crop": probe(torch.stack(r["crop"]), y, test, data["groups"]),
         "raw_crop_model_input": probe(torch.stack(r["seen"]), y, test, data["groups"]),
@@ -146,7 +153,8 @@ def main() -> None:
         print(json.dumps(out))
         return
     print(f"{out['checkpoint']} ({out['sha256']}) at {out['image_size']} px, {out['instances']}")
-    for k in ("features", "features_box_grid", "mean_rgb", "raw_crop", "raw_crop_model_input"):
+    for k in ("features", "features_x4", "features_x2", "features_x1", "features_box_grid",
+              "mean_rgb", "raw_crop", "raw_crop_model_input"):  # fmt: skip
         p = out[k]
         print(f"  {k:20s} within-group accuracy {p['accuracy']:.3f} (chance {p['chance']:.3f}, "
               f"n={p['n']})")  # fmt: skip

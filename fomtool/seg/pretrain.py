@@ -84,7 +84,7 @@ class Recipe:
     instance_scenes: int = 8
     instance_temperature: float = 0.1
     # optimisation
-    minutes: float = 60.0  # training wall-time budget; the lr schedule spans it
+    minutes: float = 75.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
     prompts_per_scene: int = 2
     lr: float = 4e-4
