@@ -131,7 +131,7 @@ def test_targets_clamped_at_limits_and_capped_per_step(arm):
     assert np.all(np.abs(sent - q0) <= driver.max_step_rad + 1e-12)
     lo, hi = np.array(P.JOINT_LIMITS_RAD).T
     expected = np.clip(wild, lo, hi)
-    for _ in range(400):
+    for _ in range(1000):  # J1 travels 150 deg at the arm's speed limit (1.5 rad/s at 50 %)
         sent = driver.send_joint_targets(wild)
         time.sleep(0.005)
         if np.allclose(sent, expected):

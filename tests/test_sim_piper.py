@@ -78,7 +78,7 @@ def test_enable_and_move(live):
 def test_targets_clamped_at_the_limits(live):
     driver, sim, arm = live
     driver.enable()
-    driver.set_mode_can_joint()
+    driver.set_mode_can_joint(speed_percent=100)  # J1 travels 150 deg at up to 3 rad/s
     wild = np.array([3.5, 3.6, 0.5, -2.5, 2.0, 9.0])  # every joint beyond its range
     sent = driver.send_joint_targets(wild)
     q0 = np.array(driver.state().joints_rad)

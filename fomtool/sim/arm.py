@@ -83,6 +83,10 @@ CONTACT_SOLREF = "0.008 1"  # stiffer than the default: ~0.4 mm sink instead of 
 
 WRIST_FOVY_DEG = 75.0
 
+# Actuator groups of the joint motors and the gripper motor (see `Arm.set_power`).
+JOINT_GROUPS = (1, 2, 3, 4, 5, 6)
+GRIPPER_GROUP = 7
+
 
 # ---------------------------------------------------------------------------------------------
 # Vendor forward kinematics (numpy, SDK conventions: mm, degrees, R = Rz(yaw) Ry(pitch) Rx(roll))
@@ -366,14 +370,17 @@ def arm_fragments() -> dict[str, str]:
         '<material name="arm/joint" rgba="0.15 0.15 0.17 1" specular="0.3"/>'
         '<material name="arm/pad" rgba="0.08 0.08 0.08 1" specular="0.1"/>'
     )
+    # Each motor in its own actuator group, so a power cut can switch it off alone
+    # (`Arm.set_power`, MuJoCo's opt.disableactuator bits).
     actuator = "".join(
         f'<position name="arm/joint{i + 1}" class="arm/joint" joint="arm/joint{i + 1}" '
         f'kp="{JOINT_KP[i]}" ctrlrange="{JOINT_LIMITS[i, 0]} {JOINT_LIMITS[i, 1]}" '
-        f'forcerange="{-JOINT_FORCE[i]} {JOINT_FORCE[i]}"/>'
+        f'forcerange="{-JOINT_FORCE[i]} {JOINT_FORCE[i]}" group="{JOINT_GROUPS[i]}"/>'
         for i in range(N_JOINTS)
     ) + (
         f'<position name="arm/gripper" joint="arm/finger1" kp="{GRIPPER_KP}" dampratio="1" '
-        f'ctrlrange="0 {GRIPPER_MAX_M / 2}" forcerange="{-GRIPPER_FORCE_N} {GRIPPER_FORCE_N}"/>'
+        f'ctrlrange="0 {GRIPPER_MAX_M / 2}" forcerange="{-GRIPPER_FORCE_N} {GRIPPER_FORCE_N}" '
+        f'group="{GRIPPER_GROUP}"/>'
     )
     equality = (
         '<joint name="arm/finger_coupling" joint1="arm/finger2" joint2="arm/finger1" '
@@ -516,6 +523,8 @@ class Arm:
             )
         self._ik_data = mujoco.MjData(model)
         self._rng = np.random.default_rng(0)
+        self._unpowered = np.zeros(N_JOINTS, dtype=bool)
+        self.set_power([True] * N_JOINTS, True)
 
     # -- state -----------------------------------------------------------------------------
 
@@ -545,10 +554,36 @@ class Arm:
         self.data.qpos[self.finger_qpos_adr] = half
         self.data.qvel[self.finger_dof_adr] = 0.0
         self.set_joint_targets(q, gripper_m)
+        self.set_power([True] * N_JOINTS, True)
         mujoco.mj_forward(self.model, self.data)
 
+    def set_power(self, joints: Sequence[bool], gripper: bool) -> None:
+        """Motor power per joint and for the gripper. An unpowered joint has no servo torque
+        and no gravity compensation (the links are gravity-compensated as the real motors do
+        it), so it sinks under gravity against its own damping and friction."""
+        bits = sum(1 << g for g, on in zip(JOINT_GROUPS, joints, strict=True) if not on)
+        bits |= 0 if gripper else 1 << GRIPPER_GROUP
+        self.model.opt.disableactuator = bits
+        self._unpowered = ~np.asarray(joints, dtype=bool)
+        self.data.qfrc_applied[self.dof_adr] = 0.0
+
+    def powered(self) -> tuple[list[bool], bool]:
+        bits = int(self.model.opt.disableactuator)
+        return [not bits >> g & 1 for g in JOINT_GROUPS], not bits >> GRIPPER_GROUP & 1
+
     def step(self, n: int = 1) -> None:
-        mujoco.mj_step(self.model, self.data, nstep=n)
+        """n physics steps. Afterwards the poses (xpos, xmat, sites) are those of the new
+        joint positions: mj_step leaves them from before its last step, which would put the
+        flange pose and the joints of one feedback frame a step apart."""
+        m, d = self.model, self.data
+        if self._unpowered.any():
+            dofs = self.dof_adr[self._unpowered]
+            for _ in range(n):  # cancel the compensation of the joints without power
+                d.qfrc_applied[dofs] = -d.qfrc_gravcomp[dofs]
+                mujoco.mj_step(m, d)
+        else:
+            mujoco.mj_step(m, d, nstep=n)
+        mujoco.mj_kinematics(m, d)
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP (between the finger pads) in the world: (pos m, quat)."""

@@ -44,6 +44,9 @@ class MujocoPlant:
     def apply(self, joint_targets: np.ndarray, gripper_target: float) -> None:
         self.arm.set_joint_targets(joint_targets, gripper_target)
 
+    def set_power(self, joints: Sequence[bool], gripper: bool) -> None:
+        self.arm.set_power(joints, gripper)
+
     def step(self, dt: float) -> None:
         ts = self.arm.model.opt.timestep
         n = int((self._carry + dt) / ts + 1e-9)
@@ -58,7 +61,8 @@ class MujocoPlant:
         return self.arm.gripper_opening()
 
     def end_pose(self) -> Sequence[float]:
-        """The flange pose the real arm reports: x, y, z (m), rx, ry, rz (rad, 'sxyz')."""
+        """The flange pose the real arm reports: x, y, z (m), rx, ry, rz (rad, 'sxyz'), of the
+        joint positions after the last step (`Arm.step` refreshes the poses)."""
         xyz_mm, rpy_deg = self.arm.flange_pose()
         return (*(xyz_mm / 1000.0), *np.radians(rpy_deg))
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 
@@ -30,6 +30,14 @@ JOINT_TARGET_IDS = (0x155, 0x156, 0x157)
 GRIPPER_TARGET_ID = 0x159
 LEADER_FOLLOWER_ID = 0x470
 MOTOR_ENABLE_ID = 0x471
+# Parameter queries and settings (piper_sdk 0.6.2 msg_v2/can_id.py); ConnectPort() sends the
+# 0x472 and 0x4AF queries by default (PiperInit).
+MOTOR_LIMIT_QUERY_ID = 0x472  # B0 motor 1-6, B1 1 = angle limits / max speed, 2 = max accel
+MOTOR_LIMIT_FEEDBACK_ID = 0x473  # answer to 0x472 B1 = 1
+MOTOR_LIMIT_SET_ID = 0x474
+JOINT_CONFIG_ID = 0x475
+MOTOR_ACC_FEEDBACK_ID = 0x47C  # answer to 0x472 B1 = 2
+FIRMWARE_ID = 0x4AF  # query (B0 = 1) and the answer (ASCII text), on one id
 
 STATUS_ID = 0x2A1
 END_POSE_IDS = (0x2A2, 0x2A3, 0x2A4)
@@ -51,8 +59,9 @@ FEEDBACK_IDS = frozenset(
 # What a leader (teaching input) arm puts on the bus: the demonstrated action.
 LEADER_CONTROL_IDS = frozenset((MOTION_CONTROL_ID, *JOINT_TARGET_IDS, GRIPPER_TARGET_ID))
 COMMAND_IDS = frozenset(
-    (ESTOP_ID, *END_POSE_TARGET_IDS, LEADER_FOLLOWER_ID, MOTOR_ENABLE_ID, *LEADER_CONTROL_IDS)
-)
+    (ESTOP_ID, *END_POSE_TARGET_IDS, LEADER_FOLLOWER_ID, MOTOR_ENABLE_ID, *LEADER_CONTROL_IDS,
+     MOTOR_LIMIT_QUERY_ID, MOTOR_LIMIT_SET_ID, JOINT_CONFIG_ID, FIRMWARE_ID)
+)  # fmt: skip
 
 # -- limits ------------------------------------------------------------------------------------
 JOINT_LIMITS_DEG = ((-150.0, 150.0), (0.0, 180.0), (-170.0, 0.0), (-100.0, 100.0), (-70.0, 70.0),
@@ -101,7 +110,13 @@ TORQUE_PER_AMP = (1.18125, 1.18125, 1.18125, 0.95844, 0.95844, 0.95844)
 
 ESTOP_NONE, ESTOP_QUICK_STOP, ESTOP_RESUME = 0, 1, 2
 LEADER_ROLE, FOLLOWER_ROLE = 0xFA, 0xFC
+# 0x471 B0: 1-6 one joint. The SDK's byte table (msg_v2/transmit/arm_motor_enable_disable.py)
+# calls 7 the gripper and 0xFF all motors with the gripper; its EnablePiper() sends 7 and waits
+# for all six joints to report enabled, so the firmware takes 7 as "all" as well.
 ALL_MOTORS = 7
+ALL_MOTORS_AND_GRIPPER = 0xFF
+ENABLE_FLAG, DISABLE_FLAG = 0x02, 0x01
+UNCHANGED = 0x7FFF  # 0x474 / 0x475 fields: "invalid value", keep the current setting
 
 
 class ProtocolError(FomtoolError):
@@ -343,14 +358,87 @@ class LeaderFollower:
 
 @dataclass(frozen=True)
 class MotorEnable:
-    """0x471: enable or disable one motor (1-6) or all (7)."""
+    """0x471: enable or disable one motor (1-6) or all (7 or 0xFF)."""
 
     motor: int
     enable: bool
+    # raw B1 as decoded: 0x02 enable, 0x01 disable, anything else is invalid (None: from enable)
+    flag: int | None = field(default=None, compare=False)
+
+    @property
+    def valid(self) -> bool:
+        flag = self.flag
+        if flag is None:
+            flag = ENABLE_FLAG if self.enable else DISABLE_FLAG
+        return flag in (ENABLE_FLAG, DISABLE_FLAG) and (
+            1 <= self.motor <= 6 or self.motor in (ALL_MOTORS, ALL_MOTORS_AND_GRIPPER)
+        )
+
+
+@dataclass(frozen=True)
+class MotorLimitQuery:
+    """0x472: ask for one motor's angle limits and max speed (content 1, answered on 0x473) or
+    its max acceleration (content 2, answered on 0x47C)."""
+
+    motor: int
+    content: int
+
+
+@dataclass(frozen=True)
+class MotorLimits:
+    """0x473 (feedback) and 0x474 (setting): angle limits in 0.1 deg (int16), max joint speed
+    in 0.001 rad/s (u16, 0-3000). In a setting 0x7FFF means "unchanged"."""
+
+    motor: int
+    max_angle_ddeg: int
+    min_angle_ddeg: int
+    max_speed_mrad_s: int
+    target: bool = False  # True for the setting frame 0x474
+
+    @property
+    def max_speed_rad_s(self) -> float:
+        return self.max_speed_mrad_s / 1000.0
+
+
+@dataclass(frozen=True)
+class MotorMaxAcc:
+    """0x47C: one motor's max acceleration in 0.01 rad/s^2 (u16, 0-500)."""
+
+    motor: int
+    max_acc_crad_s2: int
+
+    @property
+    def max_acc_rad_s2(self) -> float:
+        return self.max_acc_crad_s2 / 100.0
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    """0x475: per joint (1-6, 7 = all): set zero (0xAE), make max_acc effective (0xAE), the
+    max acceleration in 0.01 rad/s^2 (0-500, 0x7FFF unchanged), clear errors (0xAE)."""
+
+    joint: int
+    set_zero: int
+    acc_effective: int
+    max_acc_crad_s2: int
+    clear_error: int
+
+
+@dataclass(frozen=True)
+class FirmwareFrame:
+    """0x4AF: the host's firmware query (B0 = 1) or a piece of the arm's ASCII answer, which
+    the SDK concatenates and searches for 'S-V' plus 8 characters."""
+
+    data: bytes
+
+    @property
+    def query(self) -> bool:
+        return len(self.data) > 0 and self.data[0] == 0x01
 
 
 Decoded = (ArmStatus | EndPosePart | JointPair | GripperFeedback | MotorHighSpeed | MotorLowSpeed
-           | EStop | MotionControl | GripperCommand | LeaderFollower | MotorEnable)  # fmt: skip
+           | EStop | MotionControl | GripperCommand | LeaderFollower | MotorEnable
+           | MotorLimitQuery | MotorLimits | MotorMaxAcc | JointConfig | FirmwareFrame)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -490,9 +578,48 @@ def encode_gripper(
 
 
 def encode_enable(motor: int = ALL_MOTORS, enable: bool = True) -> can.Message:
-    """0x471: enable (or disable) motor 1-6, or all seven ids at once with motor=7."""
-    _check(motor, 1, 7, "motor")
-    return _message(MOTOR_ENABLE_ID, bytes((motor, 0x02 if enable else 0x01)))
+    """0x471: enable (or disable) motor 1-6, or all of them with motor=7 (or 0xFF)."""
+    if motor != ALL_MOTORS_AND_GRIPPER:
+        _check(motor, 1, 7, "motor")
+    return _message(MOTOR_ENABLE_ID, bytes((motor, ENABLE_FLAG if enable else DISABLE_FLAG)))
+
+
+def encode_motor_limit_query(motor: int, content: int = 1) -> can.Message:
+    """0x472: content 1 = angle limits and max speed (answer 0x473), 2 = max accel (0x47C)."""
+    _check(motor, 1, 6, "motor")
+    _check(content, 1, 2, "query content")
+    return _message(MOTOR_LIMIT_QUERY_ID, bytes((motor, content)))
+
+
+def encode_motor_limits(m: MotorLimits) -> can.Message:
+    """0x473 (the arm's answer) or, with m.target, the setting 0x474."""
+    data = _pack(">BhhH", m.motor, m.max_angle_ddeg, m.min_angle_ddeg, m.max_speed_mrad_s,
+                 what="motor limits")  # fmt: skip
+    return _message(MOTOR_LIMIT_SET_ID if m.target else MOTOR_LIMIT_FEEDBACK_ID, data)
+
+
+def encode_motor_max_acc(m: MotorMaxAcc) -> can.Message:
+    """0x47C: the arm's answer to an acceleration query."""
+    data = _pack(">BH", m.motor, m.max_acc_crad_s2, what="motor max acceleration")
+    return _message(MOTOR_ACC_FEEDBACK_ID, data)
+
+
+def encode_joint_config(c: JointConfig) -> can.Message:
+    """0x475."""
+    data = _pack(">BBBHB", c.joint, c.set_zero, c.acc_effective, c.max_acc_crad_s2,
+                 c.clear_error, what="joint config")  # fmt: skip
+    return _message(JOINT_CONFIG_ID, data)
+
+
+def encode_firmware_query() -> can.Message:
+    """0x4AF B0 = 1, as the SDK's SearchPiperFirmwareVersion() sends it."""
+    return _message(FIRMWARE_ID, b"\x01")
+
+
+def encode_firmware_text(text: str) -> list[can.Message]:
+    """0x4AF: the arm's ASCII answer in 8-byte pieces."""
+    raw = text.encode("ascii")
+    return [_message(FIRMWARE_ID, raw[i : i + 8]) for i in range(0, len(raw), 8)]
 
 
 def encode_estop(
@@ -554,6 +681,9 @@ _GRIPPER_FB = struct.Struct(">ihB")
 _GRIPPER_CMD = struct.Struct(">iHBB")
 _HIGH = struct.Struct(">hhi")
 _LOW = struct.Struct(">HhbBH")
+_LIMITS = struct.Struct(">BhhH")
+_ACC = struct.Struct(">BH")
+_JOINT_CONFIG = struct.Struct(">BBBHB")
 
 
 def _pose_part(index: int, target: bool) -> Callable[[bytes], EndPosePart]:
@@ -581,7 +711,13 @@ _DECODERS: dict[int, tuple[int, Callable[[bytearray], Decoded]]] = {
     MOTION_CONTROL_ID: (6, lambda d: MotionControl(d[0], d[1], d[2], d[3], d[4], d[5])),
     GRIPPER_TARGET_ID: (8, lambda d: GripperCommand(*_GRIPPER_CMD.unpack_from(d))),
     LEADER_FOLLOWER_ID: (4, lambda d: LeaderFollower(d[0], d[1], d[2], d[3])),
-    MOTOR_ENABLE_ID: (2, lambda d: MotorEnable(d[0], d[1] == 0x02)),
+    MOTOR_ENABLE_ID: (2, lambda d: MotorEnable(d[0], d[1] == ENABLE_FLAG, d[1])),
+    MOTOR_LIMIT_QUERY_ID: (2, lambda d: MotorLimitQuery(d[0], d[1])),
+    MOTOR_LIMIT_FEEDBACK_ID: (7, lambda d: MotorLimits(*_LIMITS.unpack_from(d))),
+    MOTOR_LIMIT_SET_ID: (7, lambda d: MotorLimits(*_LIMITS.unpack_from(d), target=True)),
+    MOTOR_ACC_FEEDBACK_ID: (3, lambda d: MotorMaxAcc(*_ACC.unpack_from(d))),
+    JOINT_CONFIG_ID: (6, lambda d: JointConfig(*_JOINT_CONFIG.unpack_from(d))),
+    FIRMWARE_ID: (0, lambda d: FirmwareFrame(bytes(d))),
 }
 for _k in range(3):
     _DECODERS[END_POSE_IDS[_k]] = (8, _pose_part(_k, False))
