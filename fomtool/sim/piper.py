@@ -57,6 +57,9 @@ class MujocoPlant:
     def joint_positions(self) -> np.ndarray:
         return self.arm.joint_positions()
 
+    def joint_velocities(self) -> np.ndarray:
+        return self.arm.data.qvel[self.arm.dof_adr].copy()
+
     def gripper(self) -> float:
         return self.arm.gripper_opening()
 

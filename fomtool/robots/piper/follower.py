@@ -80,7 +80,8 @@ SET = 0xAE  # "valid" marker of the 0x475 and 0x159 flag bytes
 class Plant(Protocol):
     """What the follower drives: joint angles in rad, gripper opening in m, end pose in m/rad.
     A plant may also have `set_power(joints, gripper)` (motor power per joint and for the
-    gripper); without it a power cut only freezes the servo targets."""
+    gripper; without it a power cut only freezes the servo targets) and `joint_velocities()`
+    (rad/s; without it the feedback speeds are finite differences)."""
 
     def apply(self, joint_targets: np.ndarray, gripper_target: float) -> None: ...
 
@@ -245,7 +246,10 @@ class PiperFollower:
         self.plant.apply(ref, self.gripper_target)
         self.plant.step(self.period)
         q = np.asarray(self.plant.joint_positions(), dtype=float)
-        speeds = (q - self._q_prev) / self.period
+        velocities = getattr(self.plant, "joint_velocities", None)
+        # the motors measure their speed; a finite difference over the period is the fallback
+        # (in MuJoCo a period is 2 or 3 physics steps, so it would be off by up to 20 %)
+        speeds = (q - self._q_prev) / self.period if velocities is None else velocities()
         self._q_prev = q.copy()
         self._send(self.feedback_frames(q, speeds, self._tick % self.low_speed_every == 0))
         self._tick += 1
