@@ -166,8 +166,9 @@ def test_random_frames_do_not_end_the_live_thread():
         n = 0
         while (m := b.rx.recv(timeout=0)) is not None:
             n += m.arbitration_id == P.JOINT_FEEDBACK_IDS[0]
-        assert b.sim.follower.alive and b.sim.follower.error is None
+        assert b.sim.follower.error is None
         assert n > 10  # feedback keeps coming (200 Hz nominal; the suite shares 2 cores)
+        assert b.sim.follower.alive
     finally:
         b.close()
 
@@ -223,8 +224,9 @@ def test_quick_stop_stops_without_overshoot(bench):
     q_stop = bench.arm.joint_positions()[0]
     assert abs(speeds(bench.frames[-200:], 1)[-1]) > 2.0  # at speed when stopped
     bench.send(P.encode_estop(P.ESTOP_QUICK_STOP))
-    bench.run(1.0)
-    assert abs(bench.arm.joint_positions()[0] - q_stop) < math.radians(1.5)
+    _, q = joint_track(bench.run(1.0))
+    assert np.abs(q[:, 0] - q_stop).max() < math.radians(1.5)  # was 4.6 deg at 31 rad/s
+    assert abs(q[-1, 0] - q_stop) < math.radians(0.2)  # and holds there
 
 
 # ---------------------------------------------------------------------------------------------
