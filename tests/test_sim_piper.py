@@ -212,3 +212,8 @@ def test_demonstrator_does_the_task(world, task_name, active, passive):
         np.testing.assert_allclose(action.joints_rad, np.clip(keyframe, *np.asarray(
             P.JOINT_LIMITS_RAD).T), atol=2e-5)  # fmt: skip
     assert [name for name, _ in leader.phases][0] == "approach"
+    # the demonstration stays within the arm's joint speed limit (3 rad/s), with margin
+    from fomtool.sim.demonstrator import LIMIT_SHARE
+
+    keys = np.array([keyframe for keyframe, _ in actions])
+    assert np.abs(np.diff(keys, axis=0)).max() * 10 <= 3.0 * LIMIT_SHARE * 1.05

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from fomtool.robots.piper import protocol as P
+from fomtool.robots.piper.follower import MAX_JOINT_ACC_RAD_S2, MAX_JOINT_SPEED_RAD_S
 from fomtool.sim.arm import Arm, slerp
 from fomtool.sim.piper import SenderBus
 from fomtool.sim.tasks import (
@@ -36,6 +37,9 @@ SETTLE_TOL_RAD = 0.01  # the demonstrator waits until the arm is this close befo
 SETTLE_MAX_S = 1.5
 LEADER_SPEED_PERCENT = 100
 GRIPPER_EFFORT_NM = 1.0
+# A motion is slowed down until its keyframes stay within this share of the arm's joint speed
+# and acceleration limits (a person's demonstration never drives the arm to its limits).
+LIMIT_SHARE = 0.8
 
 
 class DemoFailed(Exception):
@@ -156,22 +160,40 @@ class ScriptedLeader:
             dq = float(np.abs(res.q - q0).max())
             duration = m.duration_s or max(0.6, dq / (JOINT_SPEED_RAD_S * speed))
             n = max(1, round(duration / self.dt))
-            s = min_jerk(np.arange(1, n + 1) / n)[:, None]
-            qs = q0 + s * (res.q - q0)
+            while True:
+                s = min_jerk(np.arange(1, n + 1) / n)[:, None]
+                qs = q0 + s * (res.q - q0)
+                if (stretch := self._stretch(q0, qs)) <= 1.0:
+                    break
+                n = math.ceil(n * stretch)
         else:
             qs, n = self._line(q0, m, speed)
+            while (stretch := self._stretch(q0, qs)) > 1.0:
+                qs, n = self._line(q0, m, speed, math.ceil(n * stretch))
         s = np.arange(1, n + 1) / n
         gs = g0 + s * (g1 - g0)
         self._pending = [(q0 if qs is None else qs[i], float(gs[i])) for i in range(n)]
         self._pending += [self._pending[-1]] * round(m.pause_s / self.dt)
         self._track_m = m.track_m
 
-    def _line(self, q0: np.ndarray, m: Motion, speed: float) -> tuple[np.ndarray, int]:
+    def _stretch(self, q0: np.ndarray, qs: np.ndarray) -> float:
+        """How much longer the keyframes qs (after q0) must take to stay within LIMIT_SHARE of
+        the joint speed and acceleration limits (<= 1: they already do)."""
+        q = np.vstack([q0, q0, qs, qs[-1:]])  # at rest before and after
+        v = np.abs(np.diff(q, axis=0)).max(axis=0) / self.dt
+        a = np.abs(np.diff(q, 2, axis=0)).max(axis=0) / self.dt**2
+        v_max = LIMIT_SHARE * np.asarray(MAX_JOINT_SPEED_RAD_S)
+        a_max = LIMIT_SHARE * np.asarray(MAX_JOINT_ACC_RAD_S2)
+        need = max(float((v / v_max).max()), math.sqrt(float((a / a_max).max())))
+        return need * 1.05 if need > 1.0 else need
+
+    def _line(self, q0: np.ndarray, m: Motion, speed: float,
+              n: int | None = None) -> tuple[np.ndarray, int]:  # fmt: skip
         p0, r0 = self.arm.fk(q0)
         p1, r1 = m.pose
         dist = float(np.linalg.norm(np.asarray(p1) - p0))
         duration = m.duration_s or max(0.5, dist / (LINEAR_SPEED_M_S * speed))
-        n = max(1, round(duration / self.dt))
+        n = n or max(1, round(duration / self.dt))
         qs, q = [], q0
         for s in min_jerk(np.arange(1, n + 1) / n):
             target = (1 - s) * p0 + s * np.asarray(p1)
