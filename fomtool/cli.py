@@ -814,12 +814,14 @@ def record_demo_cmd(
     leader arm and randomised placements (needs `fomtool sim world`). In a terminal: n or
     Enter ends an episode, r re-records it, q stops; Ctrl-C ends the episode cleanly.
     """
-    from fomtool.robots.record import record_demos
+    from fomtool.robots.record import exit_status, record_demos
 
     ws = Workspace.open(workspace)
     summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
                                  episodes, seed, distractors, max_seconds)  # fmt: skip
     finish("record-demo", summary, json_out, quiet, rows=rows)
+    if status := exit_status(summary):  # stopped by SIGINT/SIGTERM, after a clean finish
+        raise typer.Exit(status)
 
 
 demos_app = typer.Typer(
@@ -854,24 +856,45 @@ def demos_info_cmd(
 @command(demos_app, "validate")
 def demos_validate_cmd(
     target: DemosTarget = None,
+    prune: Annotated[
+        bool,
+        typer.Option("--prune", help="Delete orphan partial files (no tick recorded)."),
+    ] = False,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Check every episode: complete, 10 Hz tick timing, one message per tick per topic.
+    """Check every episode: complete, undamaged, 10 Hz tick timing, one message per tick per
+    topic. The problems are listed under the table, one per line.
 
     Exit status 1 when an episode has a problem (an interrupted recording is incomplete)."""
     from fomtool.robots.recording import demo_folders, demos_report
 
     ws = Workspace.open(workspace)
-    summary, rows = demos_report(demo_folders(ws.root / "demos", target), validate=True)
-    table = [{k: ("; ".join(v) if k == "problems" else v) for k, v in r.items()
+    summary, rows = demos_report(demo_folders(ws.root / "demos", target), validate=True,
+                                 prune=prune)  # fmt: skip
+    table = [{k: (len(v) if k == "problems" else v) for k, v in r.items()
               if k in ("task", "episode", "complete", "ticks", "rate_hz", "lag_max_ms",
                        "problems")} for r in rows]  # fmt: skip
     finish("demos validate", summary, json_out, quiet, rows=rows if json_out else table)
+    if not (json_out or quiet):
+        _print_problems(rows)
     bad = [r for r in rows if r["problems"]]
     if bad:
         raise FomtoolError(f"{len(bad)} of {len(rows)} episodes failed validation")
+
+
+def _print_problems(rows: list[dict[str, Any]]) -> None:
+    """Each row's problems as wrapped lines ('task/episode: problem'), readable at 80 columns
+    where a table cell would cut them into slivers."""
+    import textwrap
+
+    width = max(40, min(stdout.width, 100) - 1)
+    for r in rows:
+        for problem in r["problems"]:
+            head = f"{r.get('task', '')}/{r['episode']}: ".lstrip("/")
+            stdout.print(textwrap.fill(head + problem, width, subsequent_indent="    "),
+                         markup=False, highlight=False, soft_wrap=True)  # fmt: skip
 
 
 def main() -> None:

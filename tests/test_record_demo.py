@@ -184,7 +184,10 @@ def test_sigkill_mid_episode_reads_back_up_to_the_last_chunk(tmp_path, ws):
     partial.unlink()
 
 
-def test_sigterm_ends_the_episode_cleanly(ws):
+@pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)],
+                         ids=["SIGTERM", "SIGINT"])  # fmt: skip
+def test_signal_ends_the_episode_cleanly_with_its_exit_status(ws, sig, status):
+    """The episode finishes cleanly, and the exit status says a signal stopped the run."""
     folder = Workspace.open(ws).demos_dir("Lid_Cup")
     final = R.next_episode_path(folder)
     partial = final.with_name(final.name + ".partial")
@@ -196,13 +199,13 @@ def test_sigterm_ends_the_episode_cleanly(ws):
         env={**os.environ, "HF_HUB_OFFLINE": "1"},
     )  # fmt: skip
     _wait_for_ticks(partial, proc, 10)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 0, err.decode()
+    assert proc.returncode == status, err.decode()
     summary = json.loads(out)
-    assert summary["episodes"] == 1 and summary["stopped_by"] == "signal SIGTERM"
+    assert summary["episodes"] == 1 and summary["stopped_by"] == f"signal {sig.name}"
     ep = R.read_episode(final)
-    assert ep.complete and ep.meta["end_reason"] == "signal SIGTERM" and len(ep) >= 10
+    assert ep.complete and ep.meta["end_reason"] == f"signal {sig.name}" and len(ep) >= 10
     assert not partial.exists()
 
 

@@ -49,10 +49,12 @@ from fomtool.robots.piper.driver import LeaderSniffer, PiperState, RobotLost
 from fomtool.robots.recording import (
     ACTION_TOPIC,
     FLUSH_EVERY_S,
+    PARTIAL,
     RATE_HZ,
     STATE_TOPIC,
     TICK_TOPIC,
     EpisodeWriter,
+    claim_episode,
     next_episode_path,
     ns,
 )
@@ -554,6 +556,16 @@ def record_episode(
 # A run of episodes
 
 
+SIGNAL_EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # 128 + the signal number, as shells do
+
+
+def exit_status(summary: dict[str, Any]) -> int:
+    """The exit status of a record-demo run: 130 / 143 when SIGINT / SIGTERM ended it (after
+    the clean finish of the episode), else 0."""
+    stopped = str(summary.get("stopped_by") or "")
+    return SIGNAL_EXIT_CODES.get(stopped.removeprefix("signal "), 0)
+
+
 def open_session(ws: Workspace, robot: str, task: str, active: str, passive: str,
                  distractors: int = 0) -> Session:  # fmt: skip
     if robot not in ROBOTS:
@@ -606,10 +618,12 @@ def record_demos(
         with Controls(keys) as controls:
             attempt = 0
             while len(rows) < episodes:
-                path = next_episode_path(folder)
+                # another recording on this folder may take the same number meanwhile:
+                # claiming it (O_EXCL) moves this one to the next free number
+                path, file = claim_episode(folder, next_episode_path(folder))
                 index = int(path.name.split(".")[0].removeprefix("episode_"))
                 row, outcome = _one_episode(
-                    session, ws, path, index, (task, active, passive, distractors),
+                    session, ws, (path, file), index, (task, active, passive, distractors),
                     (seed, index, attempt), max_seconds, controls,
                 )  # fmt: skip
                 if outcome.redo:
@@ -644,7 +658,7 @@ def record_demos(
 def _one_episode(
     session: Session,
     ws: Workspace,
-    path: Any,
+    claimed: tuple[Any, Any],
     index: int,
     what: tuple[str, str, str, int],
     episode_seed: tuple[int, int, int],
@@ -653,7 +667,13 @@ def _one_episode(
 ) -> tuple[dict[str, Any], EpisodeOutcome]:
     task, active, passive, distractors = what
     seed = episode_seed[0]
-    extra = session.begin(episode_seed)
+    path, file = claimed
+    try:
+        extra = session.begin(episode_seed)
+    except BaseException:  # give the claimed number back: no empty partial file stays
+        file.close()
+        path.with_name(path.name + PARTIAL).unlink(missing_ok=True)
+        raise
     meta = {
         "task": task,
         "active": active,
@@ -672,7 +692,7 @@ def _one_episode(
         "workspace": str(ws.root),
         **extra,
     }
-    writer = EpisodeWriter(path, meta, list(session.cameras))
+    writer = EpisodeWriter(path, meta, list(session.cameras), file)
     with bar(f"{task} episode {index}", total=round(max_seconds * RATE_HZ)) as b:
         try:
             outcome = record_episode(session, writer, max_seconds, controls,

@@ -22,22 +22,26 @@ file, whose completed chunks (flushed every second) the reader still reads.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
 import struct
+import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import zstandard
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError, RecordLengthLimitExceeded
+from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.summary import Summary
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from fomtool import __version__
@@ -149,13 +153,24 @@ class EpisodeWriter:
     to `path`, an incomplete one (ended by an error) keeps the `.partial` name. `discard()`
     deletes the file (a re-recorded episode). Never overwrites an existing file."""
 
-    def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str]):
+    def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str],
+                 file: BinaryIO | None = None):  # fmt: skip
+        """`file`: the `.partial` file `claim_episode` created (opened here when None)."""
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + PARTIAL)
         if self.path.exists():
+            if file is not None:
+                file.close()
             raise FomtoolError(f"{self.path} exists: record-demo never overwrites an episode")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.partial, "xb")  # noqa: SIM115 - closed by finish/discard
+        if file is None:
+            try:
+                file = open(self.partial, "xb")  # noqa: SIM115 - closed by finish/discard
+            except FileExistsError:
+                raise FomtoolError(
+                    f"{self.partial} exists: another recording holds this episode number"
+                ) from None
+        self._file = file
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
                               compression=CompressionType.ZSTD)  # fmt: skip
         self._writer.start(profile="", library=f"fomtool {__version__}")
@@ -226,6 +241,30 @@ class EpisodeWriter:
             self._closed = True
 
 
+def claim_episode(folder: Path, first: Path | None = None) -> tuple[Path, BinaryIO]:
+    """Take the first free episode number from `first` (default: `next_episode_path`) by
+    creating its `.partial` file exclusively (O_EXCL): two recordings on one folder that chose
+    the same number get different ones. Returns (final path, the open partial file)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    n = _episode_index(first or next_episode_path(folder)) or 0
+    for _ in range(100_000):
+        path = folder / f"episode_{n:06d}.mcap"
+        partial = path.with_name(path.name + PARTIAL)
+        try:
+            f = open(partial, "xb")  # noqa: SIM115 - handed to EpisodeWriter
+        except FileExistsError:  # another recording holds it
+            n += 1
+            continue
+        if path.exists():  # finished (renamed) by another recording meanwhile
+            f.close()
+            partial.unlink(missing_ok=True)
+            n += 1
+            continue
+        return path, f
+    raise FomtoolError(f"no free episode number in {folder}")
+
+
 def next_episode_path(folder: Path) -> Path:
     """The first free `episode_NNNNNN.mcap` after every episode already there (partial too)."""
     taken = [_episode_index(p) for p in Path(folder).glob(EPISODE_GLOB)]
@@ -253,47 +292,149 @@ class RawRecording:
     channels: dict[int, Channel]
     messages: dict[str, list[Message]]  # topic -> messages in file order
     metadata: dict[str, dict[str, str]]
-    finished: bool  # the footer was reached: the file has its summary
-    error: str | None  # why reading stopped early (a truncated file)
+    finished: bool  # footer, summary and closing magic are intact: the file was finished
+    error: str | None  # why reading stopped early (a file cut off before its summary)
+    damaged: list[str] = field(default_factory=list)  # unreadable parts of a finished file
+
+
+_READ_ERRORS = (McapError, ValueError, struct.error, zstandard.ZstdError, MemoryError, EOFError)
+FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary start, summary offset start, summary CRC
+
+
+def describe_read_error(e: BaseException) -> str:
+    """What a reading error means for the file, in words (no exception class names)."""
+    if isinstance(e, EndOfFile | struct.error | EOFError):
+        return "the file ends in the middle of a record (cut off)"
+    if isinstance(e, CRCValidationError):
+        return "a checksum does not match (damaged data)"
+    if isinstance(e, zstandard.ZstdError):
+        return "a compressed chunk does not decompress (damaged data)"
+    if isinstance(e, InvalidMagic):
+        return "it does not start like an MCAP file"
+    if isinstance(e, RecordLengthLimitExceeded | MemoryError):
+        return "a record claims an impossible length (damaged data)"
+    text = str(e).strip()
+    return f"unreadable record ({text})" if text else "unreadable record (damaged data)"
+
+
+def check_end(f: io.BufferedIOBase) -> tuple[Summary | None, str | None]:
+    """(summary, problem) of a finished MCAP file: the closing magic, the footer, the summary
+    CRC the footer holds and the summary's records. problem is None when all are intact."""
+    size = f.seek(0, io.SEEK_END)
+    if size < 2 * len(MCAP0_MAGIC) + FOOTER_BYTES:
+        return None, "the file is too short for a finished MCAP file"
+    f.seek(size - len(MCAP0_MAGIC) - FOOTER_BYTES)
+    tail = f.read(FOOTER_BYTES + len(MCAP0_MAGIC))
+    if tail[FOOTER_BYTES:] != MCAP0_MAGIC:
+        return None, "the closing magic bytes are missing or wrong (the file was cut off)"
+    opcode, length, summary_start, _, summary_crc = struct.unpack("<BQQQI", tail[:FOOTER_BYTES])
+    footer_at = size - len(MCAP0_MAGIC) - FOOTER_BYTES
+    if opcode != 0x02 or length != 20 or not 0 <= summary_start <= footer_at:
+        return None, "the footer record is damaged"
+    if summary_start == 0:
+        return None, "the file has no summary"
+    if summary_crc:
+        f.seek(summary_start)
+        covered = f.read(footer_at + 1 + 8 + 16 - summary_start)  # up to the CRC field
+        if zlib.crc32(covered) != summary_crc:
+            return None, "the summary's checksum does not match (damaged summary)"
+    try:
+        f.seek(0)
+        summary = make_reader(f).get_summary()
+    except _READ_ERRORS as e:
+        return None, f"the summary is unreadable: {describe_read_error(e)}"
+    return summary, None
+
+
+def _chunk_records(f: io.BufferedIOBase, offset: int, length: int) -> list[Any]:
+    """The records of the one chunk at `offset`, CRC-checked; raises what reading raises."""
+    f.seek(offset)
+    reader = StreamReader(io.BytesIO(f.read(length)), skip_magic=True, validate_crcs=True)
+    out = []
+    try:
+        for record in reader.records:
+            out.append(record)
+    except EndOfFile:  # the end of the chunk's bytes
+        if not out:
+            raise
+    return out
+
+
+def _read_indexed(f: io.BufferedIOBase, summary: Summary) -> tuple[list[Any], list[str]]:
+    """Every record of a finished file through its summary (metadata and chunks one by one),
+    skipping chunks that do not read: (records in file order, what was damaged)."""
+    records: list[Any] = []
+    damaged: list[str] = []
+    for mi in summary.metadata_indexes:
+        try:
+            records += [(mi.offset, r) for r in _chunk_records(f, mi.offset, mi.length)]
+        except _READ_ERRORS as e:
+            damaged.append(f"metadata {mi.name!r}: {describe_read_error(e)}")
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    for k, ci in enumerate(chunks):
+        try:
+            got = _chunk_records(f, ci.chunk_start_offset, ci.chunk_length)
+        except _READ_ERRORS as e:
+            t0, t1 = ci.message_start_time / 1e9, ci.message_end_time / 1e9
+            damaged.append(f"chunk {k + 1} of {len(chunks)} ({t0:.1f}-{t1:.1f} s) skipped: "
+                           f"{describe_read_error(e)}")  # fmt: skip
+            continue
+        records += [(ci.chunk_start_offset, r) for r in got]
+    records.sort(key=lambda item: item[0])  # stable: keeps each chunk's own order
+    return [*summary.schemas.values(), *summary.channels.values(),
+            *(r for _, r in records)], damaged  # fmt: skip
 
 
 def read_mcap(path: Path) -> RawRecording:
     """Read a whole MCAP file, or as much of it as is intact: a file cut off by a crash yields
-    every record up to its last complete chunk."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages: dict[str, list[Message]] = {}
-    metadata: dict[str, dict[str, str]] = {}
-    finished, error = False, None
+    every record up to its last complete chunk (`error` says where it stops); a finished file
+    with a damaged chunk yields every other chunk, read through its chunk index, and names the
+    damage in `damaged`, as it does a damaged footer or summary."""
     try:
         f = open(path, "rb")  # noqa: SIM115
     except OSError as e:
         raise FomtoolError(f"cannot read {path}: {e.strerror}") from None
     with f:
+        records: list[Any] = []
+        footer_seen, error = False, None
         try:
             for record in StreamReader(f, validate_crcs=True).records:
-                if isinstance(record, Message):
-                    ch = channels.get(record.channel_id)
-                    if ch is not None:
-                        messages.setdefault(ch.topic, []).append(record)
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Metadata):
-                    metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Footer):
-                    finished = True
-        except (McapError, ValueError, struct.error, zstandard.ZstdError, MemoryError) as e:
-            # a crash cut the file: keep every record before the damaged one
-            if not channels and not metadata:
-                raise FomtoolError(f"{path} is not a readable MCAP file ({_why(e)})") from None
-            error = _why(e)
-    return RawRecording(schemas, channels, messages, metadata, finished, error)
+                records.append(record)
+                footer_seen |= isinstance(record, Footer)
+        except _READ_ERRORS as e:
+            error = describe_read_error(e)
+        summary, end_problem = check_end(f)
+        damaged: list[str] = []
+        if error is not None and not footer_seen and summary is not None:
+            records, damaged = _read_indexed(f, summary)  # damage inside a finished file
+        elif footer_seen and end_problem is not None:
+            damaged.append(end_problem)  # the data is all there, its end is not
+    raw = _collect(records)
+    if not raw.channels and not raw.metadata:
+        raise FomtoolError(f"{path} is not a readable MCAP file ({error or end_problem})")
+    raw.finished = summary is not None and end_problem is None
+    raw.error = error if (error is not None and not footer_seen and summary is None) else None
+    raw.damaged = damaged
+    return raw
 
 
-def _why(e: BaseException) -> str:
-    return f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+def _collect(records: list[Any]) -> RawRecording:
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: dict[str, list[Message]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    for record in records:
+        if isinstance(record, Message):
+            ch = channels.get(record.channel_id)
+            if ch is not None:
+                messages.setdefault(ch.topic, []).append(record)
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+    return RawRecording(schemas, channels, messages, metadata, False, None)
 
 
 class _Images(Mapping[str, np.ndarray]):
@@ -336,7 +477,7 @@ class Episode:
     meta: dict[str, Any]
     complete: bool
     finished: bool  # the file has its MCAP summary (not cut off)
-    read_error: str | None
+    read_error: str | None  # where a file cut off (interrupted) stops
     cameras: tuple[str, ...]
     ticks: np.ndarray  # (T,) tick index of each aligned sample
     times: np.ndarray  # (T,) scheduled time (s)
@@ -347,6 +488,7 @@ class Episode:
     action_gripper: np.ndarray  # (T,)
     tick_records: list[dict[str, Any]]  # every /tick message
     topic_counts: dict[str, int]
+    damaged: list[str] = field(default_factory=list)  # damage found in a finished file
     _jpeg: dict[str, list[bytes]] = field(default_factory=dict, repr=False)
     _can: list[Message] = field(default_factory=list, repr=False)
 
@@ -415,7 +557,7 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
     meta = _meta_values(raw.metadata["episode"])
     end = _meta_values(raw.metadata.get("episode_end", {}))
     meta.update(end)
-    complete = bool(end.get("complete")) and raw.finished
+    complete = bool(end.get("complete")) and raw.finished and not raw.damaged
     meta["complete"] = complete
     cameras = tuple(meta.get("camera_names") or [
         t.removeprefix("/cam/") for t in raw.messages if t.startswith("/cam/")])  # fmt: skip
@@ -457,6 +599,7 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
         action_gripper=np.array(col(actions, "gripper_m", math.nan), dtype=np.float64),
         tick_records=ticks_json,
         topic_counts={t: len(v) for t, v in raw.messages.items()},
+        damaged=raw.damaged,
         _jpeg={c: [images[c][k] for k in aligned] for c in cameras},
         _can=raw.messages.get(CAN_TOPIC, []),
     )
@@ -490,6 +633,15 @@ def iter_samples(folder: str | os.PathLike[str], complete_only: bool = False) ->
 # Summaries: `fomtool demos info|validate`
 
 
+def episode_end(ep: Episode) -> str | None:
+    """How the episode ended: its end reason, or "damaged" / "interrupted"."""
+    if ep.damaged:
+        return "damaged"
+    if not ep.finished:
+        return "interrupted"
+    return ep.meta.get("end_reason")
+
+
 def episode_row(ep: Episode) -> dict[str, Any]:
     m = ep.meta
     return {
@@ -502,39 +654,67 @@ def episode_row(ep: Episode) -> dict[str, Any]:
         "passive": m.get("passive"),
         "setting": m.get("setting"),
         "robot": m.get("robot"),
-        "end": m.get("end_reason", "interrupted" if not ep.finished else None),
+        "end": episode_end(ep),
         "can_frames": ep.topic_counts.get(CAN_TOPIC, 0),
         "overruns": sum(1 for t in ep.tick_records if t.get("overrun")),
     }
 
 
+def _unreadable_row(path: Path, error: FomtoolError) -> dict[str, Any]:
+    return {"episode": path.name, "complete": False, "ticks": 0, "duration_s": 0.0,
+            "success": None, "end": "unreadable", "error": str(error)}  # fmt: skip
+
+
 def demos_info(folder: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """(summary, one row per episode) of a demos folder."""
+    """(summary, one row per episode file) of a demos folder. The totals count complete
+    episodes only; partial (interrupted, damaged, ended by an error) ones are summed apart,
+    and files that cannot be read are listed under `unreadable`."""
     rows, topics = [], {}
-    for ep in iter_episodes(folder):
+    for path in episode_paths(folder):
+        try:
+            ep = read_episode(path)
+        except FomtoolError as e:
+            rows.append(_unreadable_row(path, e))
+            continue
         rows.append(episode_row(ep))
-        for t, n in ep.topic_counts.items():
-            topics[t] = topics.get(t, 0) + n
+        if ep.complete:
+            for t, n in ep.topic_counts.items():
+                topics[t] = topics.get(t, 0) + n
     if not rows:
         raise FomtoolError(f"no episodes in {folder} (record some with `fomtool record-demo`)")
-    successes = [r["success"] for r in rows if r["success"] is not None]
+    done = [r for r in rows if r["complete"]]
+    partial = [r for r in rows if not r["complete"] and r["end"] != "unreadable"]
+    successes = [r["success"] for r in done if r["success"] is not None]
     summary = {
         "folder": str(folder),
-        "episodes": len(rows),
-        "complete": sum(r["complete"] for r in rows),
-        "ticks": sum(r["ticks"] for r in rows),
-        "duration_s": round(sum(r["duration_s"] for r in rows), 2),
+        "episodes": len(done),
+        "complete": len(done),
+        "ticks": sum(r["ticks"] for r in done),
+        "duration_s": round(sum(r["duration_s"] for r in done), 2),
         "success_rate": round(sum(successes) / len(successes), 3) if successes else None,
         "topics": topics,
-    }
+        "partial": {"episodes": len(partial), "ticks": sum(r["ticks"] for r in partial),
+                    "duration_s": round(sum(r["duration_s"] for r in partial), 2)},
+        "unreadable": [r["episode"] for r in rows if r["end"] == "unreadable"],
+    }  # fmt: skip
     return summary, rows
+
+
+PRUNE_HINT = "remove it, or run `fomtool demos validate --prune`"
+
+
+def is_orphan(ep: Episode) -> bool:
+    """A partial file that holds no tick (the recording died before its first chunk)."""
+    return ep.path.name.endswith(PARTIAL) and not ep.tick_records
 
 
 def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
     """Timing, counts and completeness of one episode: a row with `problems` (empty = valid)."""
-    problems: list[str] = []
-    if not ep.finished:
-        problems.append(f"incomplete: interrupted, read up to its last complete chunk"
+    problems: list[str] = [f"damaged: {d}" for d in ep.damaged]
+    if ep.damaged:
+        pass  # damage says more than "incomplete"
+    elif not ep.finished:
+        problems.append(f"incomplete: interrupted; read up to its last complete chunk"
                         f" ({ep.read_error or 'no summary'})")  # fmt: skip
     elif not ep.complete:
         problems.append(f"incomplete: ended by {ep.meta.get('end_reason', 'an error')}")
@@ -543,13 +723,15 @@ def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
     sched = np.array([t["scheduled_s"] for t in ep.tick_records], dtype=np.float64)
     actual = np.array([t["actual_s"] for t in ep.tick_records], dtype=np.float64)
     if len(idx) == 0:
-        problems.append("no ticks recorded")
+        orphan = f": an orphan partial file; {PRUNE_HINT}" if is_orphan(ep) else ""
+        problems.append(f"no ticks recorded{orphan}")
     else:
         if np.any(np.diff(idx) <= 0):
             problems.append("tick indices do not increase")
         gaps = int((idx.max() - idx.min() + 1) - len(idx))
         if gaps:
-            problems.append(f"{gaps} ticks missing (the loop fell more than a period behind)")
+            why = "in the damaged part" if ep.damaged else "the loop fell more than a period behind"
+            problems.append(f"{gaps} ticks missing ({why})")
         off_grid = np.abs(sched - idx * period).max()
         if off_grid > 1e-6:
             problems.append(f"scheduled tick times off the {1 / period:g} Hz grid by "
@@ -561,7 +743,7 @@ def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
             problems.append(f"{topic}: {n} messages for {len(idx)} ticks")
     if len(ep) and not (np.isfinite(ep.joints).all() and np.isfinite(ep.action_joints).all()):
         problems.append("state or action holds missing values")
-    if ep.topic_counts.get(CAN_TOPIC, 0) == 0:
+    if ep.topic_counts.get(CAN_TOPIC, 0) == 0 and len(idx):
         problems.append("no raw CAN frames")
     lag = actual - sched if len(idx) else np.zeros(0)
     row = episode_row(ep)
@@ -578,18 +760,30 @@ def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
     return row
 
 
-def validate_demos(folder: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    rows = []
+def validate_demos(
+    folder: str | os.PathLike[str], prune: bool = False
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Validate every episode file of a folder; prune=True deletes orphan partial files (no
+    tick recorded) instead of reporting them."""
+    rows, pruned = [], []
     for p in episode_paths(folder):
         try:
-            rows.append(validate_episode(read_episode(p)))
+            ep = read_episode(p)
         except FomtoolError as e:
             rows.append({"episode": p.name, "complete": False, "problems": [str(e)]})
-    if not rows:
+            continue
+        if prune and is_orphan(ep):
+            p.unlink(missing_ok=True)
+            pruned.append(p.name)
+            continue
+        rows.append(validate_episode(ep))
+    if not rows and not pruned:
         raise FomtoolError(f"no episodes in {folder} (record some with `fomtool record-demo`)")
     bad = [r["episode"] for r in rows if r["problems"]]
     summary = {"folder": str(folder), "episodes": len(rows), "valid": len(rows) - len(bad),
                "invalid": bad}  # fmt: skip
+    if prune:
+        summary["pruned"] = pruned
     return summary, rows
 
 
@@ -614,23 +808,30 @@ def demo_folders(demos_root: Path, target: str | None) -> list[Path]:
 
 
 def demos_report(
-    folders: list[Path], validate: bool = False
+    folders: list[Path], validate: bool = False, prune: bool = False
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """`demos info` (validate False) or `demos validate` over several folders: a summary and
-    one row per episode (with its task folder)."""
+    """`demos info` (validate False) or `demos validate` (prune: delete orphan partial files)
+    over several folders: a summary and one row per episode (with its task folder)."""
     rows: list[dict[str, Any]] = []
     summaries = []
     for folder in folders:
-        summary, items = validate_demos(folder) if validate else demos_info(folder)
+        summary, items = validate_demos(folder, prune) if validate else demos_info(folder)
         summaries.append(summary)
         rows += [{"task": folder.name, **r} for r in items]
     if len(summaries) == 1:
         return summaries[0], rows
+    total: dict[str, Any] = {"folders": [str(f) for f in folders]}
     if validate:
         bad = [f"{r['task']}/{r['episode']}" for r in rows if r["problems"]]
-        return {"folders": [str(f) for f in folders], "episodes": len(rows),
-                "valid": len(rows) - len(bad), "invalid": bad}, rows  # fmt: skip
-    total = {"folders": [str(f) for f in folders], "episodes": len(rows)}
-    for key in ("complete", "ticks", "duration_s"):
+        total.update({"episodes": len(rows), "valid": len(rows) - len(bad), "invalid": bad})
+        if prune:
+            total["pruned"] = [f"{f.name}/{n}" for f, s in zip(folders, summaries, strict=True)
+                               for n in s["pruned"]]  # fmt: skip
+        return total, rows
+    for key in ("episodes", "complete", "ticks", "duration_s"):
         total[key] = round(sum(s[key] for s in summaries), 2)
+    total["partial"] = {k: round(sum(s["partial"][k] for s in summaries), 2)
+                        for k in ("episodes", "ticks", "duration_s")}  # fmt: skip
+    total["unreadable"] = [f"{f.name}/{n}" for f, s in zip(folders, summaries, strict=True)
+                           for n in s["unreadable"]]  # fmt: skip
     return total, rows
