@@ -848,8 +848,9 @@ def demos_info_cmd(
 
     ws = Workspace.open(workspace)
     summary, rows = demos_report(demo_folders(ws.root / "demos", target))
-    table = [{k: r[k] for k in ("task", "episode", "complete", "ticks", "duration_s", "success",
-                                "active", "end", "overruns")} for r in rows]  # fmt: skip
+    table = [{k: r.get(k) for k in ("task", "episode", "complete", "ticks", "duration_s",
+                                    "success", "active", "end", "overruns")}
+             for r in rows]  # fmt: skip
     finish("demos info", summary, json_out, quiet, rows=rows if json_out else table)
 
 
@@ -873,9 +874,11 @@ def demos_validate_cmd(
     ws = Workspace.open(workspace)
     summary, rows = demos_report(demo_folders(ws.root / "demos", target), validate=True,
                                  prune=prune)  # fmt: skip
-    table = [{k: (len(v) if k == "problems" else v) for k, v in r.items()
-              if k in ("task", "episode", "complete", "ticks", "rate_hz", "lag_max_ms",
-                       "problems")} for r in rows]  # fmt: skip
+    several = len({r["task"] for r in rows}) > 1
+    table = [{"episode": f"{r['task']}/{r['episode']}" if several else r["episode"],
+              "ok": not r["problems"], "ticks": r.get("ticks"), "rate_hz": r.get("rate_hz"),
+              "lag_max_ms": r.get("lag_max_ms"), "problems": len(r["problems"])}
+             for r in rows]  # fmt: skip
     finish("demos validate", summary, json_out, quiet, rows=rows if json_out else table)
     if not (json_out or quiet):
         _print_problems(rows)

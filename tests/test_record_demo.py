@@ -390,3 +390,134 @@ def test_piper_missing_camera(tmp_path, cli):
     root2 = _piper_ws(tmp_path / "b", "sim", "sim")
     err = one_line_error(cli("record-demo", *TASK, "--robot", "piper", "-w", root2))
     assert "cameras.static is 'sim'" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# Damaged files, concurrent recordings, partial episodes in the summaries
+
+
+def _copy(ws: Path, tmp_path: Path, name: str = "episode_000000.mcap",
+          as_name: str | None = None) -> Path:  # fmt: skip
+    import shutil
+
+    folder = tmp_path / "demos" / "Collect_Can"
+    folder.mkdir(parents=True, exist_ok=True)
+    dst = folder / (as_name or name)
+    shutil.copy(Workspace.open(ws).demos_dir("Collect_Can") / name, dst)
+    return dst
+
+
+BARE_NAMES = ("Error", "EndOfFile", "Exception", "InvalidMagic")
+
+
+def test_finished_file_missing_its_last_bytes_fails_validation(ws, two_episodes, tmp_path):
+    path = _copy(ws, tmp_path)
+    path.write_bytes(path.read_bytes()[:-4])  # the closing magic cut short
+    ep = R.read_episode(path)
+    assert not ep.finished and not ep.complete
+    row = R.validate_episode(ep)
+    assert row["end"] == "damaged"
+    assert any("closing magic" in p for p in row["problems"]), row["problems"]
+    summary, _ = R.validate_demos(path.parent)
+    assert summary["invalid"] == [path.name]
+    assert not any(n in p for p in row["problems"] for n in BARE_NAMES)
+
+
+def test_flipped_bit_in_a_chunk_skips_that_chunk_only(ws, two_episodes, tmp_path):
+    from mcap.reader import make_reader
+
+    path = _copy(ws, tmp_path)
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)  # fmt: skip
+    assert len(chunks) == 3  # 2.5 s, a chunk per second
+    data = bytearray(path.read_bytes())
+    c = chunks[1]
+    data[c.chunk_start_offset + c.chunk_length // 2] ^= 0x10  # one bit, mid-chunk
+    path.write_bytes(bytes(data))
+    ep = R.read_episode(path)
+    assert ep.finished and not ep.complete
+    assert len(ep.damaged) == 1 and ep.damaged[0].startswith("chunk 2 of 3")
+    assert ep.ticks[0] == 0 and ep.ticks[-1] == 24  # what comes after the bad chunk is there
+    assert 5 <= len(ep) <= 20
+    row = R.validate_episode(ep)
+    assert row["end"] == "damaged"
+    assert any(p.startswith("damaged: chunk 2 of 3") for p in row["problems"])
+    assert not any("interrupted" in p for p in row["problems"])
+    assert not any(n in p for p in row["problems"] for n in BARE_NAMES)
+
+
+def test_second_recording_takes_the_next_number_when_its_choice_was_taken(ws, cli,
+                                                                          monkeypatch):
+    """Two record-demo runs on one folder: the other run created the .partial of the number
+    this one chose, between the choice and the file."""
+    import fomtool.robots.record as rec
+
+    folder = Workspace.open(ws).demos_dir("Collect_Can")
+    chosen = R.next_episode_path(folder)
+    n = int(chosen.name[8:14])
+    theirs = chosen.with_name(chosen.name + ".partial")
+    theirs.write_bytes(b"")  # the other run's claim
+    monkeypatch.setattr(rec, "next_episode_path", lambda f: chosen)
+    try:
+        r = cli("record-demo", *TASK, "--robot", "sim", "--max-seconds", "0.3", "-w", ws,
+                "--json")  # fmt: skip
+        assert r.exit_code == 0, r.stderr
+        mine = folder / f"episode_{n + 1:06d}.mcap"
+        assert json.loads(r.stdout)["items"][0]["episode"] == mine.name
+        assert R.read_episode(mine).complete and theirs.read_bytes() == b""
+    finally:
+        theirs.unlink(missing_ok=True)
+        (folder / f"episode_{n + 1:06d}.mcap").unlink(missing_ok=True)
+
+
+def test_demos_info_keeps_partials_apart_and_lists_unreadable_files(ws, two_episodes, tmp_path,
+                                                                    cli):  # fmt: skip
+    done = _copy(ws, tmp_path)
+    part = _copy(ws, tmp_path, "episode_000001.mcap", "episode_000001.mcap.partial")
+    data = part.read_bytes()
+    part.write_bytes(data[: len(data) * 2 // 3])  # killed mid-recording
+    (done.parent / "episode_000002.mcap").write_bytes(b"not an mcap file at all")
+    summary, rows = R.demos_info(done.parent)
+    assert [r["episode"] for r in rows] == [done.name, part.name, "episode_000002.mcap"]
+    assert summary["episodes"] == 1 and summary["ticks"] == 25  # complete ones only
+    assert summary["partial"]["episodes"] == 1 and 0 < summary["partial"]["ticks"] < 25
+    assert summary["unreadable"] == ["episode_000002.mcap"]
+    assert rows[2]["end"] == "unreadable" and "not a readable MCAP file" in rows[2]["error"]
+    assert rows[1]["end"] == "interrupted"
+    r = cli("demos", "info", str(done.parent), "-w", ws, "--json")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["unreadable"] == ["episode_000002.mcap"]
+
+
+def test_validate_problems_read_at_80_columns(ws, two_episodes, tmp_path, cli):
+    done = _copy(ws, tmp_path)
+    part = _copy(ws, tmp_path, "episode_000001.mcap", "episode_000001.mcap.partial")
+    data = part.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    r = cli("demos", "validate", str(done.parent), "-w", ws)
+    assert r.exit_code == 1
+    lines = r.stdout.splitlines()
+    assert max(len(line) for line in lines) <= 80
+    # the problem is one readable sentence, not slivers of a narrow table cell
+    text = " ".join(line.strip() for line in lines)
+    assert "interrupted; read up to its last complete chunk" in text, r.stdout
+    assert "episode_000001.mcap.partial" in r.stdout  # names are not cut either
+    assert not any(n in r.stdout for n in BARE_NAMES)
+
+
+def test_orphan_partial_gets_advice_and_prune_removes_it(tmp_path, cli):
+    ws = Workspace.create(tmp_path / "ws")
+    folder = ws.demos_dir("Collect_Can")
+    writer = R.EpisodeWriter(folder / "episode_000000.mcap", {"task": "Collect_Can"},
+                             ["static"])  # fmt: skip
+    writer.abandon()  # died before its first tick
+    (folder / "episode_000001.mcap.partial").write_bytes(b"")  # claimed, never written
+    summary, rows = R.validate_demos(folder)
+    assert summary["invalid"] == ["episode_000000.mcap.partial", "episode_000001.mcap.partial"]
+    for row in rows:
+        assert any("demos validate --prune" in p for p in row["problems"]), row["problems"]
+    r = cli("demos", "validate", "Collect_Can", "--prune", "-w", ws.root, "--json")
+    out = json.loads(r.stdout)
+    assert out["pruned"] == ["episode_000000.mcap.partial", "episode_000001.mcap.partial"]
+    assert not list(folder.glob("episode_*"))

@@ -304,7 +304,7 @@ FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary start, summary offset start
 def describe_read_error(e: BaseException) -> str:
     """What a reading error means for the file, in words (no exception class names)."""
     if isinstance(e, EndOfFile | struct.error | EOFError):
-        return "the file ends in the middle of a record (cut off)"
+        return "the file ends in the middle of a record: it was cut off"
     if isinstance(e, CRCValidationError):
         return "a checksum does not match (damaged data)"
     if isinstance(e, zstandard.ZstdError):
@@ -767,6 +767,14 @@ def validate_demos(
     tick recorded) instead of reporting them."""
     rows, pruned = [], []
     for p in episode_paths(folder):
+        if p.name.endswith(PARTIAL) and p.stat().st_size == 0:  # claimed, never written
+            if prune:
+                p.unlink(missing_ok=True)
+                pruned.append(p.name)
+            else:
+                rows.append({"episode": p.name, "complete": False, "ticks": 0,
+                             "problems": [f"empty: an orphan partial file; {PRUNE_HINT}"]})
+            continue
         try:
             ep = read_episode(p)
         except FomtoolError as e:
