@@ -99,6 +99,11 @@ def test_two_episodes_read_back(ws, two_episodes):
         img = s.images["wrist"]
         assert img.shape == (336, 336, 3) and img.dtype == np.uint8 and img.std() > 5
         assert np.isfinite(ep.end_pose).all()
+        # end pose and joints of one state describe the same instant (the flange FK)
+        from fomtool.sim.arm import piper_fk
+
+        fk_mm = np.array([piper_fk(q)[0] for q in ep.joints])
+        assert np.abs(ep.end_pose[:, :3] * 1000 - fk_mm).max() < 0.01  # was 0.57 mm
 
 
 def test_iter_samples_and_demos_cli(ws, two_episodes, cli):

@@ -162,7 +162,9 @@ class SimPiper:
     ) -> None:
         """A new episode: the arm at rest at q, sim time 0, a fresh follower controller.
         teleop_follower: the arm's state in leader/follower mode (role follower, motors
-        enabled by its firmware), so a leader arm's control frames move it at once."""
+        enabled by its firmware), so a leader arm's control frames move it at once. Without
+        it the motors are off, as after power-up, yet the arm holds q until the first power
+        cut (disable, reset) lets it sink: a real arm would start folded at rest."""
         if self._live:
             raise RuntimeError("stop() the live follower before reset()")
         self.arm.reset(q, gripper_m)
