@@ -812,7 +812,8 @@ def record_demo_cmd(
     Both cameras (JPEG), follower state, the leader's action, raw CAN frames and a tick topic,
     with episode metadata. --robot sim runs headless in simulated time with a scripted
     leader arm and randomised placements (needs `fomtool sim world`). In a terminal: n or
-    Enter ends an episode, r re-records it, q stops; Ctrl-C ends the episode cleanly.
+    Enter ends an episode, r re-records it, q stops; Ctrl-C (SIGINT) or SIGTERM ends the
+    episode cleanly and stops with exit status 130 or 143.
     """
     from fomtool.robots.record import exit_status, record_demos
 
