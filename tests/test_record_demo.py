@@ -518,11 +518,19 @@ def test_orphan_partial_gets_advice_and_prune_removes_it(tmp_path, cli):
                              ["static"])  # fmt: skip
     writer.abandon()  # died before its first tick
     (folder / "episode_000001.mcap.partial").write_bytes(b"")  # claimed, never written
+    (folder / "episode_000002.mcap.partial").write_bytes(b"")  # a recording starting now
+    summary, rows = R.validate_demos(folder, prune=True)
+    assert summary["pruned"] == [] and len(rows) == 3  # nothing stale yet: none is pruned
+    old = time.time() - 2 * R.ORPHAN_AFTER_S
+    for name in ("episode_000000.mcap.partial", "episode_000001.mcap.partial"):
+        os.utime(folder / name, (old, old))
     summary, rows = R.validate_demos(folder)
-    assert summary["invalid"] == ["episode_000000.mcap.partial", "episode_000001.mcap.partial"]
+    rows = rows[:2]
+    assert summary["invalid"] == ["episode_000000.mcap.partial", "episode_000001.mcap.partial",
+                                  "episode_000002.mcap.partial"]  # fmt: skip
     for row in rows:
         assert any("demos validate --prune" in p for p in row["problems"]), row["problems"]
     r = cli("demos", "validate", "Collect_Can", "--prune", "-w", ws.root, "--json")
     out = json.loads(r.stdout)
     assert out["pruned"] == ["episode_000000.mcap.partial", "episode_000001.mcap.partial"]
-    assert not list(folder.glob("episode_*"))
+    assert [p.name for p in folder.glob("episode_*")] == ["episode_000002.mcap.partial"]

@@ -86,8 +86,14 @@ def test_targets_clamped_at_the_limits(live):
     sent = driver.send_joint_targets(wild)
     q0 = np.array(driver.state().joints_rad)
     assert np.abs(sent - q0).max() <= driver.max_step_rad + 1e-9  # step cap
-    drive(driver, wild, 3.0)
     lo, hi = np.asarray(P.JOINT_LIMITS_RAD).T
+    end = time.monotonic() + 10.0  # a bounded wait: a loaded machine slows the live loop
+    while time.monotonic() < end:
+        drive(driver, wild, 0.2)
+        q = arm.joint_positions()
+        if abs(q[0] - hi[0]) < 0.01 and abs(q[2] - hi[2]) < 0.01:
+            break
+    drive(driver, wild, 0.3)
     q = arm.joint_positions()
     assert np.all(q >= lo - 0.02) and np.all(q <= hi + 0.02)
     # the joints that can get there end at their limit, and the follower never had to refuse

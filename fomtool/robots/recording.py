@@ -701,11 +701,21 @@ def demos_info(folder: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dic
 
 
 PRUNE_HINT = "remove it, or run `fomtool demos validate --prune`"
+# A recording that is still running writes its partial file at least every FLUSH_EVERY_S;
+# one untouched this long is not being written (what --prune may delete).
+ORPHAN_AFTER_S = 60.0
+
+
+def _stale(path: Path) -> bool:
+    import time
+
+    return time.time() - path.stat().st_mtime > ORPHAN_AFTER_S
 
 
 def is_orphan(ep: Episode) -> bool:
-    """A partial file that holds no tick (the recording died before its first chunk)."""
-    return ep.path.name.endswith(PARTIAL) and not ep.tick_records
+    """A partial file that holds no tick and is not being written: the recording died before
+    its first chunk."""
+    return ep.path.name.endswith(PARTIAL) and not ep.tick_records and _stale(ep.path)
 
 
 def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
@@ -764,10 +774,10 @@ def validate_demos(
     folder: str | os.PathLike[str], prune: bool = False
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Validate every episode file of a folder; prune=True deletes orphan partial files (no
-    tick recorded) instead of reporting them."""
+    tick recorded, untouched for ORPHAN_AFTER_S) instead of reporting them."""
     rows, pruned = [], []
     for p in episode_paths(folder):
-        if p.name.endswith(PARTIAL) and p.stat().st_size == 0:  # claimed, never written
+        if p.name.endswith(PARTIAL) and p.stat().st_size == 0 and _stale(p):  # never written
             if prune:
                 p.unlink(missing_ok=True)
                 pruned.append(p.name)

@@ -114,15 +114,20 @@ class JointLimiter:
         self.v[:] = 0.0
 
     def step(self, target: np.ndarray, dt: float, speed_fraction: float) -> np.ndarray:
-        e = target - self.q
-        v_lim = self.max_speed * min(max(speed_fraction, 0.0), 1.0)
-        a = np.maximum(self.max_acc, 1e-9)
-        # the speed from which the joint can still stop at the target, capped by the limit
-        # and by what reaches the target in this step
-        v_goal = np.sign(e) * np.minimum.reduce([v_lim, np.sqrt(2 * a * np.abs(e)),
-                                                 np.abs(e) / dt])  # fmt: skip
-        self.v = np.clip(v_goal, self.v - a * dt, self.v + a * dt)
-        self.q = self.q + self.v * dt
+        # plain floats: six joints cost less this way than a dozen small numpy calls, and this
+        # runs 200 times a second beside the physics
+        frac = min(max(speed_fraction, 0.0), 1.0)
+        q, v = self.q.tolist(), self.v.tolist()
+        for j, (t, v_max, a) in enumerate(zip(target.tolist(), self.max_speed.tolist(),
+                                              self.max_acc.tolist(), strict=True)):  # fmt: skip
+            e = t - q[j]
+            a = max(a, 1e-9)
+            # the speed from which the joint can still stop at the target, capped by the
+            # limit and by what reaches the target in this step
+            v_goal = math.copysign(min(v_max * frac, math.sqrt(2 * a * abs(e)), abs(e) / dt), e)
+            v[j] = min(max(v_goal, v[j] - a * dt), v[j] + a * dt)
+            q[j] += v[j] * dt
+        self.q, self.v = np.array(q), np.array(v)
         return self.q.copy()
 
 
@@ -235,11 +240,11 @@ class PiperFollower:
 
     def tick(self) -> None:
         """Advance the plant by one period and send one feedback group."""
-        q_meas = np.asarray(self.plant.joint_positions(), dtype=float)
         if all(self.motors_enabled) and not self.estopped:
             ref = self.limiter.step(self.joint_target, self.period, self.speed_percent / 100)
         else:  # unpowered joints go where gravity takes them; powered ones hold
             powered = self._joint_power if self._joint_power is not None else [True] * 6
+            q_meas = np.asarray(self.plant.joint_positions(), dtype=float)
             hold = np.where(powered, self.limiter.q, q_meas)
             self.limiter.hold(hold)
             ref = hold
