@@ -78,13 +78,22 @@ def test_enable_and_move(live):
 def test_targets_clamped_at_the_limits(live):
     driver, sim, arm = live
     driver.enable()
-    driver.set_mode_can_joint()
+    # J1 travels 150 deg: the arm brakes onto every target, so a target at most max_step_rad
+    # ahead moves it at sqrt(2 x 5 rad/s^2 x max_step_rad), 1.4 rad/s with 0.2 rad
+    driver.max_step_rad = 0.2
+    driver.set_mode_can_joint(speed_percent=100)
     wild = np.array([3.5, 3.6, 0.5, -2.5, 2.0, 9.0])  # every joint beyond its range
     sent = driver.send_joint_targets(wild)
     q0 = np.array(driver.state().joints_rad)
     assert np.abs(sent - q0).max() <= driver.max_step_rad + 1e-9  # step cap
-    drive(driver, wild, 3.0)
     lo, hi = np.asarray(P.JOINT_LIMITS_RAD).T
+    end = time.monotonic() + 10.0  # a bounded wait: a loaded machine slows the live loop
+    while time.monotonic() < end:
+        drive(driver, wild, 0.2)
+        q = arm.joint_positions()
+        if abs(q[0] - hi[0]) < 0.01 and abs(q[2] - hi[2]) < 0.01:
+            break
+    drive(driver, wild, 0.3)
     q = arm.joint_positions()
     assert np.all(q >= lo - 0.02) and np.all(q <= hi + 0.02)
     # the joints that can get there end at their limit, and the follower never had to refuse
@@ -209,3 +218,8 @@ def test_demonstrator_does_the_task(world, task_name, active, passive):
         np.testing.assert_allclose(action.joints_rad, np.clip(keyframe, *np.asarray(
             P.JOINT_LIMITS_RAD).T), atol=2e-5)  # fmt: skip
     assert [name for name, _ in leader.phases][0] == "approach"
+    # the demonstration stays within the arm's joint speed limit (3 rad/s), with margin
+    from fomtool.sim.demonstrator import LIMIT_SHARE
+
+    keys = np.array([keyframe for keyframe, _ in actions])
+    assert np.abs(np.diff(keys, axis=0)).max() * 10 <= 3.0 * LIMIT_SHARE * 1.05

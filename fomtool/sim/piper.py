@@ -44,6 +44,9 @@ class MujocoPlant:
     def apply(self, joint_targets: np.ndarray, gripper_target: float) -> None:
         self.arm.set_joint_targets(joint_targets, gripper_target)
 
+    def set_power(self, joints: Sequence[bool], gripper: bool) -> None:
+        self.arm.set_power(joints, gripper)
+
     def step(self, dt: float) -> None:
         ts = self.arm.model.opt.timestep
         n = int((self._carry + dt) / ts + 1e-9)
@@ -54,11 +57,15 @@ class MujocoPlant:
     def joint_positions(self) -> np.ndarray:
         return self.arm.joint_positions()
 
+    def joint_velocities(self) -> np.ndarray:
+        return self.arm.data.qvel[self.arm.dof_adr].copy()
+
     def gripper(self) -> float:
         return self.arm.gripper_opening()
 
     def end_pose(self) -> Sequence[float]:
-        """The flange pose the real arm reports: x, y, z (m), rx, ry, rz (rad, 'sxyz')."""
+        """The flange pose the real arm reports: x, y, z (m), rx, ry, rz (rad, 'sxyz'), of the
+        joint positions after the last step (`Arm.step` refreshes the poses)."""
         xyz_mm, rpy_deg = self.arm.flange_pose()
         return (*(xyz_mm / 1000.0), *np.radians(rpy_deg))
 
@@ -155,7 +162,9 @@ class SimPiper:
     ) -> None:
         """A new episode: the arm at rest at q, sim time 0, a fresh follower controller.
         teleop_follower: the arm's state in leader/follower mode (role follower, motors
-        enabled by its firmware), so a leader arm's control frames move it at once."""
+        enabled by its firmware), so a leader arm's control frames move it at once. Without
+        it the motors are off, as after power-up, yet the arm holds q until the first power
+        cut (disable, reset) lets it sink: a real arm would start folded at rest."""
         if self._live:
             raise RuntimeError("stop() the live follower before reset()")
         self.arm.reset(q, gripper_m)
