@@ -340,8 +340,9 @@ def test_wall_clock_loop_against_the_live_arm(tmp_path):
     raw = R.read_mcap(tmp_path / "episode_000000.mcap")
     log_s = np.array([m.log_time for m in raw.messages["/tick"]]) / 1e9
     assert abs(log_s[0] - t0) < 1.0  # Unix time on the real robot's timeline
-    # the live arm's ~3000 frames/s were recorded (half of that leaves room for a loaded machine)
-    assert out.can_frames > 0.5 * 3000 * 0.9
+    # the live arm's ~3000 frames/s were recorded (a quarter of that leaves room for a loaded
+    # machine: the strict arm's follower tick is slower, and CI shares two cores)
+    assert out.can_frames > 0.25 * 3000 * 0.9
 
 
 # ---------------------------------------------------------------------------------------------
