@@ -8,19 +8,24 @@ Conventions every subcommand follows:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
+import os
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
+import click
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from fomtool import __version__, progress
-from fomtool.errors import FomtoolError
+from fomtool.errors import FomtoolError, Terminated, error_line
 from fomtool.workspace import Workspace
 
 app = typer.Typer(
@@ -48,24 +53,53 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars 
 
 
 def command(group: typer.Typer, name: str, **kwargs: Any) -> Callable:
-    """Register a subcommand whose FomtoolError becomes one stderr line and exit status 1."""
+    """Register a subcommand whose every failure becomes one stderr line and exit status 1.
+
+    Ctrl-C exits 130 and SIGTERM 143, both through the stage's own interrupt handling.
+    FOMTOOL_DEBUG=1 lets the traceback through. Under torchrun only rank 0 prints: the
+    ranks agree on a failure (fomtool/distributed.py), so rank 0's line covers them all."""
 
     def decorate(fn: Callable) -> Callable:
         @functools.wraps(fn)
         def wrapper(*args: Any, **kw: Any) -> Any:
             progress.set_enabled(not (kw.get("quiet") or kw.get("json_out")))
             try:
-                return fn(*args, **kw)
-            except FomtoolError as e:
-                print(f"fomtool: error: {e}", file=sys.stderr)
+                with _sigterm_interrupts():
+                    return fn(*args, **kw)
+            except (typer.Exit, click.exceptions.ClickException, click.exceptions.Abort):
+                raise
+            except KeyboardInterrupt as e:
+                _fail("terminated" if isinstance(e, Terminated) else "interrupted")
+                raise typer.Exit(143 if isinstance(e, Terminated) else 130) from None
+            except Exception as e:  # noqa: BLE001 - every failure is one line
+                if os.environ.get("FOMTOOL_DEBUG") == "1":
+                    raise
+                _fail(f"error: {error_line(e)}")
                 raise typer.Exit(1) from None
-            except KeyboardInterrupt:
-                print("fomtool: interrupted", file=sys.stderr)
-                raise typer.Exit(130) from None
 
         return group.command(name, **kwargs)(wrapper)
 
     return decorate
+
+
+def _fail(line: str) -> None:
+    if int(os.environ.get("RANK", "0") or 0) == 0:
+        print(f"fomtool: {line}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    def on_term(signum: int, frame: Any) -> None:
+        raise Terminated
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def finish(
@@ -139,6 +173,9 @@ def init_cmd(
     quiet: QuietOpt = False,
 ) -> None:
     """Create a workspace: the directory and a fomtool.toml holding every default setting."""
+    env = os.environ.get("FOMTOOL_WORKSPACE")
+    if workspace is not None and ws_opt not in (Path("."), Path(env or ".")):
+        raise FomtoolError(f"give the workspace once: `init {workspace}` or `init -w {ws_opt}`")
     ws = Workspace.create(workspace or ws_opt)
     finish(
         "init",
@@ -604,7 +641,6 @@ def register_cmd(
     )  # fmt: skip
     ws = Workspace.open(workspace)
     totals, rows = register(ws, None if all_fos else fo, cfg, resume=resume)
-    import os
 
     if int(os.environ.get("RANK", "0") or 0) == 0:
         if not json_out:  # a count in the table; the ids are in --json

@@ -9,7 +9,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import datetime as dt
+import glob
 import json
+import math
 import os
 import re
 import shutil
@@ -39,7 +41,7 @@ DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
         "camera": "0",  # index, /dev/video path, video file, image folder, or "sim"
         "width": 1280,
         "height": 720,
-        "fps": 30,
+        "fps": 30.0,
         "fourcc": "MJPG",  # the D405 colour node wants "YUYV"
         "count": 60,
         "interval": 0.5,  # seconds between kept frames from a live camera
@@ -56,9 +58,27 @@ DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
         "wrist": "sim",
         "width": 640,
         "height": 480,
-        "fps": 30,
+        "fps": 30.0,
         "fourcc": "YUYV",
     },
+}
+
+# What a setting's value must satisfy beyond its type, said as the error says it.
+SETTING_RULES: dict[str, tuple[str, Any]] = {
+    "segmenter.image_size": (">= 0 (0: the checkpoint's own size)", lambda v: v >= 0),
+    "capture.camera": ("not empty", lambda v: v.strip() != ""),
+    "capture.width": (">= 1", lambda v: v >= 1),
+    "capture.height": (">= 1", lambda v: v >= 1),
+    "capture.fps": ("> 0", lambda v: math.isfinite(v) and v > 0),
+    "capture.count": (">= 1", lambda v: v >= 1),
+    "capture.interval": (">= 0", lambda v: math.isfinite(v) and v >= 0),
+    "capture.blur_threshold": (">= 0", lambda v: math.isfinite(v) and v >= 0),
+    "capture.duplicate_threshold": (">= 0", lambda v: math.isfinite(v) and v >= 0),
+    "robot.kind": ("sim or piper", lambda v: v in ("sim", "piper")),
+    "robot.can_channel": ("a CAN interface name, e.g. can0", lambda v: v.strip() != ""),
+    "cameras.width": (">= 1", lambda v: v >= 1),
+    "cameras.height": (">= 1", lambda v: v >= 1),
+    "cameras.fps": ("> 0", lambda v: math.isfinite(v) and v > 0),
 }
 
 
@@ -70,12 +90,53 @@ def now_iso() -> str:
 # Atomic writes: a reader sees the old file or the new one, never half of either.
 
 
+def umask() -> int:
+    """The process umask, read without changing it (os.umask can only set)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _temp_prefix(name: str) -> str:
+    # the pid says whose temporary it is: one of a dead process is stale (see _remove_stale)
+    return f".{name}.{os.getpid()}."
+
+
+def _remove_stale(parent: Path, name: str) -> None:
+    """Temporaries of `name` left by a killed run (SIGKILL, power loss): nobody will finish them."""
+    for tmp in parent.glob(f".{glob.escape(name)}.*.tmp"):
+        pid = tmp.name[len(name) + 2 :].split(".", 1)[0]
+        if pid.isdigit() and _alive(int(pid)):
+            continue
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    _remove_stale(path.parent, path.name)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_temp_prefix(path.name), suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o666 & ~umask())  # mkstemp's 0600 would ignore the umask
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -105,6 +166,22 @@ def read_json(path: Path, what: str = "file") -> Any:
         raise FomtoolError(f"{what} is not valid JSON: {path} ({e})") from None
 
 
+def check_writable(path: Path, what: str = "output folder") -> Path:
+    """Fail now, not after the work, when `path` (or the folder that would hold it) is
+    read-only: a probe file is created and removed (os.access is blind to root, mounts)."""
+    path = Path(path)
+    folder = next(p for p in (path, *path.parents) if p.exists() or p == Path(p.anchor or "."))
+    if not folder.is_dir():
+        raise FomtoolError(f"{what} {path}: {folder} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".fomtool-probe.", suffix=".tmp")
+    except OSError as e:
+        raise FomtoolError(f"{what} {path} cannot be written: {e.strerror}") from None
+    os.close(fd)
+    os.unlink(probe)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_dir(path: Path) -> Iterator[Path]:
     """Build a directory in a sibling temp dir; swap it in only if the block succeeds.
@@ -113,8 +190,10 @@ def atomic_dir(path: Path) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    _remove_stale(path.parent, path.name)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temp_prefix(path.name), suffix=".tmp"))
     try:
+        tmp.chmod(0o777 & ~umask())  # mkdtemp's 0700 would ignore the umask
         yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -195,6 +274,9 @@ def _merge_settings(user: dict[str, Any], source: str) -> dict[str, dict[str, An
                 raise FomtoolError(
                     f"{source}: {section}.{key} must be {type(default).__name__}, got {value!r}"
                 )
+            rule = SETTING_RULES.get(f"{section}.{key}")
+            if rule and not rule[1](value):
+                raise FomtoolError(f"{source}: {section}.{key} must be {rule[0]}, got {value!r}")
             merged[section][key] = value
     return merged
 
@@ -225,23 +307,37 @@ class Workspace:
     @classmethod
     def open(cls, path: str | os.PathLike[str] = ".") -> Workspace:
         root = Path(path).expanduser()
+        if root.exists() and not root.is_dir():
+            raise FomtoolError(f"workspace {str(root)!r} is a file, not a folder")
         if not root.is_dir():
             raise FomtoolError(
                 f"workspace {str(root)!r} does not exist; create it with `fomtool init {root}`"
             )
         settings_path = root / SETTINGS_FILE
         user: dict[str, Any] = {}
+        if settings_path.is_dir():
+            raise FomtoolError(f"{settings_path} is a folder; the settings file must be a file")
         if settings_path.exists():
             try:
                 user = tomllib.loads(settings_path.read_text("utf-8"))
             except tomllib.TOMLDecodeError as e:
                 raise FomtoolError(f"{settings_path}: not valid TOML ({e})") from None
+            except UnicodeDecodeError as e:
+                raise FomtoolError(
+                    f"{settings_path}: not UTF-8 text (byte {e.start}); save it as UTF-8"
+                ) from None
         return cls(root, _merge_settings(user, str(settings_path)))
 
     @classmethod
     def create(cls, path: str | os.PathLike[str] = ".") -> Workspace:
         """Create the directory (and a default `fomtool.toml`) if missing, then open it."""
         root = Path(path).expanduser()
+        for p in (root, *root.parents):
+            if p.exists():
+                if not p.is_dir():
+                    what = "is a file" if p == root else f"is inside {str(p)!r}, a file"
+                    raise FomtoolError(f"cannot create workspace {str(root)!r}: it {what}")
+                break
         root.mkdir(parents=True, exist_ok=True)
         if not (root / SETTINGS_FILE).exists():
             atomic_write_text(root / SETTINGS_FILE, settings_toml())
