@@ -665,16 +665,24 @@ def memory_list_cmd(
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Every memory in the bank: FO, method, phrase, backbone, best epoch, held-out score."""
+    """Every memory in the bank: FO, method, phrase, backbone, best epoch, held-out score.
+
+    An unreadable file is listed with its problem, and the exit status is then 1."""
     from fomtool.memory import bank
 
     ws = Workspace.open(workspace)
-    rows = [bank.summary_row(m) for m in bank.list_bank(ws, method)]
-    summary = {"memories": len(rows), "path": str(ws.memory_dir)}
+    memories, unreadable = bank.scan_bank(ws, method)
+    rows = [{**bank.summary_row(m), "problem": ""} for m in memories]
+    rows += [bank.unreadable_row(p, why) for p, why in unreadable]
+    summary = {"memories": len(memories), "unreadable": len(unreadable),
+               "path": str(ws.memory_dir)}  # fmt: skip
     if not rows and not json_out and not quiet:
         stdout.print(f"the memory bank {ws.memory_dir} is empty")
         return
     finish("memory list", summary, json_out, quiet, rows=rows)
+    if unreadable:
+        raise FomtoolError(f"{len(unreadable)} of {len(rows)} memory files unreadable, e.g. "
+                           f"{unreadable[0][1]}")  # fmt: skip
 
 
 @command(memory_app, "show")
@@ -799,10 +807,11 @@ def locate_cmd(
     quiet: QuietOpt = False,
 ) -> None:
     """Segment one image for a phrase or an FO: boxes, scores and an overlay picture."""
-    from fomtool.memory.locate import has_memory, locate_memory
+    from fomtool.memory.locate import check_request, has_memory, locate_memory
     from fomtool.seg.locate import locate
 
     ws = Workspace.open(workspace)
+    check_request(ws, image, fo, no_memory, out)
     if fo and not phrase and not no_memory and has_memory(ws, fo):
         summary, rows = locate_memory(ws, image, fo, threshold, out)  # memory engineer
     else:

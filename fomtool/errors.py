@@ -18,9 +18,9 @@ def error_line(e: BaseException) -> str:
     elif isinstance(e, MemoryError):
         text = "out of memory: ask for less (smaller counts, fewer or smaller images)"
     else:
-        text = (
-            f"unexpected {type(e).__name__}: {e} (run with FOMTOOL_DEBUG=1 for the traceback)"
-        )
+        first = next((ln for ln in str(e).splitlines() if ln.strip()), "")[:300]
+        text = f"unexpected {type(e).__name__}: {first}"
+        text += " (run with FOMTOOL_DEBUG=1 for the traceback)"
     return " ".join(text.split()) or type(e).__name__
 
 

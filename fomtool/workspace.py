@@ -170,7 +170,8 @@ def check_writable(path: Path, what: str = "output folder") -> Path:
     """Fail now, not after the work, when `path` (or the folder that would hold it) is
     read-only: a probe file is created and removed (os.access is blind to root, mounts)."""
     path = Path(path)
-    folder = next(p for p in (path, *path.parents) if p.exists() or p == Path(p.anchor or "."))
+    existing = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+    folder = existing.parent if existing == path and not path.is_dir() else existing
     if not folder.is_dir():
         raise FomtoolError(f"{what} {path}: {folder} is a file, not a folder")
     try:

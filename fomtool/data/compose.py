@@ -535,6 +535,20 @@ def scene_picture(scene: Scene, mates: list[str]) -> np.ndarray:
     return img
 
 
+MAX_SCENES = 100_000  # per FO and count: about 3 GB of JPEGs at 504 px, hours of composing
+
+
+def check_counts(n_present: int, n_absent: int) -> None:
+    """Scene counts that can be done: >= 1 scene in all, <= MAX_SCENES each."""
+    if n_present < 0 or n_absent < 0 or n_present + n_absent == 0:
+        raise FomtoolError(
+            f"nothing to compose: --present {n_present} --absent {n_absent}; ask for >= 1 scene"
+        )
+    for flag, n in (("--present", n_present), ("--absent", n_absent)):
+        if n > MAX_SCENES:
+            raise FomtoolError(f"{flag} {n} is more than the {MAX_SCENES} scenes allowed per FO")
+
+
 def compose_fo(
     ws: Workspace,
     fo_id: str,
@@ -554,10 +568,7 @@ def compose_fo(
     from fomtool.seg.sam3 import image_size_for  # segmenter.image_size 0: its own size
 
     size = size or image_size_for(ws.settings["segmenter"])
-    if n_present < 0 or n_absent < 0 or n_present + n_absent == 0:
-        raise FomtoolError(
-            f"nothing to compose: --present {n_present} --absent {n_absent}; ask for >= 1 scene"
-        )
+    check_counts(n_present, n_absent)
     if composer is None:
         if not usable_cutouts(ws, fo_id, include_flagged):
             raise FomtoolError(no_cutouts_message(ws, fo_id, include_flagged))
@@ -648,10 +659,7 @@ def compose_all(
     include_flagged: bool = False,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """compose_fo for every FO with cutouts, loading them once. Returns (totals, per-FO rows)."""
-    if n_present < 0 or n_absent < 0 or n_present + n_absent == 0:
-        raise FomtoolError(
-            f"nothing to compose: --present {n_present} --absent {n_absent}; ask for >= 1 scene"
-        )
+    check_counts(n_present, n_absent)
     from fomtool.seg.sam3 import image_size_for  # segmenter.image_size 0: its own size
 
     size = size or image_size_for(ws.settings["segmenter"])

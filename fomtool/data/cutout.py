@@ -546,4 +546,4 @@ def load_cutouts(
     if not chosen:
         raise FomtoolError(no_cutouts_message(ws, fo_id, include_flagged))
     folder = ws.cutouts_dir(fo_id)
-    return [(read_image(folder / it["file"], alpha=True), it) for it in chosen]
+    return [(read_image(folder / it["file"], alpha=True, need_alpha=True), it) for it in chosen]

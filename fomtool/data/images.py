@@ -13,8 +13,9 @@ from fomtool.workspace import atomic_write_bytes
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 
-def read_image(path: Path, alpha: bool = False) -> np.ndarray:
-    """RGB (or RGBA with alpha=True) uint8. Unreadable or corrupt files raise FomtoolError."""
+def read_image(path: Path, alpha: bool = False, need_alpha: bool = False) -> np.ndarray:
+    """RGB (or RGBA with alpha=True) uint8. Unreadable or corrupt files raise FomtoolError,
+    and so does a file without an alpha channel when need_alpha (a cutout: alpha = mask)."""
     path = Path(path)
     if not path.is_file():
         raise FomtoolError(f"image not found: {path}")
@@ -24,6 +25,10 @@ def read_image(path: Path, alpha: bool = False) -> np.ndarray:
         raise FomtoolError(f"cannot read image (corrupt or not an image): {path}")
     if img.dtype != np.uint8:
         img = cv2.convertScaleAbs(img, alpha=255.0 / max(1, int(img.max())))
+    if need_alpha and (img.ndim != 3 or img.shape[2] != 4):
+        raise FomtoolError(
+            f"{path} has no alpha channel: a cutout is an RGBA PNG whose alpha is the mask"
+        )
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     if img.shape[2] == 4:
@@ -35,8 +40,23 @@ def read_image(path: Path, alpha: bool = False) -> np.ndarray:
     return rgb
 
 
+def check_image_path(path: Path, what: str = "image") -> Path:
+    """An output path an image can be written to: a known suffix, not a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise FomtoolError(f"{what} {path} is a folder; give a file name such as out.png")
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise FomtoolError(
+            f"{what} {path}: unknown image type {path.suffix or '(no suffix)'};"
+            f" use one of {', '.join(IMAGE_SUFFIXES)}"
+        )
+    return path
+
+
 def encode_image(img: np.ndarray, suffix: str, quality: int = 95) -> bytes:
     """Encode an RGB/RGBA/grey uint8 array as .jpg or .png bytes."""
+    if suffix.lower() not in IMAGE_SUFFIXES:
+        raise FomtoolError(f"cannot encode an image as {suffix or '(no suffix)'}")
     if img.ndim == 3 and img.shape[2] == 4:
         bgr = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
     elif img.ndim == 3:
@@ -60,7 +80,7 @@ def decode_image(data: bytes) -> np.ndarray:
 
 def write_image(path: Path, img: np.ndarray, quality: int = 95) -> Path:
     """Atomically write an image; the format follows the suffix."""
-    path = Path(path)
+    path = check_image_path(path)
     return atomic_write_bytes(path, encode_image(img, path.suffix.lower(), quality))
 
 

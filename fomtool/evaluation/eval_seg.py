@@ -28,6 +28,7 @@ import torch
 from fomtool import __version__
 from fomtool.data import coco
 from fomtool.data.images import contact_sheet, overlay_mask, read_image, write_image
+from fomtool.distributed import all_gather, collective, rank_world
 from fomtool.errors import FomtoolError
 from fomtool.evaluation.seg_metrics import (
     LABELS,
@@ -40,7 +41,14 @@ from fomtool.evaluation.seg_metrics import (
 )
 from fomtool.memory import bank
 from fomtool.progress import bar
-from fomtool.workspace import Workspace, atomic_dir, atomic_write_json, atomic_write_text, now_iso
+from fomtool.workspace import (
+    Workspace,
+    atomic_dir,
+    atomic_write_json,
+    atomic_write_text,
+    check_writable,
+    now_iso,
+)
 
 EVAL_METHODS = ("text", "text-token", "ptsam", "m2c", "fom")  # Table I's row order
 DEFAULT_METHODS = ("fom", "text")
@@ -87,10 +95,14 @@ def load_testset(ws: Workspace, name: str) -> TestSet:
     return TestSet(name, path, data["images"], list(cat_name.values()), groups, masks)
 
 
-def gt_mask(rles: list[dict]) -> np.ndarray:
-    out = coco.decode_mask(rles[0])
-    for r in rles[1:]:
-        out |= coco.decode_mask(r)
+def gt_mask(rles: list[Any], size: tuple[int, int] | None = None, where: str = "") -> np.ndarray:
+    """The union of an FO's segmentations (RLE or polygons) on an image of `size` (h, w)."""
+    try:
+        out = coco.decode_mask(rles[0], size)
+        for r in rles[1:]:
+            out |= coco.decode_mask(r, size)
+    except FomtoolError as e:
+        raise FomtoolError(f"{where}{e}") from None
     return out
 
 
@@ -179,6 +191,7 @@ def _query_kinds(ts: TestSet, image_id: int, fos: list[str]) -> dict[str, str]:
 # The runner
 
 
+@collective
 def evaluate(
     ws: Workspace,
     name: str,
@@ -192,7 +205,6 @@ def evaluate(
 
     Under torchrun (WORLD_SIZE > 1) the images are split across ranks and rank 0 gathers the
     queries and writes the report; the other ranks return {"rank": r}."""
-    from fomtool.memory.register import _dist, _init_dist
     from fomtool.seg.sam3 import Segmenter
 
     methods = check_methods(methods)
@@ -201,9 +213,8 @@ def evaluate(
     if limit is not None and limit < 1:
         raise FomtoolError(f"--limit must be >= 1, got {limit}")
     images = ts.images[:limit] if limit else ts.images
-    rank, world = _dist()
-    if world > 1:
-        _init_dist(world)
+    check_writable(ws.report_dir("eval-seg", ts.path.name), "report folder")  # before the work
+    rank, world = rank_world()
     seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])
     toks = {m: prompts(ws, seg, m, fos) for m in methods}
     sample = sample_queries(ts, images, fos, overlays)
@@ -221,7 +232,9 @@ def evaluate(
             rgb = read_image(ts.path / "images" / im["file_name"])
             h, w = rgb.shape[:2]
             kinds = _query_kinds(ts, im["id"], fos)
-            gts = {f: gt_mask(r) for f, r in ts.masks.get(im["id"], {}).items() if f in kinds}
+            where = f"{ts.path / 'annotations.json'}, image {im['id']}: "
+            gts = {f: gt_mask(r, (h, w), where)
+                   for f, r in ts.masks.get(im["id"], {}).items() if f in kinds}  # fmt: skip
             t0 = time.perf_counter()
             with torch.no_grad():
                 vis = seg.vision(seg.preprocess([rgb]))
@@ -300,10 +313,7 @@ def evaluate(
 
 def _gather(images, fos, results, preds, pictures, head_seconds, vision_seconds):
     """Every rank's queries, in image order, on every rank (torch.distributed)."""
-    import torch.distributed as dist
-
-    parts: list[Any] = [None] * dist.get_world_size()
-    dist.all_gather_object(parts, (results, preds, pictures, head_seconds, vision_seconds))
+    parts = all_gather((results, preds, pictures, head_seconds, vision_seconds))
     order = {im["id"]: n for n, im in enumerate(images)}
     fo_order = {f: k for k, f in enumerate(fos)}
     methods = list(results)

@@ -26,11 +26,12 @@ from safetensors.torch import save as st_save
 from torch import Tensor
 
 from fomtool import __version__
-from fomtool.errors import FomtoolError
+from fomtool.errors import FomtoolError, error_line
 from fomtool.memory.tokens import METHODS, PromptModule, build, check_method
 from fomtool.workspace import FOCard, Workspace, atomic_write_bytes, check_slug, now_iso
 
 JSON_KEYS = ("options", "config", "metrics")
+FORMAT = "fomtool-memory-1"
 
 
 @dataclass
@@ -110,7 +111,7 @@ class Memory:
             "hidden_size": str(self.hidden_size),
             "created": self.created,
             "fomtool_version": self.fomtool_version,
-            "format": "fomtool-memory-1",
+            "format": FORMAT,
         }
         for key in JSON_KEYS:
             meta[key] = json.dumps(getattr(self, key), default=str)
@@ -174,7 +175,25 @@ def read(path: Path) -> Memory:
         raise FomtoolError(
             f"{path} is not a fomtool memory file (missing {', '.join(missing) or 'tensors'})"
         )
-    extra = {k: json.loads(meta.get(k) or "{}") for k in JSON_KEYS}
+    if meta.get("format") != FORMAT:
+        raise FomtoolError(
+            f"{path} has memory format {meta.get('format')!r}; this fomtool reads {FORMAT!r}"
+        )
+    try:
+        extra = {k: json.loads(meta.get(k) or "{}") for k in JSON_KEYS}
+        image_size = int(meta["image_size"])
+    except ValueError as e:
+        raise FomtoolError(f"{path} has unreadable metadata ({e}); register it again") from None
+    if not all(isinstance(v, dict) for v in extra.values()):
+        raise FomtoolError(f"{path}: metadata {', '.join(JSON_KEYS)} must be JSON objects")
+    tokens = tensors["tokens"]
+    if tokens.ndim != 2 or tensors["valid"].shape != tokens.shape[:1]:
+        raise FomtoolError(f"{path}: tokens of shape {tuple(tokens.shape)} are not (32, D)")
+    bad = [k for k, t in tensors.items() if t.is_floating_point() and not t.isfinite().all()]
+    if bad:
+        raise FomtoolError(
+            f"{path}: {', '.join(bad)} hold NaN or infinite values; register it again"
+        )
     return Memory(
         fo_id=meta["fo_id"],
         method=meta["method"],
@@ -184,7 +203,7 @@ def read(path: Path) -> Memory:
         category=meta.get("category", ""),
         similar_group=meta.get("similar_group") or None,
         backbone_sha256=meta["backbone_sha256"],
-        image_size=int(meta["image_size"]),
+        image_size=image_size,
         params={k[len("param.") :]: v for k, v in tensors.items() if k.startswith("param.")},
         created=meta.get("created", ""),
         fomtool_version=meta.get("fomtool_version", ""),
@@ -240,13 +259,27 @@ def load(ws: Workspace, fo_id: str, segmenter: Any, method: str = "fom") -> Memo
 
 def list_bank(ws: Workspace, method: str | None = None) -> list[Memory]:
     """Every memory in the bank (of one method, or of all), sorted by method then FO."""
+    memories, unreadable = scan_bank(ws, method)
+    if unreadable:
+        raise FomtoolError(unreadable[0][1])
+    return memories
+
+
+def scan_bank(
+    ws: Workspace, method: str | None = None
+) -> tuple[list[Memory], list[tuple[Path, str]]]:
+    """(the readable memories, (path, why) of each unreadable file): one bad file does not
+    hide the others."""
     methods = [check_method(method)] if method else list(METHODS)
-    out = []
+    out, unreadable = [], []
     for m in methods:
         folder = bank_dir(ws, m)
-        if folder.is_dir():
-            out += [read(p) for p in sorted(folder.glob("*.safetensors"))]
-    return out
+        for p in sorted(folder.glob("*.safetensors")) if folder.is_dir() else []:
+            try:
+                out.append(read(p))
+            except (FomtoolError, OSError) as e:
+                unreadable.append((p, str(e) if isinstance(e, FomtoolError) else error_line(e)))
+    return out, unreadable
 
 
 def registered(ws: Workspace, method: str = "fom") -> list[str]:
@@ -270,6 +303,14 @@ def remove(ws: Workspace, fo_id: str, method: str | None = None) -> list[Path]:
         what = f"{method} memory" if method else "memory"
         raise FomtoolError(f"FO {fo_id!r} has no {what} in {ws.memory_dir}")
     return removed
+
+
+def unreadable_row(path: Path, why: str) -> dict[str, Any]:
+    """A `memory list` line for a file that cannot be read: its name and the problem."""
+    method = path.parent.name if path.parent.name in METHODS else "fom"
+    row = dict.fromkeys(("fo_id", "method", "phrase", "group", "backbone", "image_size",
+                         "best_epoch", "val_score", "created"), "")  # fmt: skip
+    return {**row, "fo_id": path.stem, "method": method, "problem": why}
 
 
 def summary_row(m: Memory) -> dict[str, Any]:

@@ -8,9 +8,21 @@ from typing import Any
 
 import torch
 
-from fomtool.data.images import read_image
+from fomtool.data.images import check_image_path, read_image
+from fomtool.errors import FomtoolError
 from fomtool.memory import bank
-from fomtool.workspace import Workspace
+from fomtool.workspace import Workspace, check_writable
+
+
+def check_request(
+    ws: Workspace, image_path: Path, fo_id: str | None, no_memory: bool, out: Path | None
+) -> None:
+    """What locate can refuse before it loads a model: flags that make no sense together, an
+    overlay path that is no image file or cannot be written (default: reports/locate/)."""
+    if no_memory and not fo_id:
+        raise FomtoolError("--no-memory goes with --fo ID (it prompts with the FO card's phrase)")
+    target = Path(out) if out else ws.report_dir("locate", f"{Path(image_path).stem}.png")
+    check_writable(check_image_path(target, "--out"), "--out")
 
 
 def has_memory(ws: Workspace, fo_id: str | None, method: str = "fom") -> bool:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import copy
 import io
 import math
-import os
 import time
 import zlib
 from collections import defaultdict
@@ -35,7 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from fomtool.data.compose import P_MATE_ABSENT, SceneComposer
+from fomtool.data.compose import MAX_SCENES, P_MATE_ABSENT, SceneComposer
+from fomtool.distributed import all_gather, collective, rank_world
 from fomtool.errors import FomtoolError
 from fomtool.evaluation.seg_metrics import QueryResult, mask_iou, summarize
 from fomtool.memory import bank
@@ -43,7 +43,7 @@ from fomtool.memory.tokens import METHOD_DEFAULTS, PromptModule, build, check_me
 from fomtool.progress import bar
 from fomtool.seg.losses import OFFICIAL, Target, sam3_loss
 from fomtool.seg.sam3 import Segmenter, VisionFeatures
-from fomtool.workspace import Workspace, atomic_write_bytes
+from fomtool.workspace import Workspace, atomic_write_bytes, check_writable
 
 VISION_BATCH = 8  # images per vision pass while building the pool
 STATE_FILE = "state.pt"
@@ -92,6 +92,14 @@ class RegisterConfig:
             problems.append("--absent must be >= 0")
         if self.batch < 1:
             problems.append("--batch must be >= 1")
+        for flag, n in (("--present", self.present), ("--absent", self.absent),
+                        ("--val-present", self.val_present), ("--val-absent", self.val_absent)):
+            if n > MAX_SCENES:
+                problems.append(f"{flag} must be <= {MAX_SCENES} (the pool is held in memory)")
+        for flag, x in (("--lr", self.lr), ("--weight-decay", self.weight_decay),
+                        ("--clip", self.clip), ("--absent-weight", self.absent_weight)):
+            if not math.isfinite(x):
+                problems.append(f"{flag} must be a finite number, got {x}")
         if self.lr <= 0:
             problems.append("--lr must be > 0")
         if self.weight_decay < 0 or self.clip <= 0 or self.absent_weight < 0:
@@ -434,11 +442,13 @@ def train_fo(
             module.train()
             for s in range(0, len(order), cfg.batch):
                 loss, info, _ = batch_loss(seg, module, pool, fo_id, order[s : s + cfg.batch], cfg)
+                _check_finite(loss, module, fo_id, epoch, state.epoch, state_path)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.clip)
                 opt.step()
                 sched.step()
+                _check_finite(loss, module, fo_id, epoch, state.epoch, state_path)
                 losses.append(float(loss.detach()))
                 accs.append(info["presence_acc"])
                 b.advance(epoch=epoch, loss=float(np.mean(losses)), pres_acc=float(np.mean(accs)))
@@ -494,6 +504,18 @@ def _round(x: float | None) -> float | None:
     return None if x is None else round(float(x), 4)
 
 
+def _check_finite(loss: Tensor, module: PromptModule, fo_id: str, epoch: int, saved: int,
+                  state_path) -> None:
+    """Stop a diverging run (NaN/inf loss or weights) before the matcher chokes on it; the
+    state saved after the last good epoch stays as it is."""
+    if torch.isfinite(loss).all() and all(torch.isfinite(p).all() for p in module.parameters()):
+        return
+    kept = (f"the state of epoch {saved} stays in {state_path.parent}" if saved
+            else "nothing was saved")
+    raise FomtoolError(f"register {fo_id}: training diverged in epoch {epoch} (the loss is not"
+                       f" finite): lower --lr; {kept}")  # fmt: skip
+
+
 def _cpu_state(module: PromptModule) -> dict[str, Tensor]:
     return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
 
@@ -502,26 +524,7 @@ def _cpu_state(module: PromptModule) -> dict[str, Tensor]:
 # Registering one FO or many
 
 
-def _dist() -> tuple[int, int]:
-    """(rank, world size) under torchrun, else (0, 1)."""
-    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
-    rank = int(os.environ.get("RANK", "0") or 0)
-    return rank, world
-
-
-def _init_dist(world: int) -> bool:
-    if world <= 1:
-        return False
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        if backend == "nccl":
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group(backend)
-    return True
-
-
+@collective
 def register(
     ws: Workspace,
     fo_ids: list[str] | None,
@@ -536,6 +539,7 @@ def register(
     rank plans the same pool and computes vision only for its own FOs' scenes. Returns
     (totals, per-FO rows); under torchrun the rows of every rank, gathered."""
     cfg.validate()
+    check_writable(ws.memory_dir, "memory bank")  # before the vision passes, not after them
     all_ids = ws.fo_ids()
     if not all_ids:
         raise FomtoolError(f"no FOs in {ws.root}; capture one with `fomtool capture --fo ID ...`")
@@ -557,12 +561,10 @@ def register(
         raise FomtoolError(
             f"FOs without usable cutouts: {', '.join(no_cutouts)}; run `fomtool cutout --all`"
         )
-    rank, world = _dist()
+    rank, world = rank_world()
     if distributed is None:
         distributed = world > 1
-    if distributed:
-        _init_dist(world)
-    else:
+    if not distributed:
         rank, world = 0, 1
     start = time.perf_counter()
     seg = segmenter or Segmenter.from_settings(ws.settings["segmenter"])
@@ -660,11 +662,7 @@ def _done(users: dict[int, list[str]], fo: str) -> set[int]:
 
 
 def _gather(totals: dict[str, Any], rows: list[dict[str, Any]], world: int):
-    import torch.distributed as dist
-
-    everything: list[Any] = [None] * world
-    dist.all_gather_object(everything, (totals, rows))
-    dist.barrier()
+    everything = all_gather((totals, rows))  # @collective: barrier, then destroy the group
     all_rows = [r for _, rs in everything for r in rs]
     merged = copy.deepcopy(everything[0][0])
     for key in ("fos", "vision_passes", "vision_passes_one_by_one"):

@@ -1,0 +1,87 @@
+"""torchrun (gloo, 2 processes): a clean shutdown every time, even on a loaded machine, and
+ranks that agree on one rank's failure and print one line."""
+
+import os
+import re
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from fom_world import make_world, tiny_checkpoint, write_testset
+
+from fomtool.memory.register import RegisterConfig, register
+
+TORCHRUN = Path(sys.executable).with_name("torchrun")
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+# A frame of our own code in a traceback; torchrun's own ChildFailedError report is not ours.
+OUR_FRAME = re.compile(r'File ".*fomtool/(?!.*site-packages)')
+
+STAGE = textwrap.dedent(
+    """
+    import sys
+    from fomtool.distributed import all_gather, collective, rank_world
+
+    @collective
+    def stage():
+        rank, world = rank_world()
+        parts = all_gather({"rank": rank, "data": list(range(1000 * (rank + 1)))})
+        return sum(len(p["data"]) for p in parts)
+
+    assert stage() == 3000
+    import torch.distributed as dist
+    assert not dist.is_initialized()  # destroyed on the way out
+    """
+)
+
+
+def _free_port() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return str(s.getsockname()[1])
+
+
+def _torchrun(*args: str) -> subprocess.CompletedProcess:
+    cmd = [str(TORCHRUN), "--nproc-per-node", "2", "--master-port", _free_port(), *args]
+    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=240)
+
+
+@pytest.mark.slow
+def test_torchrun_shutdown_is_clean_under_load(tmp_path):
+    """The gloo shutdown race ("terminate called without an active exception") showed under
+    load: repeat a gather-and-exit stage with a core kept busy, every run must end cleanly."""
+    script = tmp_path / "stage.py"
+    script.write_text(STAGE)
+    load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        for run in range(4):
+            r = _torchrun(str(script))
+            assert r.returncode == 0, f"run {run}: {r.stderr[-2000:]}"
+            assert "terminate called" not in r.stderr
+            assert "Traceback" not in r.stderr
+    finally:
+        load.kill()
+        load.wait()
+
+
+@pytest.mark.slow
+def test_torchrun_ranks_agree_on_one_ranks_bad_input(tmp_path):
+    ws = make_world(tmp_path / "ws", tiny_checkpoint(tmp_path / "ckpt"))
+    cfg = RegisterConfig.for_method(
+        "fom", epochs=1, present=2, absent=1, val_present=1, val_absent=1
+    )
+    register(ws, None, cfg)
+    images = write_testset(ws, "tiny", images=4) / "images"
+    (images / "000001.jpg").write_bytes(b"not a jpeg")  # rank 1 reads images 1 and 3
+    r = _torchrun("-m", "fomtool.cli", "eval-seg", "tiny", "-w", str(ws.root), "--json")
+    assert r.returncode != 0
+    ours = [ln for ln in r.stderr.splitlines() if ln.startswith("fomtool:")]
+    assert ours == [f"fomtool: error: rank 1: cannot read image (corrupt or not an image): "
+                    f"{images / '000001.jpg'}"]  # fmt: skip
+    assert not OUR_FRAME.search(r.stderr), r.stderr[-3000:]
+    assert "all_gather" not in r.stderr and "gloo" not in r.stderr.lower()
+    assert "terminate called" not in r.stderr
+    assert not r.stdout.strip().startswith("{")
+    assert not ws.report_dir("eval-seg", "tiny").exists()
