@@ -530,6 +530,10 @@ def sim_testset_cmd(
         int | None,
         typer.Option("--seed", min=0, help="Placement seed, < 1000 [default: 1 / 2 by kind]."),
     ] = None,
+    overwrite: Annotated[
+        bool,
+        typer.Option("--overwrite", help="Replace a same-named test set this stage did not make."),
+    ] = False,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -538,7 +542,7 @@ def sim_testset_cmd(
     from fomtool.sim.testset import make_testset
 
     ws = Workspace.open(workspace)
-    finish("sim testset", make_testset(ws, name, kind, images, seed), json_out, quiet)
+    finish("sim testset", make_testset(ws, name, kind, images, seed, overwrite), json_out, quiet)
 
 
 @command(sim_app, "view")

@@ -28,6 +28,7 @@ from fomtool.workspace import (
     atomic_write_bytes,
     atomic_write_json,
     check_slug,
+    check_writable,
     now_iso,
     read_json,
 )
@@ -372,8 +373,15 @@ def run_capture(
     if fo_id:
         check_card_inputs(ws, fo_id, phrase, category, similar_group)
     cfg = ws.settings["capture"]
+    spec = cfg["camera"] if camera is None else camera
+    if not spec.strip():  # '' would open the current folder as an image folder
+        raise FomtoolError(
+            "--camera is empty: give a camera index, /dev/video path, video file, image folder"
+            " or 'sim'"
+        )
+    check_writable(ws.captures_dir(fo_id) if fo_id else ws.backgrounds_dir, "capture folder")
     cam = open_camera(
-        cfg["camera"] if camera is None else camera,
+        spec,
         width=cfg["width"] if width is None else width,
         height=cfg["height"] if height is None else height,
         fps=cfg["fps"] if fps is None else fps,

@@ -56,7 +56,7 @@ from fomtool.robots.recording import (
     next_episode_path,
     ns,
 )
-from fomtool.workspace import Workspace, now_iso
+from fomtool.workspace import Workspace, check_writable, now_iso
 
 PERIOD_S = 1.0 / RATE_HZ
 OVERRUN_S = 0.2 * PERIOD_S  # a tick starting this late counts as an overrun
@@ -223,11 +223,16 @@ class SimSession:
                  distractors: int = 0, camera_size: int | None = None):  # fmt: skip
         from fomtool.sim.lab import SimLab
         from fomtool.sim.robot_camera import ROBOT_CAMERA_SIZE
-        from fomtool.sim.tasks import get_task
+        from fomtool.sim.tasks import distractors_for, get_task
         from fomtool.sim.world import load_spec
 
         self.task = get_task(task_name)
-        self.task.check(load_spec(ws), active, passive)  # bad FO ids fail before any work
+        spec = load_spec(ws)
+        self.task.check(spec, active, passive)  # bad FO ids fail before any work
+        have = len(distractors_for(spec, active))
+        if distractors > have:
+            raise FomtoolError(f"--distractors {distractors}: the world has {have} beside"
+                               f" {active!r} (other categories); ask for at most {have}")
         self.active, self.passive, self.distractors = active, passive, distractors
         self.lab = SimLab.open(ws, camera_size or ROBOT_CAMERA_SIZE)
         self.cameras = dict(self.lab.cameras)
@@ -596,6 +601,7 @@ def record_demos(
         raise FomtoolError("--episodes must be at least 1")
     if distractors < 0:
         raise FomtoolError("--distractors must be 0 or more")
+    check_writable(ws.demos_dir(task), "demos folder")  # before the robot is opened
     session = session or open_session(ws, robot, task, active, passive, distractors)
     max_seconds = max_seconds or DEFAULT_MAX_SECONDS[session.robot]
     folder = ws.demos_dir(task)

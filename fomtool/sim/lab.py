@@ -13,6 +13,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from fomtool.errors import FomtoolError
 from fomtool.sim.arm import Arm
 from fomtool.sim.piper import SimPiper
 from fomtool.sim.robot_camera import ROBOT_CAMERA_SIZE, SimRobotCamera, robot_cameras
@@ -43,6 +44,11 @@ class SimLab:
     def open(cls, ws: Workspace, camera_size: int = ROBOT_CAMERA_SIZE) -> SimLab:
         """The lab of the workspace's world (FomtoolError when `fomtool sim world` was not run)."""
         spec, model = load_world(ws)
+        if not any(model.body(i).name.startswith("arm/") for i in range(model.nbody)):
+            raise FomtoolError(
+                f"the simulated world in {ws.world_dir} has no arm (`sim world --no-arm`):"
+                f" rebuild it with `fomtool sim world -w {ws.root}`"
+            )
         return cls(spec, model, camera_size)
 
     @property

@@ -440,6 +440,12 @@ def _set_pose(model, data, h: ObjectHandle, x: float, y: float, yaw: float) -> N
     data.qvel[h.dof : h.dof + 6] = 0.0
 
 
+def distractors_for(world: WorldSpec, active: str) -> list[str]:
+    """Ids of the world's distractors that may stand beside `active`: other coarse categories."""
+    category = world.get(active).category
+    return [o.id for o in world.distractors if o.category != category]
+
+
 def place_episode(
     task: Task,
     arm: Arm,
@@ -462,8 +468,7 @@ def place_episode(
     a, p = task.draw_positions(world.get(active), world.get(passive), rng)
     keep_out = [(a[0], a[1], radii[active] + 0.03), (p[0], p[1], radii[passive] + 0.03),
                 READY_TCP_KEEP_OUT]  # fmt: skip
-    category = world.get(active).category
-    others = [o.id for o in world.distractors if o.category != category]
+    others = distractors_for(world, active)
     extra = [str(i) for i in rng.choice(others, size=min(distractors, len(others)), replace=False)]
     mates = [m.id for m in world.mates(active) if m.id != passive][:similar]
     # place_objects parks everything and stands the distractors clear of the task's objects

@@ -12,7 +12,9 @@ Writes testsets/<name>/ (name lower-cased, '-' -> '_'):
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -85,8 +87,12 @@ def make_testset(
     kind: str = "standard",
     images: int | None = None,
     seed: int | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
-    """Render and write one test set; returns its summary (also in meta.json)."""
+    """Render and write one test set; returns its summary (also in meta.json).
+
+    An existing folder of that name is replaced only if this stage made it and holds nothing
+    else, or with overwrite=True: a hand-made test set is not lost to a name clash."""
     if kind not in KINDS:
         raise FomtoolError(f"unknown test-set kind {kind!r}: use standard or challenge")
     k = KINDS[kind]
@@ -101,6 +107,13 @@ def make_testset(
             f"(seeds >= {PRETRAIN_SEED_MIN} belong to pretraining worlds)"
         )
     out_dir = ws.testset_dir(name)
+    if out_dir.exists() and not overwrite:
+        foreign = _not_ours(out_dir)
+        if foreign:
+            raise FomtoolError(
+                f"{out_dir} exists and was not made by `fomtool sim testset` ({foreign});"
+                " pick another name or pass --overwrite to replace it"
+            )
     world, model = load_world(ws)
     if world.seed >= PRETRAIN_SEED_MIN:
         raise FomtoolError(
@@ -207,6 +220,25 @@ def make_testset(
         }
         atomic_write_json(tmp / "meta.json", meta)
     return meta
+
+
+OUR_FILES = {"images", "annotations.json", "preview.jpg", "meta.json"}
+
+
+def _not_ours(folder: Path) -> str:
+    """Why `folder` is not a test set this stage wrote ('' if it is one)."""
+    if not folder.is_dir():
+        return "not a folder"
+    others = sorted(p.name for p in folder.iterdir() if p.name not in OUR_FILES)
+    if others:
+        return f"it holds {', '.join(others[:3])}{' ...' if len(others) > 3 else ''}"
+    try:
+        meta = json.loads((folder / "meta.json").read_text("utf-8"))
+    except (OSError, ValueError):
+        return "no meta.json of this stage"
+    if not isinstance(meta, dict) or not {"kind", "world_seed", "min_visible_pixels"} <= set(meta):
+        return "its meta.json is not this stage's"
+    return ""
 
 
 def _colour(j: int) -> tuple[int, int, int]:

@@ -705,9 +705,15 @@ def write_world(ws: Workspace, spec: WorldSpec, with_arm: bool = True) -> dict[s
             (tmp / rel).write_bytes(data)
         (tmp / "scene.xml").write_text(xml, "utf-8")
         atomic_write_json(tmp / "world.json", spec.to_dict())
+    kept = []
     for o in spec.fos:
+        old = ws.load_card(o.id) if ws.card_path(o.id).exists() else None
+        phrase = o.phrase
+        if old is not None and old.extra.get("sim") and old.phrase != o.phrase:
+            phrase = old.phrase  # set by the user on this card: a rerun does not revert it
+            kept.append(o.id)
         card = ws.upsert_card(
-            o.id, phrase=o.phrase, category=o.category, similar_group=o.similar_group
+            o.id, phrase=phrase, category=o.category, similar_group=o.similar_group
         )
         card.extra["sim"] = {
             "world_seed": spec.seed,
@@ -725,6 +731,7 @@ def write_world(ws: Workspace, spec: WorldSpec, with_arm: bool = True) -> dict[s
         "passive": len(spec.passives),
         "distractors": len(spec.distractors),
         "arm": with_arm and bool(arm_fragments()),
+        "phrases_kept": kept,  # cards whose phrase the user changed
         "world": str(ws.world_dir),
     }
 
