@@ -141,6 +141,7 @@ def capture(
     rejected = 0
     started = now_iso()
     status = "ok"
+    pending: tuple[str, dict[str, Any]] | None = None  # the photo being written, and its entry
     try:
         total = min(count, camera.info.get("images") or count)  # a folder's size is known
         with progress.bar(f"capture {out_dir.parent.name}/{out_dir.name}", total) as b:
@@ -168,14 +169,22 @@ def capture(
                 if before_write is not None and not result.files:
                     before_write()
                 name = f"{number:04d}.jpg"
+                pending = (name, _frame_entry(name, frame, sharp))
                 write_image(out_dir / name, frame.image)
                 number += 1
                 result.files.append(name)
-                frames.append(_frame_entry(name, frame, sharp))
+                frames.append(pending[1])
+                pending = None
                 last_thumb, last_time = thumb, frame.timestamp
                 b.advance(sharpness=sharp)
     except KeyboardInterrupt:
         status = "interrupted"
+        # a signal between writing a photo and noting it: the photo is there, so note it
+        if pending is not None and (out_dir / pending[0]).is_file():
+            if pending[0] not in result.files:
+                result.files.append(pending[0])
+            if pending[1] not in frames:
+                frames.append(pending[1])
         raise
     except BaseException:
         # Bad input half-way (e.g. a corrupt photo): take back this run's files.

@@ -85,14 +85,24 @@ def load_testset(ws: Workspace, name: str) -> TestSet:
     cat_name = {c["id"]: c["name"] for c in data["categories"]}
     groups = {c["name"]: c.get("similar_group") or None for c in data["categories"]}
     masks: dict[int, dict[str, list[dict]]] = {}
+    sizes = {im["id"]: _size(im) for im in data["images"]}
     for a in data["annotations"]:
         fo = cat_name.get(a["category_id"])
         if fo is None:
             raise FomtoolError(f"{ann_path}: annotation {a.get('id')} has an unknown category")
+        try:  # checked now, not after minutes of queries
+            coco.to_rle(a["segmentation"], sizes.get(a["image_id"]))
+        except FomtoolError as e:
+            raise FomtoolError(f"{ann_path}, annotation {a.get('id')}: {e}") from None
         masks.setdefault(a["image_id"], {}).setdefault(fo, []).append(a["segmentation"])
     if not data["images"]:
         raise FomtoolError(f"test set {name!r} has no images ({ann_path})")
     return TestSet(name, path, data["images"], list(cat_name.values()), groups, masks)
+
+
+def _size(image: dict[str, Any]) -> tuple[int, int] | None:
+    h, w = image.get("height"), image.get("width")
+    return (h, w) if isinstance(h, int) and isinstance(w, int) else None
 
 
 def gt_mask(rles: list[Any], size: tuple[int, int] | None = None, where: str = "") -> np.ndarray:

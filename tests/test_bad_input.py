@@ -1,0 +1,449 @@
+"""Bad input and faults, stage by stage: one line on stderr, the right exit status, no
+traceback, and the workspace exactly as it was (nothing written, nothing lost).
+
+Each case names a template workspace, prepares what it needs and returns the command line;
+the tree under the case's folder is compared before and after the command."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fom_world import make_world, tiny_checkpoint, write_testset
+from safetensors.torch import load_file, save_file
+from typer.testing import CliRunner
+
+from fomtool.cli import app
+from fomtool.data.images import write_image
+from fomtool.memory.register import RegisterConfig, register
+from fomtool.workspace import Workspace, atomic_dir, atomic_write_json, umask
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+ROOT = os.geteuid() == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Templates: copied per case, so a case may break its copy at will
+
+
+@pytest.fixture(scope="module")
+def templates(tmp_path_factory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("templates")
+    Workspace.create(base / "blank")
+    fo = make_world(base / "fo", tiny_checkpoint(base / "ckpt"))
+    cfg = RegisterConfig.for_method(
+        "fom", epochs=1, present=2, absent=1, val_present=1, val_absent=1
+    )
+    register(fo, ["red_can_a", "blue_cup"], cfg)
+    write_testset(fo, "tiny", images=2)
+    photos = fo.captures_dir("red_can_a")
+    photos.mkdir(parents=True)
+    for p in sorted((FIXTURES / "photos/red_stripe_can").iterdir())[:2]:
+        shutil.copy(p, photos / p.name)
+    from fomtool.sim.world import generate_world, write_world
+
+    write_world(Workspace.create(base / "sim"), generate_world(0))
+    write_world(Workspace.create(base / "sim_no_arm"), generate_world(0), with_arm=False)
+    return {"blank": base / "blank", "fo": fo.root, "sim": base / "sim",
+            "sim_no_arm": base / "sim_no_arm"}  # fmt: skip
+
+
+def _tree(root: Path) -> dict[str, str]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        key = str(p.relative_to(root))
+        out[key] = hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+    return out
+
+
+def _read_only(path: Path, on: bool) -> None:
+    if ROOT:  # root ignores permission bits; the immutable flag stops it too
+        subprocess.run(["chattr", "-R", "+i" if on else "-i", str(path)], check=True)
+    else:
+        subprocess.run(["chmod", "-R", "a-w" if on else "u+w", str(path)], check=True)
+
+
+def _toml(ws: Path, text: str) -> None:
+    (ws / "fomtool.toml").write_text(text)
+
+
+def _break_memory(ws: Path, fo: str = "red_can_a", **meta: str) -> None:
+    """Rewrite a memory's metadata (and make its tokens NaN with tokens='nan')."""
+    path = ws / "memory" / f"{fo}.safetensors"
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        old = f.metadata()
+    tensors = load_file(str(path))
+    if meta.pop("tokens", None) == "nan":
+        tensors["tokens"][0, 0] = float("nan")
+    save_file(tensors, str(path), metadata={**old, **meta})
+
+
+def _coco(ws: Path, edit: Callable[[dict], object]) -> None:
+    path = ws / "testsets/tiny/annotations.json"
+    data = json.loads(path.read_text())
+    path.write_text(json.dumps(edit(data)))
+
+
+def _set_seg(data: dict, seg: object) -> dict:
+    data["annotations"][0]["segmentation"] = seg
+    return data
+
+
+# ---------------------------------------------------------------------------------------------
+# The table
+
+
+@dataclass
+class Case:
+    id: str
+    template: str | None  # None: an empty folder; "x" copies templates[x] to <case>/ws
+    prepare: Callable[[Path, Path], list[str]]  # (ws, case folder) -> command line
+    fragment: str  # in the one stderr line
+    code: int = 1
+    read_only: bool = False  # the workspace is made read-only after `prepare`
+    keeps: str | None = None  # what it may leave behind on purpose (a path under the case)
+
+
+def ro(id_: str, template: str, args: list[str], fragment: str) -> Case:
+    return Case(id_, template, lambda ws, d: [*args, "-w", str(ws)], fragment, read_only=True)
+
+
+def _hand_made_testset(ws: Path, d: Path) -> list[str]:
+    (ws / "testsets/mine").mkdir(parents=True)
+    (ws / "testsets/mine/NOTES.txt").write_text("annotated by hand, 3 days")
+    return ["sim", "testset", "mine", "--images", "1", "-w", str(ws)]
+
+
+def _rgb_cutout(ws: Path, d: Path) -> list[str]:
+    folder = ws / "fos/red_can_a/cutouts"
+    for p in folder.glob("*.png"):
+        write_image(p, np.full((40, 30, 3), 200, np.uint8))  # no alpha channel
+    return ["compose", "--fo", "red_can_a", "--present", "2", "--absent", "0", "-w", str(ws)]
+
+
+def _unreadable_memory(ws: Path, d: Path) -> list[str]:
+    (ws / "memory/red_can_a.safetensors").write_bytes(b"garbage")
+    return ["memory", "list", "-w", str(ws)]
+
+
+LOC = ["locate", str(FIXTURES / "backgrounds/0000.jpg")]
+REG = ["register", "--fo", "red_can_a", "--epochs", "1", "--present", "2", "--absent", "1",
+       "--val-present", "1", "--val-absent", "1"]  # fmt: skip
+CASES = [
+    # 1. OS errors: one line naming the path and the cause
+    Case("init-under-a-file", None, lambda ws, d: ["init", str(d / "FILE/ws")], "a file"),
+    Case("init-a-file", None, lambda ws, d: ["init", str(d / "FILE")], "it is a file"),
+    Case("settings-a-folder", "blank",
+         lambda ws, d: (os.remove(ws / "fomtool.toml"), os.mkdir(ws / "fomtool.toml"),
+                        ["memory", "list", "-w", str(ws)])[-1], "is a folder"),
+    Case("sim-world-in-a-file", None, lambda ws, d: ["sim", "world", "-w", str(d / "FILE")],
+         "it is a file"),
+    Case("workspace-a-file", None, lambda ws, d: ["memory", "list", "-w", str(d / "FILE")],
+         "is a file, not a folder"),
+    Case("init-read-only", "blank", lambda ws, d: ["init", str(ws / "new")], "read-only",
+         read_only=True),
+    ro("capture-read-only", "fo", ["capture", "--fo", "red_can_a", "--camera",
+                                   str(FIXTURES / "photos/red_stripe_can"), "--count", "1"],
+       "cannot be written"),
+    ro("cutout-read-only", "fo", ["cutout", "--fo", "red_can_a", "--method", "classic"],
+       "read-only"),
+    ro("compose-read-only", "fo", ["compose", "--fo", "red_can_a", "--present", "1"],
+       "read-only"),
+    ro("register-read-only", "fo", REG, "memory bank"),
+    ro("locate-read-only", "fo", [*LOC, "--phrase", "red can"], "--out"),
+    ro("eval-seg-read-only", "fo", ["eval-seg", "tiny"], "report folder"),
+    ro("sim-world-read-only", "sim", ["sim", "world"], "read-only"),
+    ro("record-demo-read-only", "sim", ["record-demo", "--task", "Collect_Can", "--active",
+                                        "red_can_1", "--passive", "basket"], "demos folder"),
+    ro("memory-rm-read-only", "fo", ["memory", "rm", "red_can_a"], "read-only"),
+    # 2. parsers
+    Case("settings-not-utf8", "blank",
+         lambda ws, d: ((ws / "fomtool.toml").write_bytes(b"\xff\xfe[capture]\n"),
+                        ["memory", "list", "-w", str(ws)])[-1], "not UTF-8"),
+    Case("memory-metadata-not-json", "fo",
+         lambda ws, d: (_break_memory(ws, config="{not json"),
+                        ["memory", "show", "red_can_a", "-w", str(ws)])[-1],
+         "unreadable metadata"),
+    Case("memory-list-flags-unreadable", "fo", _unreadable_memory, "1 of 2 memory files"),
+    Case("eval-seg-rle-wrong-size", "fo",
+         lambda ws, d: (_coco(ws, lambda c: _set_seg(c, {"size": [9, 9], "counts": [81]})),
+                        ["eval-seg", "tiny", "-w", str(ws)])[-1], "RLE of size 9x9"),
+    Case("eval-seg-rle-malformed", "fo",
+         lambda ws, d: (_coco(ws, lambda c: _set_seg(c, {"size": [64, 64], "counts": "zz!"})),
+                        ["eval-seg", "tiny", "-w", str(ws)])[-1], "malformed RLE"),
+    Case("eval-seg-coco-a-list", "fo",
+         lambda ws, d: (_coco(ws, lambda c: [c]), ["eval-seg", "tiny", "-w", str(ws)])[-1],
+         "expected a JSON object"),
+    Case("locate-out-txt", "fo", lambda ws, d: [*LOC, "--phrase", "red can", "--out",
+                                                str(d / "o.txt"), "-w", str(ws)], ".txt"),
+    Case("locate-out-no-suffix", "fo", lambda ws, d: [*LOC, "--phrase", "red can", "--out",
+                                                      str(d / "o"), "-w", str(ws)], "no suffix"),
+    Case("locate-out-folder", "fo", lambda ws, d: [*LOC, "--phrase", "red can", "--out",
+                                                   str(ws), "-w", str(ws)], "is a folder"),
+    # 3. numbers
+    Case("register-lr-nan", "fo", lambda ws, d: [*REG, "--lr", "nan", "-w", str(ws)],
+         "--lr must be a finite number"),
+    Case("register-weight-decay-inf", "fo",
+         lambda ws, d: [*REG, "--weight-decay", "inf", "-w", str(ws)],
+         "--weight-decay must be a finite number"),
+    Case("register-diverges", "fo",
+         lambda ws, d: [*REG, "--lr", "1e9", "--epochs", "3", "-q", "-w", str(ws)],
+         "training diverged", keeps="ws/memory"),  # the last good epoch's state
+    Case("register-present-huge", "fo",
+         lambda ws, d: [*REG[:5], "--present", "1000000000000", "-w", str(ws)],
+         "--present must be <= 100000"),
+    Case("compose-present-huge", "fo",
+         lambda ws, d: ["compose", "--fo", "red_can_a", "--present", "1000000000000", "-w",
+                        str(ws)], "more than the 100000"),
+    Case("compose-present-2-63", "fo",
+         lambda ws, d: ["compose", "--fo", "red_can_a", "--present", str(2**63), "-w",
+                        str(ws)], "more than the 100000"),
+    Case("settings-blur-negative", "blank",
+         lambda ws, d: (_toml(ws, "[capture]\nblur_threshold = -5.0\n"),
+                        ["memory", "list", "-w", str(ws)])[-1], "capture.blur_threshold"),
+    Case("settings-count-negative", "blank",
+         lambda ws, d: (_toml(ws, "[capture]\ncount = -5\n"),
+                        ["memory", "list", "-w", str(ws)])[-1], "capture.count must be >= 1"),
+    Case("settings-image-size-negative", "blank",
+         lambda ws, d: (_toml(ws, "[segmenter]\nimage_size = -14\n"),
+                        ["memory", "list", "-w", str(ws)])[-1], "segmenter.image_size must be"),
+    # 4. silent success and data loss
+    Case("sim-testset-hand-made", "sim", _hand_made_testset, "not made by `fomtool sim testset`"),
+    Case("capture-camera-empty", "fo",
+         lambda ws, d: ["capture", "--fo", "red_can_a", "--camera", "", "-w", str(ws)],
+         "--camera is empty"),
+    Case("compose-cutout-without-alpha", "fo", _rgb_cutout, "has no alpha channel"),
+    Case("record-demo-too-many-distractors", "sim",
+         lambda ws, d: ["record-demo", "--task", "Collect_Can", "--active", "red_can_1",
+                        "--passive", "basket", "--distractors", "100", "-w", str(ws)],
+         "--distractors 100"),
+    Case("locate-memory-nan", "fo",
+         lambda ws, d: (_break_memory(ws, tokens="nan"),
+                        [*LOC, "--fo", "red_can_a", "-w", str(ws)])[-1], "NaN"),
+    Case("locate-memory-unknown-format", "fo",
+         lambda ws, d: (_break_memory(ws, format="fomtool-memory-9"),
+                        [*LOC, "--fo", "red_can_a", "-w", str(ws)])[-1], "memory format"),
+    Case("locate-no-memory-without-fo", "fo",
+         lambda ws, d: [*LOC, "--phrase", "red can", "--no-memory", "-w", str(ws)],
+         "--no-memory goes with --fo"),
+    Case("init-twice", None, lambda ws, d: ["init", str(d / "A"), "-w", str(d / "B")],
+         "give the workspace once"),
+    # 8.
+    Case("can-channel-empty", "sim",
+         lambda ws, d: (_toml(ws, '[robot]\ncan_channel = ""\n'),
+                        ["record-demo", "--task", "Collect_Can", "--active", "red_can_1",
+                         "--passive", "basket", "--robot", "piper", "-w", str(ws)])[-1],
+         "robot.can_channel"),
+    Case("record-demo-world-without-arm", "sim_no_arm",
+         lambda ws, d: ["record-demo", "--task", "Collect_Can", "--active", "red_can_1",
+                        "--passive", "basket", "-w", str(ws)], "has no arm"),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_is_one_line(case: Case, templates, tmp_path, monkeypatch):
+    monkeypatch.delenv("FOMTOOL_WORKSPACE", raising=False)
+    monkeypatch.delenv("FOMTOOL_DEBUG", raising=False)
+    d = tmp_path / "case"
+    d.mkdir()
+    (d / "FILE").write_text("a file, not a folder\n")
+    ws = d / "ws"
+    if case.template:
+        shutil.copytree(templates[case.template], ws, symlinks=True)
+    args = case.prepare(ws, d)
+    before = _tree(d)
+    if case.read_only:
+        _read_only(ws, True)
+    try:
+        r = CliRunner().invoke(app, args, catch_exceptions=False)
+    finally:
+        if case.read_only:
+            _read_only(ws, False)
+    assert r.exit_code == case.code, (r.stdout[-2000:], r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fomtool: error: "), r.stderr
+    assert case.fragment in lines[0], lines[0]
+    assert "Traceback" not in r.stderr + r.stdout
+    after = _tree(d)
+    if case.keeps:
+        after = {k: v for k, v in after.items() if not k.startswith(case.keeps)}
+        before = {k: v for k, v in before.items() if not k.startswith(case.keeps)}
+    assert after == before  # nothing written, nothing lost
+
+
+def test_the_table_covers_each_kind():
+    assert len(CASES) >= 40 and len({c.id for c in CASES}) == len(CASES)
+
+
+def _ws(templates, name: str, tmp_path: Path) -> Path:
+    ws = tmp_path / "ws"
+    shutil.copytree(templates[name], ws, symlinks=True)
+    return ws
+
+
+def _cli(*args: object):
+    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# What the table cannot say in one row
+
+
+def test_unexpected_error_is_one_line_and_debug_shows_it(templates, tmp_path, monkeypatch):
+    from fomtool.memory import bank
+
+    def boom(*a, **k):
+        raise RuntimeError("boom\n  at a second line")
+
+    monkeypatch.setattr(bank, "scan_bank", boom)
+    monkeypatch.delenv("FOMTOOL_DEBUG", raising=False)
+    r = _cli("memory", "list", "-w", templates["blank"])
+    assert r.exit_code == 1
+    assert r.stderr == ("fomtool: error: unexpected RuntimeError: boom"
+                        " (run with FOMTOOL_DEBUG=1 for the traceback)\n")  # fmt: skip
+    monkeypatch.setenv("FOMTOOL_DEBUG", "1")
+    with pytest.raises(RuntimeError, match="boom"):
+        _cli("memory", "list", "-w", templates["blank"])
+
+
+def test_settings_take_what_the_flags_take(tmp_path):
+    ws = Workspace.create(tmp_path / "ws")
+    _toml(ws.root, "[capture]\nfps = 29.97\n[cameras]\nfps = 15\n")
+    s = Workspace.open(ws.root).settings
+    assert s["capture"]["fps"] == 29.97 and s["cameras"]["fps"] == 15
+
+
+def test_polygon_segmentations_are_decoded(templates, tmp_path):
+    """CVAT exports polygons: eval-seg scores them like the same masks as RLE."""
+    import cv2
+
+    from fomtool.data import coco
+
+    ws = _ws(templates, "fo", tmp_path)
+    assert _cli("eval-seg", "tiny", "-q", "--json", "-w", ws).exit_code == 0
+    rle_report = json.loads((ws / "reports/eval-seg/tiny/report.json").read_text())
+
+    def to_polygons(data: dict) -> dict:
+        for a in data["annotations"]:
+            mask = coco.decode_mask(a["segmentation"]).astype(np.uint8)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            a["segmentation"] = [c.reshape(-1).astype(float).tolist() for c in contours
+                                 if len(c) >= 3]  # fmt: skip
+        return data
+
+    _coco(ws, to_polygons)
+    r = _cli("eval-seg", "tiny", "-q", "--json", "-w", ws)
+    assert r.exit_code == 0, r.stderr
+    poly = json.loads((ws / "reports/eval-seg/tiny/report.json").read_text())
+    for m in ("fom", "text"):
+        a, b = rle_report["overall"][m], poly["overall"][m]
+        assert a["queries"] == b["queries"] and abs(a["miou"] - b["miou"]) < 10.0
+
+
+def test_sim_world_rerun_keeps_a_phrase_the_user_set(templates, tmp_path):
+    ws = _ws(templates, "sim", tmp_path)
+    card = ws / "fos/red_can_1/fo.json"
+    data = json.loads(card.read_text())
+    data["phrase"] = "my red can"
+    card.write_text(json.dumps(data))
+    r = _cli("sim", "world", "--json", "-w", ws)
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["phrases_kept"] == ["red_can_1"]
+    assert json.loads(card.read_text())["phrase"] == "my red can"
+
+
+def _term_on_call(monkeypatch, module, name: str, at: int) -> None:
+    """Make module.name send this process SIGTERM on its `at`-th call (1-based)."""
+    real = getattr(module, name)
+    calls = []
+
+    def wrapped(*a, **k):
+        out = real(*a, **k)
+        calls.append(1)
+        if len(calls) == at:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(module, name, wrapped)
+
+
+def test_sigterm_in_capture_keeps_meta_in_step(templates, tmp_path, monkeypatch):
+    from fomtool.data import capture
+
+    ws = _ws(templates, "fo", tmp_path)
+    _term_on_call(monkeypatch, capture, "write_image", 2)
+    r = _cli("capture", "--fo", "blue_cup", "--camera", FIXTURES / "photos/blue_star_box",
+             "--count", "5", "--blur-threshold", "0", "-w", ws)  # fmt: skip
+    assert r.exit_code == 143 and r.stderr.strip().endswith("fomtool: terminated"), r.stderr
+    folder = ws / "fos/blue_cup/captures"
+    meta = json.loads((folder / "meta.json").read_text())
+    on_disk = sorted(p.name for p in folder.glob("*.jpg"))
+    assert on_disk == ["0000.jpg", "0001.jpg"]
+    assert [f["file"] for run in meta["runs"] for f in run["frames"]] == on_disk
+    assert meta["runs"][-1]["status"] == "interrupted"
+
+
+@pytest.mark.parametrize("stage", ["compose", "cutout"])
+def test_sigterm_leaves_no_temporary_and_the_old_output(stage, templates, tmp_path, monkeypatch):
+    from fomtool.data import compose, cutout
+
+    ws = _ws(templates, "fo", tmp_path)
+    if stage == "compose":
+        args = ["compose", "--fo", "red_can_a", "--present", "4", "--absent", "0"]
+        _term_on_call(monkeypatch, compose, "encode_image", 2)
+        out = ws / "scenes/red_can_a"
+    else:
+        args = ["cutout", "--fo", "red_can_a", "--method", "classic"]
+        _term_on_call(monkeypatch, cutout, "read_image", 1)
+        out = ws / "fos/red_can_a/cutouts"
+    before = _tree(out.parent)
+    r = _cli(*args, "-q", "-w", ws)
+    assert r.exit_code == 143 and r.stderr == "fomtool: terminated\n", r.stderr
+    assert _tree(out.parent) == before
+
+
+def test_a_killed_runs_temporaries_are_removed_by_the_next(templates, tmp_path):
+    ws = _ws(templates, "fo", tmp_path)
+    scenes = ws / "scenes"
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = [scenes / f".red_can_a.{dead.pid}.abcd.tmp", scenes / ".red_can_a.k3j2l1.tmp"]
+    live = scenes / f".red_can_a.{os.getpid()}.efgh.tmp"  # a run in progress: not touched
+    for p in [*stale, live]:
+        (p / "images").mkdir(parents=True)
+    other = scenes / f".blue_cup.{dead.pid}.abcd.tmp"  # another FO's: its own run cleans it
+    other.mkdir()
+    r = _cli("compose", "--fo", "red_can_a", "--present", "2", "--absent", "0", "-q", "-w", ws)
+    assert r.exit_code == 0, r.stderr
+    assert not any(p.exists() for p in stale)
+    assert live.is_dir() and other.is_dir()
+    assert (scenes / "red_can_a/annotations.json").is_file()
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_atomic_writes_honour_the_umask(mask, tmp_path):
+    from fomtool.workspace import atomic_write_text
+
+    old = os.umask(mask)
+    try:
+        assert umask() == mask
+        f = atomic_write_text(tmp_path / "a.txt", "x")
+        with atomic_dir(tmp_path / "d") as d:
+            (d / "x").write_text("x")
+        atomic_write_json(tmp_path / "d" / "y.json", {})
+    finally:
+        os.umask(old)
+    assert f.stat().st_mode & 0o777 == 0o666 & ~mask
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o777 & ~mask
+    assert (tmp_path / "d/y.json").stat().st_mode & 0o777 == 0o666 & ~mask
