@@ -329,10 +329,10 @@ def test_polygon_segmentations_are_decoded(templates, tmp_path):
     import cv2
 
     from fomtool.data import coco
+    from fomtool.evaluation.eval_seg import evaluate
 
     ws = _ws(templates, "fo", tmp_path)
-    assert _cli("eval-seg", "tiny", "-q", "--json", "-w", ws).exit_code == 0
-    rle_report = json.loads((ws / "reports/eval-seg/tiny/report.json").read_text())
+    rle_report = evaluate(Workspace.open(ws), "tiny", overlays=0, timing_images=1)
 
     def to_polygons(data: dict) -> dict:
         for a in data["annotations"]:
@@ -343,9 +343,7 @@ def test_polygon_segmentations_are_decoded(templates, tmp_path):
         return data
 
     _coco(ws, to_polygons)
-    r = _cli("eval-seg", "tiny", "-q", "--json", "-w", ws)
-    assert r.exit_code == 0, r.stderr
-    poly = json.loads((ws / "reports/eval-seg/tiny/report.json").read_text())
+    poly = evaluate(Workspace.open(ws), "tiny", overlays=0, timing_images=1)
     for m in ("fom", "text"):
         a, b = rle_report["overall"][m], poly["overall"][m]
         assert a["queries"] == b["queries"] and abs(a["miou"] - b["miou"]) < 10.0
