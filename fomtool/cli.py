@@ -71,7 +71,7 @@ def command(group: typer.Typer, name: str, **kwargs: Any) -> Callable:
             except KeyboardInterrupt as e:
                 _fail("terminated" if isinstance(e, Terminated) else "interrupted")
                 raise typer.Exit(143 if isinstance(e, Terminated) else 130) from None
-            except Exception as e:  # noqa: BLE001 - every failure is one line
+            except Exception as e:  # every failure is one line, ours or not
                 if os.environ.get("FOMTOOL_DEBUG") == "1":
                     raise
                 _fail(f"error: {error_line(e)}")

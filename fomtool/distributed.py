@@ -93,11 +93,13 @@ def collective(fn: F) -> F:
 
     @functools.wraps(fn)
     def run(*args: Any, **kwargs: Any) -> Any:
+        _, world = rank_world()
+        if world <= 1 or kwargs.get("distributed") is False:
+            return fn(*args, **kwargs)
         import torch.distributed as dist
 
-        _, world = rank_world()
-        if world <= 1 or kwargs.get("distributed") is False or dist.is_initialized():
-            return fn(*args, **kwargs)  # one process, or an outer stage owns the group
+        if dist.is_initialized():
+            return fn(*args, **kwargs)  # an outer stage owns the group
         init(world)
         try:
             result = fn(*args, **kwargs)

@@ -333,6 +333,8 @@ def test_polygon_segmentations_are_decoded(templates, tmp_path):
 
     ws = _ws(templates, "fo", tmp_path)
     rle_report = evaluate(Workspace.open(ws), "tiny", overlays=0, timing_images=1)
+    rle_masks = {a["id"]: a["segmentation"] for a in
+                 json.loads((ws / "testsets/tiny/annotations.json").read_text())["annotations"]}
 
     def to_polygons(data: dict) -> dict:
         for a in data["annotations"]:
@@ -343,10 +345,19 @@ def test_polygon_segmentations_are_decoded(templates, tmp_path):
         return data
 
     _coco(ws, to_polygons)
+    data = json.loads((ws / "testsets/tiny/annotations.json").read_text())
+    inter = union = 0
+    for a in data["annotations"]:
+        im = next(i for i in data["images"] if i["id"] == a["image_id"])
+        poly = coco.decode_mask(a["segmentation"], (im["height"], im["width"]))
+        gt = coco.decode_mask(rle_masks[a["id"]])
+        inter, union = inter + (poly & gt).sum(), union + (poly | gt).sum()
+    # contours through the border pixels' centres: the same shapes, less half a pixel
+    assert inter / union > 0.6, inter / union
     poly = evaluate(Workspace.open(ws), "tiny", overlays=0, timing_images=1)
     for m in ("fom", "text"):
         a, b = rle_report["overall"][m], poly["overall"][m]
-        assert a["queries"] == b["queries"] and abs(a["miou"] - b["miou"]) < 10.0
+        assert a["queries"] == b["queries"] and a["present_queries"] == b["present_queries"]
 
 
 def test_sim_world_rerun_keeps_a_phrase_the_user_set(templates, tmp_path):

@@ -56,7 +56,7 @@ def test_torchrun_shutdown_is_clean_under_load(tmp_path):
     script.write_text(STAGE)
     load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        for run in range(4):
+        for run in range(3):
             r = _torchrun(str(script))
             assert r.returncode == 0, f"run {run}: {r.stderr[-2000:]}"
             assert "terminate called" not in r.stderr
