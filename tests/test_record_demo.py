@@ -71,7 +71,8 @@ def test_two_episodes_read_back(ws, two_episodes):
         assert ep.meta["passive"] == "basket" and ep.meta["robot"] == "sim"
         assert ep.meta["episode_seed"] == [4, i, 0] and ep.meta["success"] is False
         assert set(ep.topic_counts) == {"/cam/static", "/cam/wrist", "/robot/state",
-                                        "/robot/action", "/can/raw", "/tick"}  # fmt: skip
+                                        "/robot/action", "/can/raw", "/tick",
+                                        "/sim/masks/static", "/sim/masks/wrist"}  # fmt: skip
         # 25 ticks at exactly 10 Hz of simulated time, one message per tick per topic
         assert len(ep) == 25
         for topic in ("/cam/static", "/cam/wrist", "/robot/state", "/robot/action", "/tick"):
@@ -99,6 +100,13 @@ def test_two_episodes_read_back(ws, two_episodes):
         img = s.images["wrist"]
         assert img.shape == (336, 336, 3) and img.dtype == np.uint8 and img.std() > 5
         assert np.isfinite(ep.end_pose).all()
+        # the simulator's instance masks of each frame: the active FO and the basket are
+        # seen by the static camera, masks are disjoint and inside the image
+        assert ep.has_masks and ep.topic_counts["/sim/masks/static"] == 25
+        m = ep.masks("static", 0)
+        assert {"red_can_1", "basket"} <= set(m)
+        assert m["red_can_1"].shape == (336, 336) and 0 < m["red_can_1"].sum() < 336 * 336 / 4
+        assert not (m["red_can_1"] & m["basket"]).any()
 
 
 def test_iter_samples_and_demos_cli(ws, two_episodes, cli):

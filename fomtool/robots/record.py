@@ -241,6 +241,7 @@ class SimSession:
         self.leader: Any = None
         self._done_at: float | None = None
         self._listening = False
+        self._objmaps: dict[str, np.ndarray] = {}
 
     def _caught_up(self) -> bool:
         return self.tap.count >= self.lab.piper.frames_sent - self._sent0
@@ -284,7 +285,12 @@ class SimSession:
         return state, action
 
     def grab(self, name: str) -> Frame:
-        return self.cameras[name].read()
+        frame, self._objmaps[name] = self.cameras[name].read_segmented()
+        return frame
+
+    def ground_truth(self, name: str) -> tuple[np.ndarray, list[str]]:
+        """The exact object map of the frame `grab(name)` returned last, and its object ids."""
+        return self._objmaps[name], self.cameras[name].renderer.ids
 
     def episode_over(self) -> str | None:
         if self.leader.failure:
@@ -476,6 +482,8 @@ def record_episode(
     """Run the 10 Hz loop until the episode ends; everything recorded goes to `writer` (which
     the caller finishes or discards). Raises what the robot or a camera raises."""
     clock, out = session.clock, EpisodeOutcome()
+    # simulation only: the simulator's instance masks of each frame (`train --masks oracle`)
+    ground_truth = getattr(session, "ground_truth", None) if writer.masks_enabled else None
     wall0 = time.monotonic()
     max_ticks = max(1, round(max_seconds * RATE_HZ))
     flushed, last_warn = 0, -math.inf
@@ -517,6 +525,8 @@ def record_episode(
             t_img = actual if clock.simulated or receive is None else clock.from_host(receive)
             jpeg = encode_image(frame.image, ".jpg", JPEG_QUALITY)
             writer.image(name, k, jpeg, clock.log_ns(t_img), clock.log_ns(t_img))
+            if ground_truth is not None:
+                writer.masks(name, k, *ground_truth(name), clock.log_ns(t_img))
         wall = time.monotonic() - wall0
         writer.json(TICK_TOPIC, k, {"index": k, "scheduled_s": round(scheduled, 9),
                                     "actual_s": round(actual, 9), "lag_s": round(lag, 6),
@@ -672,7 +682,8 @@ def _one_episode(
         "workspace": str(ws.root),
         **extra,
     }
-    writer = EpisodeWriter(path, meta, list(session.cameras))
+    writer = EpisodeWriter(path, meta, list(session.cameras),
+                           masks=hasattr(session, "ground_truth"))  # fmt: skip
     with bar(f"{task} episode {index}", total=round(max_seconds * RATE_HZ)) as b:
         try:
             outcome = record_episode(session, writer, max_seconds, controls,

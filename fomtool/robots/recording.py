@@ -10,6 +10,7 @@ Layout of `demos/<task>/episode_NNNNNN.mcap` (README, "record-demo"):
 | /robot/action | JSON (jsonschema) | tick | leader joint targets (rad), gripper (m) |
 | /can/raw | JSON (jsonschema) | CAN frame | id, data (hex), bus timestamp |
 | /tick | JSON (jsonschema) | tick | index, scheduled and actual time, overrun flag |
+| /sim/masks/<camera> | JSON (jsonschema) | tick | simulation only: instance masks (PNG labels) |
 
 Every per-tick message carries the tick index as its MCAP `sequence`, which is how the reader
 aligns them. `log_time` is the host receive time on the recording's timeline (simulated time
@@ -22,6 +23,7 @@ file, whose completed chunks (flushed every second) the reader still reads.
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import os
@@ -31,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import zstandard
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -41,13 +44,14 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from fomtool import __version__
-from fomtool.data.images import decode_image
+from fomtool.data.images import decode_image, encode_image
 from fomtool.errors import FomtoolError
 
 RATE_HZ = 10.0
 CAMERA_TOPIC = "/cam/{}"
 STATE_TOPIC, ACTION_TOPIC = "/robot/state", "/robot/action"
 CAN_TOPIC, TICK_TOPIC = "/can/raw", "/tick"
+MASKS_TOPIC = "/sim/masks/{}"  # simulation only; recordings without it stay readable
 PARTIAL = ".partial"
 CHUNK_BYTES = 4 * 1024 * 1024  # chunks also close every FLUSH_EVERY_S: what a kill can lose
 FLUSH_EVERY_S = 1.0
@@ -117,6 +121,19 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["index", "scheduled_s", "actual_s", "overrun"],
     },
 }
+MASKS_SCHEMA: dict[str, Any] = {
+    "title": "fomtool.InstanceMasks",
+    "description": "The simulator's exact visible-instance masks of one camera frame.",
+    "type": "object",
+    "properties": {
+        "tick": {"type": "integer"},
+        "camera": {"type": "string"},
+        "png": {"type": "string", "description": "base64 PNG, uint8 label per pixel, 0 = none"},
+        "labels": {"type": "object", "additionalProperties": {"type": "integer"},
+                   "description": "object id -> its label in the map (visible objects only)"},
+    },
+    "required": ["tick", "camera", "png", "labels"],
+}  # fmt: skip
 
 
 def ns(seconds: float) -> int:
@@ -149,7 +166,8 @@ class EpisodeWriter:
     to `path`, an incomplete one (ended by an error) keeps the `.partial` name. `discard()`
     deletes the file (a re-recorded episode). Never overwrites an existing file."""
 
-    def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str]):
+    def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str],
+                 masks: bool = False):  # fmt: skip
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + PARTIAL)
         if self.path.exists():
@@ -172,6 +190,13 @@ class EpisodeWriter:
             sid = self._writer.register_schema(schema["title"], "jsonschema",
                                                json.dumps(schema).encode())  # fmt: skip
             self.channels[topic] = self._writer.register_channel(topic, "json", sid)
+        self.masks_enabled = masks
+        if masks:
+            sid = self._writer.register_schema(MASKS_SCHEMA["title"], "jsonschema",
+                                               json.dumps(MASKS_SCHEMA).encode())  # fmt: skip
+            for name in cameras:
+                topic = MASKS_TOPIC.format(name)
+                self.channels[topic] = self._writer.register_channel(topic, "json", sid)
         self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
         self._writer.add_metadata("episode", _meta_strings({**meta, "complete": False}))
         self._file.flush()
@@ -188,6 +213,19 @@ class EpisodeWriter:
 
     def json(self, topic: str, tick: int, obj: Mapping[str, Any], log_ns: int, pub_ns: int) -> None:
         self._add(topic, json.dumps(obj, separators=(",", ":")).encode(), log_ns, pub_ns, tick)
+
+    def masks(self, camera: str, tick: int, objmap: np.ndarray, ids: list[str],
+              log_ns: int) -> None:  # fmt: skip
+        """Ground-truth instance masks of one frame: `objmap` holds an index into `ids` per
+        pixel (-1 none), stored as one PNG of labels index + 1."""
+        labels = objmap.astype(np.int32) + 1
+        if labels.max(initial=0) > 255:
+            raise FomtoolError("more than 255 objects in one scene: masks do not fit a uint8 map")
+        present = np.unique(labels[labels > 0])
+        png = encode_image(labels.astype(np.uint8), ".png")
+        body = {"tick": tick, "camera": camera, "png": base64.b64encode(png).decode("ascii"),
+                "labels": {ids[int(v) - 1]: int(v) for v in present}}  # fmt: skip
+        self.json(MASKS_TOPIC.format(camera), tick, body, log_ns, log_ns)
 
     def can(self, arbitration_id: int, data: bytes, bus_time: float, log_ns: int,
             pub_ns: int) -> None:  # fmt: skip
@@ -348,6 +386,7 @@ class Episode:
     tick_records: list[dict[str, Any]]  # every /tick message
     topic_counts: dict[str, int]
     _jpeg: dict[str, list[bytes]] = field(default_factory=dict, repr=False)
+    _masks: dict[str, list[bytes | None]] = field(default_factory=dict, repr=False)
     _can: list[Message] = field(default_factory=list, repr=False)
 
     @property
@@ -375,6 +414,26 @@ class Episode:
 
     def jpeg(self, camera: str, i: int) -> bytes:
         return self._jpeg[camera][i]
+
+    @property
+    def has_masks(self) -> bool:
+        """Whether every aligned sample of every camera has ground-truth masks (simulation)."""
+        return bool(self.cameras) and all(
+            c in self._masks and all(m is not None for m in self._masks[c]) for c in self.cameras
+        )
+
+    def masks(self, camera: str, i: int) -> dict[str, np.ndarray]:
+        """Ground-truth visible mask (bool HxW) of every object seen by `camera` at sample i."""
+        raw = self._masks.get(camera, [None] * len(self))[i]
+        if raw is None:
+            raise FomtoolError(
+                f"{self.name} has no ground-truth masks for camera {camera!r} at sample {i} "
+                "(only simulated recordings made by this version store them)"
+            )
+        d = json.loads(raw)
+        png = np.frombuffer(base64.b64decode(d["png"]), np.uint8)
+        labels = cv2.imdecode(png, cv2.IMREAD_GRAYSCALE)
+        return {obj: labels == v for obj, v in d["labels"].items()}
 
     def __getitem__(self, i: int) -> Sample:
         if not -len(self) <= i < len(self):
@@ -430,6 +489,11 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
             img.ParseFromString(m.data)
             by_tick[m.sequence] = img.data
         images[cam] = by_tick
+    masks: dict[str, dict[int, bytes]] = {}
+    for cam in cameras:
+        msgs = raw.messages.get(MASKS_TOPIC.format(cam))
+        if msgs:
+            masks[cam] = {m.sequence: m.data for m in msgs}
     scheduled = {t["index"]: float(t["scheduled_s"]) for t in ticks_json}
     aligned = sorted(k for k in scheduled if k in states and k in actions
                      and all(k in images[c] for c in cameras))  # fmt: skip
@@ -458,6 +522,7 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
         tick_records=ticks_json,
         topic_counts={t: len(v) for t, v in raw.messages.items()},
         _jpeg={c: [images[c][k] for k in aligned] for c in cameras},
+        _masks={c: [m.get(k) for k in aligned] for c, m in masks.items()},
         _can=raw.messages.get(CAN_TOPIC, []),
     )
 

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 import mujoco
+import numpy as np
 
 from fomtool.cameras.base import Frame
 from fomtool.errors import FomtoolError
@@ -56,6 +57,13 @@ class SimRobotCamera:
         rgb, _ = self.renderer.render(self.data, self.camera, segment=False)
         self._index += 1
         return Frame(rgb, float(self.clock()), self._index, {"camera": self.camera})
+
+    def read_segmented(self) -> tuple[Frame, np.ndarray]:
+        """The frame and its exact object map (int32 HxW: index into `renderer.ids`, -1 none),
+        from one render of the same state: the ground truth `--masks oracle` trains on."""
+        rgb, objmap = self.renderer.render(self.data, self.camera, segment=True)
+        self._index += 1
+        return Frame(rgb, float(self.clock()), self._index, {"camera": self.camera}), objmap
 
     def close(self) -> None:
         """The shared renderer belongs to whoever made it (see `robot_cameras`)."""
