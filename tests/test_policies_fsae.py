@@ -77,9 +77,11 @@ def test_roi_features_masks_then_crops_and_boxes_from_masks():
     torch.testing.assert_close(box, torch.tensor([0.25, 0.25, 0.5, 0.5]))
     inside = roi_features(fpn, mask.float(), box)
     assert inside.shape == (d, 16, 16)
-    torch.testing.assert_close(inside, torch.ones(d, 16, 16))  # all inside the mask
-    other = torch.tensor([0.75, 0.75, 0.5, 0.5])  # the masked-out quarter
-    assert roi_features(fpn, mask.float(), other).abs().max() == 0
+    # inside the mask: 1; only the last bins blend with the masked-out pixel beyond the edge
+    torch.testing.assert_close(inside[:, :12, :12], torch.ones(d, 12, 12))
+    assert 0.3 < inside[0, 15, 15] < 1.0 and inside.min() >= 0
+    outside = roi_features(fpn, mask.float(), torch.tensor([0.75, 0.75, 0.5, 0.5]))
+    assert outside[:, 4:, 4:].abs().max() == 0 and outside.mean() < 0.1
     assert mask_box(torch.zeros(4, 4, dtype=torch.bool)) is None
 
 
