@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -872,6 +873,80 @@ def demos_validate_cmd(
     bad = [r for r in rows if r["problems"]]
     if bad:
         raise FomtoolError(f"{len(bad)} of {len(rows)} episodes failed validation")
+
+
+# ---------------------------------------------------------------------------------------------
+# train (fomtool/policies/)
+
+
+@command(app, "train")
+def train_cmd(
+    policy: Annotated[
+        str,
+        typer.Option("--policy", help="dp, act (FOM-SAM3 + FSAE), dp-scene, act-scene, dp-s2."),
+    ],
+    task: Annotated[str, typer.Option("--task", help="The task of demos/<task>/.")],
+    preset: Annotated[
+        str, typer.Option("--preset", help="paper (section IV-B; a GPU job) or cpu.")
+    ] = "cpu",
+    run: Annotated[
+        str, typer.Option("--run", help="Run name: policies/<task>/<policy>/<run>/.")
+    ] = "run1",
+    masks: Annotated[
+        str,
+        typer.Option("--masks", help="FSAE masks: fom (FOM-SAM3) or oracle (simulator truth)."),
+    ] = "fom",
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue the run exactly from its last.pt.")
+    ] = False,
+    steps: Annotated[int | None, typer.Option("--steps", min=1, help="Training steps.")] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size", min=1)] = None,
+    lr: Annotated[float | None, typer.Option("--lr", min=0.0, help="Learning rate.")] = None,
+    weight_decay: Annotated[float | None, typer.Option("--weight-decay", min=0.0)] = None,
+    settings: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Any other setting, KEY=VALUE (JSON value), repeatable."),
+    ] = None,
+    val_episodes: Annotated[
+        int | None,
+        typer.Option("--val-episodes", min=0, help="Held-out episodes [default: a tenth, >= 1]."),
+    ] = None,
+    checkpoint_every: Annotated[
+        int, typer.Option("--checkpoint-every", min=0, help="Steps [default: a tenth of them].")
+    ] = 0,
+    log_every: Annotated[int, typer.Option("--log-every", min=1)] = 10,
+    seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Train a policy on the recorded demonstrations of a task.
+
+    The segmenter runs once over every frame of both views (with each episode's FO memories)
+    and what the policy needs is cached under cache/policies/<task>/, keyed by the segmenter,
+    image size and memory checksums: a second run reuses it. Writes
+    policies/<task>/<policy>/<run>/ (last.pt, checkpoints/, train_log.jsonl, loss_curve.png,
+    policy.json). Never overwrites a run: give --resume or a new --run. Multi-GPU:
+    torchrun --nproc_per_node N -m fomtool.cli train ...
+    """
+    from fomtool.policies.train import POLICIES, TrainOptions, parse_settings, train
+
+    if policy not in POLICIES:
+        raise FomtoolError(f"unknown policy {policy!r}: use one of {', '.join(POLICIES)}")
+    overrides = parse_settings(settings or [])
+    for key, value in (("steps", steps), ("batch_size", batch_size), ("lr", lr),
+                       ("weight_decay", weight_decay)):  # fmt: skip
+        if value is not None:
+            overrides[key] = value
+    ws = Workspace.open(workspace)
+    opts = TrainOptions(policy=policy, task=task, preset=preset, run=run, masks=masks,
+                        resume=resume, seed=seed, val_episodes=val_episodes,
+                        checkpoint_every=checkpoint_every, log_every=log_every, device=device,
+                        overrides=overrides)  # fmt: skip
+    summary = train(ws, opts)
+    if int(os.environ.get("RANK", "0")) == 0:  # torchrun: one summary, from rank 0
+        finish("train", summary, json_out, quiet)
 
 
 def main() -> None:

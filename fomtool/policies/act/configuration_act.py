@@ -1,0 +1,82 @@
+"""ACT settings. `paper` is section IV-B with LeRobot's defaults where the paper gives none;
+`cpu` keeps the token structure (258 encoder tokens with FSAE) with a narrower transformer."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from fomtool.errors import FomtoolError
+from fomtool.policies.scene import STRIDE
+
+VISIONS = ("fsae", "scene")
+
+
+@dataclass
+class ACTConfig:
+    vision: str = "fsae"  # fsae (FOM-SAM3), scene (act-scene)
+    feature_dim: int = 256  # D of the cached FPN map: set from the cache, never assumed
+    fo_views: int = 4
+    pool: int = 8  # H_inFO pooled to 8x8: 64 tokens per FO-view
+    state_dim: int = 20
+    action_dim: int = 7
+    chunk_size: int = 30
+    dim_model: int = 512
+    n_heads: int = 8
+    dim_feedforward: int = 3200
+    n_encoder_layers: int = 4
+    n_decoder_layers: int = 1
+    n_vae_encoder_layers: int = 4
+    latent_dim: int = 32
+    kl_weight: float = 10.0
+    dropout: float = 0.1
+    temporal_ensemble_coeff: float = 0.01
+    scene_size: int = 224
+    scene_width: int = 64
+    # training
+    steps: int = 100_000
+    batch_size: int = 16
+    lr: float = 1e-4
+    weight_decay: float = 1e-3
+    grad_clip: float = 10.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def visual_tokens(self) -> int:
+        if self.vision == "fsae":
+            return self.fo_views * self.pool**2  # 4 x 64 = 256
+        return 2 * (self.scene_size // STRIDE) ** 2
+
+    @property
+    def encoder_tokens(self) -> int:
+        return self.visual_tokens + 2  # + latent + state = 258
+
+    def validate(self) -> ACTConfig:
+        if self.vision not in VISIONS:
+            raise FomtoolError(f"unknown vision {self.vision!r}: use one of {VISIONS}")
+        if self.dim_model % self.n_heads:
+            raise FomtoolError("dim_model must divide by n_heads")
+        if self.vision == "scene" and self.scene_size % STRIDE:
+            raise FomtoolError(f"scene_size must divide by {STRIDE}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ACTConfig:
+        return cls(**d)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"dim_model": 64, "n_heads": 4, "dim_feedforward": 256, "n_encoder_layers": 2,
+            "n_vae_encoder_layers": 2, "latent_dim": 16, "steps": 2000, "scene_size": 64,
+            "scene_width": 16},  # fmt: skip
+}
+
+
+def preset(name: str, **overrides: Any) -> ACTConfig:
+    if name not in PRESETS:
+        raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
+    return ACTConfig(**{**PRESETS[name], **overrides}).validate()

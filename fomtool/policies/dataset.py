@@ -1,0 +1,432 @@
+"""Recorded episodes -> cached observations -> training windows, with min-max normalisation.
+
+The segmenter is run once over every frame of both views (`build_cache`); what the policies
+need is cached per episode under `cache/policies/<task>/<kind>-<key>/`, where the key hashes
+the segmenter checksum, its image size, the FO memories' checksums and the cache options, so
+a second run hits the cache and a changed segmenter or memory never reuses it.
+
+Cache kinds:
+- `fsae`: H_inFO (4, D, 16, 16) fp16, boxes (4, 4), present (4,) of the four FO-views
+  [active@static, passive@static, active@wrist, passive@wrist]; masks from FOM-SAM3 (each
+  FO's memory) or, `--masks oracle`, from the simulator's ground truth.
+- `scene`: both views resized to a small square (uint8), for the scene-level baselines.
+- `s2`: the same images plus, per view, the union of the segmenter's text-prompt masks of the
+  active and passive FOs' category phrases (S2-Diffusion style).
+
+Robot state (20 numbers): the flange pose as position (3, m) and rotation as the first two
+columns of its rotation matrix (6), and the gripper opening (1, m), at the current tick and at
+the previous one (the first tick repeats itself). Action (7): the leader's six joint targets
+(rad) and gripper (m) of `/robot/action`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from scipy.spatial.transform import Rotation
+from torch import Tensor
+
+from fomtool.errors import FomtoolError
+from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
+from fomtool.progress import bar
+from fomtool.robots.recording import Episode, episode_paths, read_episode
+from fomtool.workspace import Workspace, atomic_write_bytes
+
+VIEWS = ("static", "wrist")
+ROLES = ("active", "passive")
+STATE_DIM, ACTION_DIM = 20, 7
+CACHE_VERSION = 1
+MASK_SOURCES = ("fom", "oracle")
+DEFAULT_THRESHOLD = 0.5  # score below which an FO counts as not found in a view
+FRAMES_PER_BATCH = 8
+
+
+# ---------------------------------------------------------------------------------------------
+# Episodes
+
+
+def task_episodes(ws: Workspace, task: str) -> list[Path]:
+    """The episode files of demos/<task>/, every one complete (else one clear error)."""
+    from fomtool.sim.tasks import TASKS
+
+    if task not in TASKS:
+        raise FomtoolError(f"unknown task {task!r}: use one of {', '.join(TASKS)}")
+    folder = ws.demos_dir(task)
+    if not folder.is_dir() or not episode_paths(folder):
+        raise FomtoolError(
+            f"no demonstrations of {task} in {folder}: record some with `fomtool record-demo`"
+        )
+    paths = episode_paths(folder)
+    for p in paths:
+        if p.name.endswith(".partial"):
+            raise FomtoolError(
+                f"{p} is an incomplete episode (its recording was interrupted): delete it or "
+                "move it out of the folder before training"
+            )
+    return paths
+
+
+def pose_gripper(end_pose: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(T, 10): flange position, the first two columns of its rotation, gripper."""
+    rot = Rotation.from_euler("xyz", end_pose[:, 3:]).as_matrix()  # static axes ('sxyz')
+    return np.concatenate([end_pose[:, :3], rot[:, :, 0], rot[:, :, 1], gripper[:, None]], 1)
+
+
+def state_from(end_pose: np.ndarray, gripper_m: float) -> np.ndarray:
+    """(10,) of one tick: the half of the 20-D state a live robot gives at each step."""
+    if not (np.isfinite(end_pose).all() and np.isfinite(gripper_m)):
+        raise FomtoolError("the robot state lacks the flange pose or the gripper opening")
+    return pose_gripper(end_pose.reshape(1, 6), np.array([gripper_m]))[0].astype(np.float32)
+
+
+def state_vectors(ep: Episode) -> np.ndarray:
+    """(T, 20): pose (3 + 6) and gripper (1) at t and t - 1 (see the module docstring)."""
+    if not (np.isfinite(ep.end_pose).all() and np.isfinite(ep.gripper).all()):
+        raise FomtoolError(f"{ep.path}: the robot state lacks the flange pose or gripper")
+    now = pose_gripper(ep.end_pose, ep.gripper)
+    prev = np.concatenate([now[:1], now[:-1]], 0)
+    return np.concatenate([now, prev], 1).astype(np.float32)
+
+
+def action_vectors(ep: Episode) -> np.ndarray:
+    """(T, 7): leader joint targets and gripper."""
+    act = np.concatenate([ep.action_joints, ep.action_gripper[:, None]], 1)
+    if not np.isfinite(act).all():
+        raise FomtoolError(f"{ep.path}: the recorded action has missing values")
+    return act.astype(np.float32)
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# The cache
+
+
+@dataclass
+class CacheSpec:
+    kind: str  # fsae | scene | s2
+    masks: str = "fom"  # fsae: fom | oracle
+    scene_size: int = 96  # scene, s2: side of the cached images
+    threshold: float = DEFAULT_THRESHOLD
+
+
+def _episode_fos(ep: Episode) -> tuple[str, str]:
+    active, passive = ep.meta.get("active"), ep.meta.get("passive")
+    if not active or not passive:
+        raise FomtoolError(f"{ep.path}: the episode metadata names no active/passive FO")
+    return str(active), str(passive)
+
+
+def _resize(img: np.ndarray, size: int) -> np.ndarray:
+    interp = cv2.INTER_AREA if img.shape[0] > size else cv2.INTER_LINEAR
+    return cv2.resize(img, (size, size), interpolation=interp)
+
+
+class CacheBuilder:
+    """Computes (or finds) the cache of every episode of a task for one CacheSpec."""
+
+    def __init__(self, ws: Workspace, task: str, spec: CacheSpec, segmenter: Any = None):
+        self.ws, self.task, self.spec, self.seg = ws, task, spec, segmenter
+        self.memories: dict[str, Any] = {}
+        self.memory_sha: dict[str, str] = {}
+        self.stats = {"episodes": 0, "hits": 0, "built": 0, "frames": 0, "seconds": 0.0,
+                      "absent": 0, "fo_views": 0}  # fmt: skip
+
+    def _memory(self, fo: str) -> Any:
+        from fomtool.memory import bank
+
+        if fo not in self.memories:
+            if not bank.exists(self.ws, fo):
+                raise FomtoolError(
+                    f"FO {fo!r} of the demonstrations has no FO memory "
+                    f"({bank.memory_path(self.ws, fo)} is missing): register it with "
+                    f"`fomtool register --fo {fo}`, or train with --masks oracle (simulation)"
+                )
+            self.memories[fo] = bank.load(self.ws, fo, self.seg)
+            self.memory_sha[fo] = file_sha256(bank.memory_path(self.ws, fo))
+        return self.memories[fo]
+
+    def key(self, fos: list[str]) -> dict[str, Any]:
+        s = self.spec
+        key: dict[str, Any] = {"version": CACHE_VERSION, "kind": s.kind}
+        if s.kind in ("scene", "s2"):
+            key["scene_size"] = s.scene_size
+        if s.kind in ("fsae", "s2"):
+            key.update(segmenter=self.seg.sha256, image_size=int(self.seg.image_size),
+                       threshold=s.threshold)  # fmt: skip
+        if s.kind == "fsae":
+            key["masks"] = s.masks
+            if s.masks == "fom":
+                key["memories"] = {fo: self.memory_sha[fo] for fo in sorted(set(fos))}
+        return key
+
+    def folder(self, key: dict[str, Any]) -> Path:
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+        return self.ws.root / "cache" / "policies" / self.task / f"{self.spec.kind}-{digest}"
+
+    def build(self, paths: list[Path]) -> list[dict[str, Tensor]]:
+        """Every episode's cached tensors (read from the cache, or computed and written)."""
+        t0 = time.perf_counter()
+        episodes = [read_episode(p) for p in paths]
+        fos = []
+        for ep in episodes:
+            fos += _episode_fos(ep)
+            if self.spec.kind == "fsae" and self.spec.masks == "oracle" and not ep.has_masks:
+                raise FomtoolError(
+                    f"{ep.path} has no ground-truth masks: --masks oracle needs simulated "
+                    "recordings made by this version of record-demo"
+                )
+        if self.spec.kind == "fsae" and self.spec.masks == "fom":
+            for fo in fos:
+                self._memory(fo)
+        key = self.key(fos)
+        folder = self.folder(key)
+        out = []
+        todo = sum(len(ep) for ep in episodes)
+        with bar(f"cache {self.spec.kind}", total=todo) as b:
+            for path, ep in zip(paths, episodes, strict=True):
+                name = f"{path.name.split('.')[0]}-{file_sha256(path)[:16]}.safetensors"
+                target = folder / name
+                self.stats["episodes"] += 1
+                if target.is_file():
+                    self.stats["hits"] += 1
+                    out.append(st_load(target.read_bytes()))
+                    b.advance(len(ep))
+                    continue
+                tensors = self._episode(ep, b)
+                meta = {"key": json.dumps(key), "episode": path.name}
+                atomic_write_bytes(target, st_save(tensors, metadata=meta))
+                (folder / "key.json").write_text(json.dumps(key, indent=2) + "\n")
+                self.stats["built"] += 1
+                out.append(tensors)
+        self.stats["seconds"] = round(time.perf_counter() - t0, 3)
+        self.stats["folder"] = str(folder)
+        return out
+
+    # -- one episode -----------------------------------------------------------------------
+
+    def _episode(self, ep: Episode, b: Any) -> dict[str, Tensor]:
+        for view in VIEWS:
+            if view not in ep.cameras:
+                raise FomtoolError(f"{ep.path} has no {view!r} camera (it has {ep.cameras})")
+        tensors = {"state": torch.from_numpy(state_vectors(ep)),
+                   "action": torch.from_numpy(action_vectors(ep))}  # fmt: skip
+        parts: dict[str, list[Tensor]] = {}
+        t0 = time.perf_counter()
+        for start in range(0, len(ep), FRAMES_PER_BATCH):
+            idx = list(range(start, min(start + FRAMES_PER_BATCH, len(ep))))
+            for k, v in self._frames(ep, idx).items():
+                parts.setdefault(k, []).append(v)
+            b.advance(len(idx))
+        self.stats["frames"] += len(ep) * len(VIEWS)
+        self.stats.setdefault("compute_s", 0.0)
+        self.stats["compute_s"] += time.perf_counter() - t0
+        tensors.update({k: torch.cat(v) for k, v in parts.items()})
+        return {k: v.contiguous() for k, v in tensors.items()}
+
+    def _frames(self, ep: Episode, idx: list[int]) -> dict[str, Tensor]:
+        kind = self.spec.kind
+        images = {v: [ep.image(v, i) for i in idx] for v in VIEWS}
+        out: dict[str, Tensor] = {}
+        if kind in ("scene", "s2"):
+            out["images"] = scene_images(images, self.spec.scene_size)
+        if kind == "fsae":
+            out.update(self._fsae(ep, idx, images))
+        if kind == "s2":
+            out["s2mask"] = self._s2(ep, images)
+        return out
+
+    def _fsae(self, ep: Episode, idx: list[int], images: dict[str, list]) -> dict[str, Tensor]:
+        fos = _episode_fos(ep)
+        truth = None
+        if self.spec.masks == "oracle":
+            truth = {v: [ep.masks(v, i) for i in idx] for v in VIEWS}
+        memories = None if truth is not None else [self.memories[fo] for fo in fos]
+        out = encode_fsae(self.seg, images, memories, fos, self.spec.threshold, truth)
+        self.stats["fo_views"] += out["present"].numel()
+        self.stats["absent"] += int((out["present"] == 0).sum())
+        return out
+
+    def _s2(self, ep: Episode, images: dict[str, list]) -> Tensor:
+        phrases = [self._phrase(fo) for fo in _episode_fos(ep)]
+        return s2_masks(self.seg, images, phrases, self.spec.threshold, self.spec.scene_size)
+
+    def _phrase(self, fo: str) -> str:
+        """The category phrase of an FO: its card's, else the simulated world's."""
+        if self.ws.card_path(fo).exists():
+            return self.ws.load_card(fo).phrase
+        from fomtool.sim.world import load_spec, world_exists
+
+        if world_exists(self.ws):
+            obj = next((o for o in load_spec(self.ws).objects if o.id == fo), None)
+            if obj is not None and getattr(obj, "phrase", ""):
+                return obj.phrase
+        raise FomtoolError(f"FO {fo!r} has no card and no category phrase for the text prompt")
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-frame encodings: the cache and the policy API (`inference.py`) share them
+
+
+@torch.no_grad()
+def encode_fsae(
+    seg: Any,
+    images: dict[str, list[np.ndarray]],
+    memories: list[Any] | None,
+    fos: tuple[str, str] | list[str],
+    threshold: float = DEFAULT_THRESHOLD,
+    truth: dict[str, list[dict[str, np.ndarray]]] | None = None,
+) -> dict[str, Tensor]:
+    """FSAE inputs of n frames: `images` view -> n RGB frames; the FOs' masks from FOM-SAM3
+    (`memories`, in the order of `fos`) or from `truth` (view -> per frame {fo: mask}).
+    Returns fsae (n, 4, D, 16, 16) fp16, boxes (n, 4, 4), present (n, 4) uint8, the FO-views
+    ordered [active@static, passive@static, active@wrist, passive@wrist]."""
+    n = len(images[VIEWS[0]])
+    h_in, boxes, present = [], [], []
+    for view in VIEWS:
+        vis = seg.vision(seg.preprocess(images[view]))
+        fpn = seg.fpn_features(vis, level=2).float()  # (n, D, h, w): D and grid from the model
+        if truth is None:
+            toks = [m.batch(seg.device) for m in memories]
+            tokens = torch.cat([t for t, _ in toks]).repeat(n, 1, 1)
+            valid = torch.cat([v for _, v in toks]).repeat(n, 1)
+            sel = vis.select([i for i in range(n) for _ in fos])
+            dets = seg.detect(seg.forward(sel, tokens, valid), threshold)
+            k = len(fos)
+            masks = [[None if dt is None else torch.from_numpy(dt.mask)
+                      for dt in dets[j * k:(j + 1) * k]] for j in range(n)]  # fmt: skip
+        else:
+            masks = [[torch.from_numpy(t[fo]) if fo in t else None for fo in fos]
+                     for t in truth[view]]  # fmt: skip
+        d = fpn.shape[1]
+        for j in range(n):
+            for m in masks[j]:
+                box = None if m is None else mask_box(m)
+                if box is None:  # not found: a defined encoding (the model adds "absent")
+                    h_in.append(torch.zeros(d, ROI_SIZE, ROI_SIZE))
+                    boxes.append(torch.zeros(4))
+                    present.append(False)
+                else:
+                    h_in.append(roi_features(fpn[j], m.float(), box).cpu())
+                    boxes.append(box)
+                    present.append(True)
+    d = h_in[0].shape[0]
+    k = len(fos)
+    h = torch.stack(h_in).reshape(len(VIEWS), n, k, d, ROI_SIZE, ROI_SIZE)
+    bx = torch.stack(boxes).reshape(len(VIEWS), n, k, 4)
+    pr = torch.tensor(present).reshape(len(VIEWS), n, k)
+    # collected view-major (view, frame, FO) -> (frame, view * FO)
+    return {
+        "fsae": h.transpose(0, 1).reshape(n, len(VIEWS) * k, d, ROI_SIZE, ROI_SIZE).half(),
+        "boxes": bx.transpose(0, 1).reshape(n, len(VIEWS) * k, 4).float(),
+        "present": pr.transpose(0, 1).reshape(n, len(VIEWS) * k).to(torch.uint8),
+    }
+
+
+@torch.no_grad()
+def s2_masks(seg: Any, images: dict[str, list[np.ndarray]], phrases: list[str],
+             threshold: float, size: int) -> Tensor:  # fmt: skip
+    """(n, 2, size, size) uint8: per view, the union of every detection of the phrases."""
+    out = []
+    for view in VIEWS:
+        res = seg.detections(seg.segment(images[view], phrases), threshold)
+        for j in range(len(images[view])):
+            union = np.zeros((seg.image_size, seg.image_size), bool)
+            for dets in res[j * len(phrases):(j + 1) * len(phrases)]:
+                for dt in dets:
+                    union |= dt.mask
+            out.append(_resize(union.astype(np.uint8) * 255, size))
+    n = len(images[VIEWS[0]])
+    return torch.from_numpy(np.stack(out)).reshape(len(VIEWS), n, size, size).transpose(0, 1)
+
+
+def scene_images(images: dict[str, list[np.ndarray]], size: int) -> Tensor:
+    """(n, 2, 3, size, size) uint8: both views resized for the scene encoders."""
+    n = len(images[VIEWS[0]])
+    small = [[_resize(images[v][j], size) for v in VIEWS] for j in range(n)]
+    return torch.from_numpy(np.stack(small)).permute(0, 1, 4, 2, 3).contiguous()
+
+
+# ---------------------------------------------------------------------------------------------
+# Normalisation and training windows
+
+
+class Normalizer(torch.nn.Module):
+    """Min-max to [-1, 1]; statistics are buffers, so they travel inside the checkpoint."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("lo", torch.zeros(dim))
+        self.register_buffer("hi", torch.ones(dim))
+
+    def fit(self, x: Tensor) -> Normalizer:
+        self.lo.copy_(x.min(0).values)
+        self.hi.copy_(x.max(0).values)
+        return self
+
+    def _span(self) -> Tensor:
+        span = self.hi - self.lo
+        return torch.where(span < 1e-6, torch.ones_like(span), span)  # a constant stays 0
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.lo) / self._span() * 2 - 1
+
+    def inverse(self, x: Tensor) -> Tensor:
+        return (x + 1) / 2 * self._span() + self.lo
+
+
+class Windows(torch.utils.data.Dataset):
+    """One item per tick of every episode: its observation and the next `horizon` actions
+    (past the episode's end the last action repeats; `action_is_pad` marks those)."""
+
+    def __init__(self, episodes: list[dict[str, Tensor]], horizon: int):
+        self.episodes, self.horizon = episodes, horizon
+        self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(len(ep["state"]))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        e, t = self.index[i]
+        ep = self.episodes[e]
+        n = len(ep["action"])
+        steps = torch.arange(t, t + self.horizon)
+        item = {k: v[t] for k, v in ep.items() if k != "action"}
+        item["action"] = ep["action"][steps.clamp(max=n - 1)]
+        item["action_is_pad"] = steps >= n
+        return item
+
+
+def split_episodes(n: int, val_episodes: int | None) -> tuple[list[int], list[int]]:
+    """Held-out split: the last `val_episodes` (default: a tenth, at least one when there are
+    two or more) are validation, the others training."""
+    if val_episodes is None:
+        val_episodes = max(1, round(n / 10)) if n >= 2 else 0
+    if val_episodes < 0 or val_episodes >= n:
+        raise FomtoolError(
+            f"--val-episodes {val_episodes}: need at least one training episode of {n}"
+        )
+    return list(range(n - val_episodes)), list(range(n - val_episodes, n))
+
+
+def tensor_bytes(tensors: dict[str, Tensor]) -> bytes:
+    buf = io.BytesIO()
+    torch.save(tensors, buf)
+    return buf.getvalue()

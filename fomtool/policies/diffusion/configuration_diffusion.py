@@ -1,0 +1,98 @@
+"""Diffusion Policy settings. `paper` is section IV-B (with LeRobot's defaults where the paper
+gives none); `cpu` keeps the structure and condition sizes with a narrower U-Net."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from fomtool.errors import FomtoolError
+
+VISIONS = ("fsae", "scene", "s2")
+
+
+@dataclass
+class DiffusionConfig:
+    vision: str = "fsae"  # fsae (FOM-SAM3), scene (dp-scene), s2 (dp-s2)
+    feature_dim: int = 256  # D of the cached FPN map: set from the cache, never assumed
+    fo_views: int = 4  # 2 FOs x 2 views
+    keypoints: int = 16  # FSAE: 1x1 projection to 16 channels -> 16 keypoints
+    state_dim: int = 20
+    action_dim: int = 7
+    horizon: int = 24  # predicted actions
+    n_action_steps: int = 16  # executed per chunk
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 128
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 35  # DDIM at deployment
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    clip_sample_range: float = 1.0
+    # scene-level baselines: a small ResNet from scratch with spatial softmax, both views
+    scene_size: int = 224
+    scene_width: int = 64
+    scene_keypoints: int = 32
+    # training
+    steps: int = 150_000
+    batch_size: int = 16
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup_steps: int = 500
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    grad_clip: float = 10.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def visual_dim(self) -> int:
+        if self.vision == "fsae":
+            return self.fo_views * (2 * self.keypoints + 4)  # 4 x 36 = 144
+        return 2 * 2 * self.scene_keypoints  # two views, (x, y) per keypoint
+
+    @property
+    def global_cond_dim(self) -> int:
+        return self.visual_dim + self.state_dim  # 144 + 20 = 164
+
+    @property
+    def film_cond_dim(self) -> int:
+        return self.global_cond_dim + self.diffusion_step_embed_dim  # 164 + 128 = 292
+
+    def validate(self) -> DiffusionConfig:
+        if self.vision not in VISIONS:
+            raise FomtoolError(f"unknown vision {self.vision!r}: use one of {VISIONS}")
+        if self.horizon % 2 ** (len(self.down_dims) - 1):
+            raise FomtoolError(f"horizon {self.horizon} must divide by "
+                               f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "
+                               "U-Net levels")  # fmt: skip
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise FomtoolError("the execution horizon must be between 1 and the horizon")
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise FomtoolError("more denoising steps than training timesteps")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DiffusionConfig:
+        d = dict(d)
+        for k in ("down_dims", "betas"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"down_dims": (32, 64, 128), "n_groups": 8, "kernel_size": 5, "steps": 2000,
+            "warmup_steps": 50, "scene_size": 64, "scene_width": 16},  # fmt: skip
+}
+
+
+def preset(name: str, **overrides: Any) -> DiffusionConfig:
+    if name not in PRESETS:
+        raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
+    return DiffusionConfig(**{**PRESETS[name], **overrides}).validate()

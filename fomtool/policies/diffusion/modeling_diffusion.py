@@ -1,0 +1,160 @@
+"""Diffusion Policy: a 1D conditional U-Net with FiLM denoising the action sequence, global
+condition = FSAE (144) + robot state (20), FiLM condition = that + the diffusion-time
+embedding (128) = 292 (paper preset). DDPM noising in training, DDIM sampling at deployment
+(the same noise schedule, so the swap is safe); schedulers from `diffusers`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import Tensor, nn
+
+from fomtool.policies.dataset import Normalizer
+from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
+from fomtool.policies.fsae import FSAEDiffusion
+from fomtool.policies.scene import SceneKeypoints
+
+
+def _schedulers(cfg: DiffusionConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
+    kw = {"num_train_timesteps": cfg.num_train_timesteps, "beta_schedule": cfg.beta_schedule,
+          "clip_sample": True, "clip_sample_range": cfg.clip_sample_range,
+          "prediction_type": cfg.prediction_type}  # fmt: skip
+    return DDPMScheduler(**kw), DDIMScheduler(**kw)
+
+
+class SinusoidalPosEmb(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t: Tensor) -> Tensor:
+        half = self.dim // 2
+        f = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
+        e = t.float()[:, None] * f[None]
+        return torch.cat([e.sin(), e.cos()], -1)
+
+
+class Conv1dBlock(nn.Sequential):
+    def __init__(self, cin: int, cout: int, k: int, groups: int):
+        super().__init__(nn.Conv1d(cin, cout, k, padding=k // 2), nn.GroupNorm(groups, cout),
+                         nn.Mish())  # fmt: skip
+
+
+class ResidualBlock1d(nn.Module):
+    """Two conv blocks; FiLM (scale and bias from the condition) between them."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, k: int, groups: int):
+        super().__init__()
+        self.conv1 = Conv1dBlock(cin, cout, k, groups)
+        self.conv2 = Conv1dBlock(cout, cout, k, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.cout = cout
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        scale, bias = self.film(cond)[..., None].chunk(2, 1)
+        y = self.conv1(x) * scale + bias
+        return self.conv2(y) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """LeRobot's `DiffusionConditionalUnet1d`: (B, T, A) noisy actions, (B,) timesteps,
+    (B, G) global condition -> (B, T, A) predicted noise."""
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        e = cfg.diffusion_step_embed_dim
+        self.time_mlp = nn.Sequential(SinusoidalPosEmb(e), nn.Linear(e, 4 * e), nn.Mish(),
+                                      nn.Linear(4 * e, e))  # fmt: skip
+        cond, k, g = cfg.film_cond_dim, cfg.kernel_size, cfg.n_groups
+        dims = [cfg.action_dim, *cfg.down_dims]
+        pairs = list(zip(dims[:-1], dims[1:], strict=True))
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(nn.ModuleList([
+                ResidualBlock1d(a, b, cond, k, g), ResidualBlock1d(b, b, cond, k, g),
+                nn.Identity() if last else nn.Conv1d(b, b, 3, 2, 1)]))  # fmt: skip
+        mid = cfg.down_dims[-1]
+        self.mid = nn.ModuleList([ResidualBlock1d(mid, mid, cond, k, g) for _ in range(2)])
+        self.up = nn.ModuleList()
+        for a, b in reversed(pairs[1:]):
+            self.up.append(nn.ModuleList([
+                ResidualBlock1d(2 * b, a, cond, k, g), ResidualBlock1d(a, a, cond, k, g),
+                nn.ConvTranspose1d(a, a, 4, 2, 1)]))  # fmt: skip
+        d0 = cfg.down_dims[0]
+        self.final = nn.Sequential(Conv1dBlock(d0, d0, k, g), nn.Conv1d(d0, cfg.action_dim, 1))
+
+    def forward(self, x: Tensor, t: Tensor, global_cond: Tensor) -> Tensor:
+        cond = torch.cat([self.time_mlp(t), global_cond], -1)
+        x = x.transpose(1, 2)
+        skips = []
+        for res1, res2, down in self.down:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        for block in self.mid:
+            x = block(x, cond)
+        for res1, res2, up in self.up:
+            x = up(res2(res1(torch.cat([x, skips.pop()], 1), cond), cond))
+        return self.final(x).transpose(1, 2)
+
+
+class DiffusionPolicy(nn.Module):
+    """Observation (FSAE or scene images, state) -> action chunk by conditional denoising."""
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        self.config = cfg.validate()
+        if cfg.vision == "fsae":
+            self.encoder: nn.Module = FSAEDiffusion(cfg.feature_dim, cfg.keypoints)
+        else:
+            self.encoder = SceneKeypoints(cfg.vision == "s2", cfg.scene_width,
+                                          cfg.scene_keypoints)  # fmt: skip
+        self.unet = ConditionalUnet1D(cfg)
+        self.state_norm = Normalizer(cfg.state_dim)
+        self.action_norm = Normalizer(cfg.action_dim)
+        self.ddpm, self.ddim = _schedulers(cfg)
+
+    def global_condition(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 164) in the paper preset: the visual condition and the normalised state."""
+        if self.config.vision == "fsae":
+            vis = self.encoder(batch["fsae"], batch["boxes"], batch["present"].bool())
+        else:
+            vis = self.encoder(batch)
+        return torch.cat([vis, self.state_norm(batch["state"])], -1)
+
+    def loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """Epsilon-prediction MSE at a random DDPM timestep."""
+        cond = self.global_condition(batch)
+        actions = self.action_norm(batch["action"])
+        noise = torch.randn_like(actions)
+        t = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
+                          device=actions.device)  # fmt: skip
+        noisy = self.ddpm.add_noise(actions, noise, t)
+        return F.mse_loss(self.unet(noisy, t, cond), noise)
+
+    @torch.no_grad()
+    def sample(self, batch: dict[str, Tensor], steps: int | None = None,
+               generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
+        """(B, horizon, action_dim) normalised actions, by DDIM with `steps` denoising steps."""
+        cond = self.global_condition(batch)
+        b = len(cond)
+        x = torch.randn(b, self.config.horizon, self.config.action_dim, generator=generator,
+                        device=cond.device)  # fmt: skip
+        self.ddim.set_timesteps(steps or self.config.num_inference_steps)
+        for t in self.ddim.timesteps:
+            eps = self.unet(x, t.expand(b).to(cond.device), cond)
+            x = self.ddim.step(eps, t, x, generator=generator).prev_sample
+        return x
+
+    @torch.no_grad()
+    def predict_chunk(self, batch: dict[str, Tensor], steps: int | None = None,
+                      generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
+        """(B, n_action_steps, action_dim) actions in robot units: what a rollout executes."""
+        x = self.sample(batch, steps, generator)[:, : self.config.n_action_steps]
+        return self.action_norm.inverse(x)
