@@ -52,6 +52,10 @@ demo: $(VENV)/.installed
 	# record-demo (fomtool/robots/record.py): two simulated demonstrations into MCAP
 	$(FOMTOOL) record-demo -w $(DEMO) --task Collect_Can --active red_can_1 --passive basket --robot sim --episodes 2 --max-seconds 15
 	$(FOMTOOL) demos validate -w $(DEMO) Collect_Can
+	# train (fomtool/policies/): a short cpu-preset run of both policies on those two episodes,
+	# FSAE from the simulator's masks (--masks oracle: the demo registers no memory of red_can_1)
+	$(FOMTOOL) train -w $(DEMO) --policy dp --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
+	$(FOMTOOL) train -w $(DEMO) --policy act --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
 
 # --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
 # The shipped checkpoint's recipe, three runs (each resumes from its own last.pt):

@@ -917,6 +917,9 @@ def train_cmd(
     log_every: Annotated[int, typer.Option("--log-every", min=1)] = 10,
     seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
     device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
+    threads: Annotated[
+        int, typer.Option("--threads", min=0, help="CPU threads for torch [default: its own].")
+    ] = 0,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -943,7 +946,7 @@ def train_cmd(
     opts = TrainOptions(policy=policy, task=task, preset=preset, run=run, masks=masks,
                         resume=resume, seed=seed, val_episodes=val_episodes,
                         checkpoint_every=checkpoint_every, log_every=log_every, device=device,
-                        overrides=overrides)  # fmt: skip
+                        threads=threads, overrides=overrides)  # fmt: skip
     summary = train(ws, opts)
     if int(os.environ.get("RANK", "0")) == 0:  # torchrun: one summary, from rank 0
         finish("train", summary, json_out, quiet)

@@ -17,6 +17,15 @@ from fomtool.policies.diffusion.configuration_diffusion import preset as dp_pres
 from fomtool.policies.train import EMA, make_config
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: on a shared 2-core machine two threads spin against each other."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def fsae_batch(b: int, d: int, t: int) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     return {

@@ -47,6 +47,7 @@ from fomtool.policies.dataset import (
 )
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.progress import bar
+from fomtool.progress import set_enabled as set_progress
 from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json, atomic_write_text
 
 # policy name -> (model family, vision)
@@ -76,6 +77,7 @@ class TrainOptions:
     log_every: int = 10
     val_every: int = 0  # 0: at every checkpoint
     device: str = "auto"
+    threads: int = 0  # CPU threads for torch (0: its default); 1 is fastest on a busy machine
     overrides: dict[str, Any] = field(default_factory=dict)  # steps, batch_size, lr, ...
 
 
@@ -369,12 +371,16 @@ def run_dir(ws: Workspace, task: str, policy: str, run: str) -> Path:
     return ws.policy_dir(task, policy) / run
 
 
-def train(ws: Workspace, opts: TrainOptions, stop_after: int | None = None) -> dict[str, Any]:
+def train(ws: Workspace, opts: TrainOptions, stop_after: int | None = None,
+          segmenter: Any = None) -> dict[str, Any]:  # fmt: skip
     """Train (or resume) one policy; returns the summary. `stop_after` ends the run after that
-    many steps of this call as an interruption would (last.pt saved), for tests of resume."""
+    many steps of this call as an interruption would (last.pt saved), for tests of resume.
+    `segmenter`: an already loaded one (default: the workspace's, loaded here)."""
     d = init_distributed()
+    if not d.main:
+        set_progress(False)  # one bar, from rank 0
     try:
-        return _train(ws, opts, d, stop_after)
+        return _train(ws, opts, d, stop_after, segmenter)
     finally:
         if d.world > 1 and dist.is_initialized():
             with contextlib.suppress(Exception):
@@ -392,7 +398,8 @@ def _check_run(folder: Path, resume: bool) -> None:
         )
 
 
-def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None) -> dict[str, Any]:
+def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
+           seg: Any) -> dict[str, Any]:  # fmt: skip
     if opts.policy not in POLICIES:
         raise FomtoolError(f"unknown policy {opts.policy!r}: use one of {', '.join(POLICIES)}")
     family, vision = POLICIES[opts.policy]
@@ -403,6 +410,8 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None) -
                            f"{opts.policy}")  # fmt: skip
     folder = run_dir(ws, opts.task, opts.policy, opts.run)
     _check_run(folder, opts.resume)
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
     paths = task_episodes(ws, opts.task)
     ck = load_checkpoint(folder / "last.pt") if opts.resume else None
     if ck is not None:
@@ -421,8 +430,9 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None) -
     device = _device(opts.device, d)
 
     # -- the cache: the segmenter runs here, once per frame, never in the loop ------------------
-    seg = None
-    if vision in ("fsae", "s2"):
+    if vision == "scene":
+        seg = None
+    elif seg is None:
         from fomtool.seg.sam3 import Segmenter
 
         seg = Segmenter.from_settings(ws.settings["segmenter"])

@@ -1,0 +1,152 @@
+"""`fomtool train` speed on this machine: the cache pass in frames/s (the embedded segmenter
+over both views, FOM-SAM3 masks and simulator masks), training steps/s of every policy with
+the `cpu` preset, and inference latency per action chunk against the 100 ms of a 10 Hz loop
+(DP: 35 DDIM steps; ACT: one pass plus temporal ensembling; the per-frame segmenter pass of
+the policy API separately). Everything printed is measured in this run.
+
+    MUJOCO_GL=egl .venv/bin/python bench/bench_train.py [--steps 30] [--threads 1]
+
+The FO memories are random tokens of the segmenter's width: the segmenter's cost does not
+depend on their values, so the timing is that of registered memories.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+
+from fomtool.progress import set_enabled  # noqa: E402
+from fomtool.robots.record import record_demos  # noqa: E402
+from fomtool.workspace import Workspace  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from policy_fixtures import ACTIVE, PASSIVE, TASK, write_memory  # noqa: E402
+
+POLICIES = ("dp", "act", "dp-scene", "act-scene", "dp-s2")
+
+
+def setup(root: Path, seconds: float) -> Workspace:
+    from fomtool.seg.sam3 import Segmenter
+    from fomtool.sim.world import generate_world, write_world
+
+    ws = Workspace.create(root)
+    write_world(ws, generate_world(0))
+    record_demos(ws, TASK, ACTIVE, PASSIVE, robot="sim", episodes=3, seed=1,
+                 max_seconds=seconds, keys=False)  # fmt: skip
+    seg = Segmenter.from_settings(ws.settings["segmenter"])
+    for i, fo in enumerate((ACTIVE, PASSIVE)):
+        write_memory(ws, seg, fo, i)
+    return ws
+
+
+def bench_cache(ws: Workspace) -> None:
+    from fomtool.policies.dataset import CacheBuilder, CacheSpec, task_episodes
+    from fomtool.seg.sam3 import Segmenter
+
+    seg = Segmenter.from_settings(ws.settings["segmenter"])
+    paths = task_episodes(ws, TASK)
+    for spec in (CacheSpec("fsae", "fom"), CacheSpec("fsae", "oracle"),
+                 CacheSpec("s2", scene_size=64), CacheSpec("scene", scene_size=64)):  # fmt: skip
+        b = CacheBuilder(ws, TASK, spec, seg)
+        b.build(paths)
+        s = b.stats
+        t = time.perf_counter()
+        CacheBuilder(ws, TASK, spec, seg).build(paths)
+        hit = time.perf_counter() - t
+        label = spec.kind + (f" ({spec.masks} masks)" if spec.kind == "fsae" else "")
+        print(f"cache pass {label:20s}: {s['frames']} frames (both views) in {s['compute_s']:.2f} s"
+              f" = {s['frames'] / s['compute_s']:.1f} frames/s; a second run reads it back in "
+              f"{hit:.2f} s  [segmenter {seg.image_size} px, D = {seg.hidden_size}]")
+
+
+def bench_training(ws: Workspace, steps: int, threads: int) -> dict[str, str]:
+    from fomtool.policies.train import TrainOptions, train
+
+    runs = {}
+    for policy in POLICIES:
+        masks = "oracle" if policy in ("dp", "act") else "fom"
+        warm = train(ws, TrainOptions(policy, TASK, run=f"bench_warm_{policy}", masks=masks,
+                                      checkpoint_every=10**6, log_every=10**6, threads=threads,
+                                      overrides={"steps": 3}))  # fmt: skip
+        s = train(ws, TrainOptions(policy, TASK, run=f"bench_{policy}", masks=masks,
+                                   checkpoint_every=10**6, log_every=10**6, threads=threads,
+                                   overrides={"steps": steps}))  # fmt: skip
+        del warm
+        print(f"train {policy:9s} cpu preset, batch 16: {s['steps_per_s']:.2f} steps/s "
+              f"({s['samples_per_s']:.1f} samples/s, {steps} steps, {threads} thread(s))")
+        runs[policy] = s["run_dir"]
+    return runs
+
+
+def bench_inference(ws: Workspace, runs: dict[str, str], repeats: int) -> None:
+    from fomtool.memory import bank
+    from fomtool.policies.inference import Policy
+    from fomtool.robots.recording import episode_paths, read_episode
+
+    ep = read_episode(episode_paths(ws.demos_dir(TASK))[0])
+    s = ep[0]
+    images = {"static": s.images["static"], "wrist": s.images["wrist"]}
+    for policy in ("dp", "act"):
+        p = Policy.load(ws, runs[policy])
+        p.set_fos(bank.load(ws, ACTIVE, p.seg), bank.load(ws, PASSIVE, p.seg))
+        obs = p.observation(images, s.end_pose, s.gripper_m)
+        t = time.perf_counter()
+        for _ in range(repeats):
+            p.observation(images, s.end_pose, s.gripper_m)
+        enc = (time.perf_counter() - t) / repeats
+        t = time.perf_counter()
+        for _ in range(repeats):
+            if policy == "dp":
+                p.chunk(obs)
+            else:
+                p.ensembler.update(p.model.predict_chunk(obs))
+        dt = (time.perf_counter() - t) / repeats
+        what = "35 DDIM steps" if policy == "dp" else "one pass + ensembling"
+        print(f"inference {policy:3s} cpu preset: {dt * 1000:.1f} ms per chunk ({what}) + "
+              f"{enc * 1000:.1f} ms FSAE (segmenter, both views) = {(dt + enc) * 1000:.1f} ms "
+              f"of the 100 ms of a 10 Hz loop")
+    from fomtool.policies.act.configuration_act import preset as act_preset
+    from fomtool.policies.act.modeling_act import ACTPolicy
+    from fomtool.policies.diffusion import DiffusionPolicy
+    from fomtool.policies.diffusion.configuration_diffusion import preset as dp_preset
+
+    d = int(obs["fsae"].shape[2])
+    for name, model in (("dp", DiffusionPolicy(dp_preset("paper", feature_dim=d))),
+                        ("act", ACTPolicy(act_preset("paper", feature_dim=d)))):  # fmt: skip
+        model.eval()
+        t = time.perf_counter()
+        n = max(1, repeats // 3)
+        for _ in range(n):
+            model.predict_chunk(obs)
+        print(f"inference {name:3s} paper preset on this CPU: "
+              f"{(time.perf_counter() - t) / n * 1000:.0f} ms per chunk")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=30, help="training steps timed per policy")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--seconds", type=float, default=3.0, help="length of each of 3 episodes")
+    ap.add_argument("--repeats", type=int, default=10)
+    args = ap.parse_args()
+    set_enabled(False)
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} thread(s), {os.cpu_count()} CPUs")
+    with tempfile.TemporaryDirectory() as tmp:
+        ws = setup(Path(tmp), args.seconds)
+        bench_cache(ws)
+        runs = bench_training(ws, args.steps, args.threads)
+        bench_inference(ws, runs, args.repeats)
+
+
+if __name__ == "__main__":
+    main()

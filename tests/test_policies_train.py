@@ -1,0 +1,259 @@
+"""`fomtool train` on a tiny recorded dataset (three 1.5 s simulated Collect_Can episodes, a
+random tiny segmenter, random FO memories): the cache, overfitting, exact resume, the files
+of a run, the baselines, the policy API and bad inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
+
+from fomtool.policies.train import TrainOptions, read_log, train
+from fomtool.workspace import Workspace
+
+# narrow networks: the tests check behaviour, not capacity
+TINY = {
+    "dp": ["--set", "down_dims=[16,32,64]", "--set", "warmup_steps=5"],
+    "act": ["--set", "dim_model=32", "--set", "n_heads=2", "--set", "dim_feedforward=64",
+            "--set", "n_encoder_layers=1", "--set", "n_vae_encoder_layers=1",
+            "--set", "latent_dim=8"],
+}  # fmt: skip
+TINY_OVERRIDES = {
+    "dp": {"down_dims": (16, 32, 64), "warmup_steps": 5},
+    "act": {"dim_model": 32, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
+            "n_vae_encoder_layers": 1, "latent_dim": 8},
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory) -> Path:
+    return make_policy_ws(tmp_path_factory.mktemp("policy_ws"))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: on a shared 2-core machine two threads spin against each other."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def seg(ws):
+    """The workspace's segmenter, loaded once (loading it is most of a tiny run's time)."""
+    from fomtool.seg.sam3 import Segmenter
+
+    return Segmenter.from_settings(Workspace.open(ws).settings["segmenter"])
+
+
+def lib_train(ws, seg, policy, run, stop_after=None, **kw):
+    fam = "dp" if policy.startswith("dp") else "act"
+    overrides = {**TINY_OVERRIDES[fam], **kw.pop("overrides", {})}
+    opts = TrainOptions(policy, TASK, run=run, overrides=overrides, **kw)
+    return train(Workspace.open(ws), opts, stop_after=stop_after, segmenter=seg)
+
+
+def one_line_error(r) -> str:
+    assert r.exit_code == 1, (r.stdout, r.stderr)
+    err = r.stderr.strip()
+    assert err.startswith("fomtool: error: ") and "\n" not in err, err
+    return err
+
+
+def run_cli(cli, ws, policy, run, *extra):
+    fam = "dp" if policy.startswith("dp") else "act"
+    r = cli("train", "--policy", policy, "--task", TASK, "--run", run, "-w", ws, "--json",
+            *TINY[fam], *extra)  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_oracle_masks_are_recorded_and_old_recordings_still_read(ws, tmp_path):
+    from fomtool.data.images import encode_image
+    from fomtool.errors import FomtoolError
+    from fomtool.robots import recording as R
+
+    ep = R.read_episode(R.episode_paths(Workspace.open(ws).demos_dir(TASK))[0])
+    assert ep.has_masks and ACTIVE in ep.masks("static", 0)
+    # a recording without the mask topic (an older version, or the real robot) reads as before
+    w = R.EpisodeWriter(tmp_path / "episode_000000.mcap", {"task": TASK}, ["static", "wrist"])
+    jpeg = encode_image(np.zeros((8, 8, 3), np.uint8), ".jpg")
+    w.json(R.STATE_TOPIC, 0, {"tick": 0, "joints_rad": [0.0] * 6, "gripper_m": 0.01}, 0, 0)
+    w.json(R.ACTION_TOPIC, 0, {"tick": 0, "joints_rad": [0.0] * 6, "gripper_m": 0.01}, 0, 0)
+    for cam in ("static", "wrist"):
+        w.image(cam, 0, jpeg, 0, 0)
+    w.json(R.TICK_TOPIC, 0, {"index": 0, "scheduled_s": 0.0, "actual_s": 0.0, "overrun": False},
+           0, 0)  # fmt: skip
+    old = R.read_episode(w.finish({"complete": True}))
+    assert len(old) == 1 and not old.has_masks
+    with pytest.raises(FomtoolError, match="no ground-truth masks"):
+        old.masks("static", 0)
+
+
+def test_train_writes_a_run_and_hits_the_cache(ws, cli):
+    out = run_cli(cli, ws, "dp", "files", "--steps", "4", "--checkpoint-every", "2",
+                  "--log-every", "1", "--batch-size", "8")  # fmt: skip
+    assert out["complete"] and out["step"] == 4 and out["masks"] == "fom"
+    assert out["train_episodes"] == 2 and out["val_episodes"] == 1
+    assert out["cache"]["built"] + out["cache"]["hits"] == 3
+    assert 0.0 <= out["absent_rate"] <= 1.0
+    folder = Path(out["run_dir"])
+    assert folder == ws / "policies" / TASK / "dp" / "files"
+    names = {p.name for p in folder.iterdir()}
+    assert {"last.pt", "checkpoints", "train_log.jsonl", "loss_curve.png",
+            "policy.json"} <= names  # fmt: skip
+    assert sorted(p.name for p in (folder / "checkpoints").iterdir()) == [
+        "step_0000002.pt", "step_0000004.pt"]  # fmt: skip
+    rows = read_log(folder / "train_log.jsonl")
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["loss"]) and r["lr"] > 0 for r in rows)
+    assert rows[-1]["val_loss"] is not None and rows[1]["val_loss"] is not None
+    png = (folder / "loss_curve.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    meta = json.loads((folder / "policy.json").read_text())
+    assert meta["segmenter"]["sha256"] and set(meta["memories"]) == {ACTIVE, PASSIVE}
+    assert meta["config"]["feature_dim"] == 32  # read from the tiny segmenter's features
+    # a second run of the same data hits the cache for every episode
+    again = lib_train(ws, None, "act", "files2", overrides={"steps": 1})
+    assert again["cache"]["hits"] == 3 and again["cache"]["built"] == 0
+
+
+def test_cache_refused_when_a_memory_or_the_segmenter_changes(ws, seg, cli, tmp_path):
+    first = lib_train(ws, seg, "act", "mem_a", overrides={"steps": 1})
+    assert first["cache"]["built"] + first["cache"]["hits"] == 3
+    w = Workspace.open(ws)
+    memory_file = w.memory_path(PASSIVE)
+    saved = memory_file.read_bytes()
+    try:
+        write_memory(w, seg, PASSIVE, seed=99)  # re-registered: another memory
+        changed = lib_train(ws, seg, "act", "mem_b", overrides={"steps": 1})
+        assert changed["cache"]["hits"] == 0 and changed["cache"]["built"] == 3
+        assert changed["cache"]["frames"] == 90  # 3 episodes x 15 ticks x 2 views
+    finally:
+        memory_file.write_bytes(saved)
+    # another segmenter: the memories (and so the cache) are refused with one clear line
+    from fomtool.seg.config import tiny_segmenter
+
+    other = tmp_path / "ws2"
+    shutil.copytree(ws, other, ignore=shutil.ignore_patterns("policies", "tiny_seg"))
+    tiny_segmenter(1).save(other / "tiny_seg2")
+    toml = (other / "fomtool.toml").read_text().replace(str(ws / "tiny_seg"),
+                                                        str(other / "tiny_seg2"))  # fmt: skip
+    (other / "fomtool.toml").write_text(toml)
+    r = cli("train", "--policy", "act", "--task", TASK, "-w", other, "--steps", "1", *TINY["act"])
+    assert "learned on backbone" in one_line_error(r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["dp", "act"])
+def test_policies_overfit_a_tiny_dataset(ws, seg, policy):
+    """Training loss falls at least tenfold (oracle masks, all three episodes)."""
+    steps = {"dp": 400, "act": 150}[policy]
+    lr = {"dp": 2e-3, "act": 1e-3}[policy]
+    # DP at the cpu preset's width (the tiny one learns too slowly to show it in a test)
+    extra = {"dropout": 0.0} if policy == "act" else {"down_dims": (32, 64, 128)}
+    s = lib_train(ws, seg, policy, f"overfit_{policy}", masks="oracle", val_episodes=0,
+                  checkpoint_every=10**6, log_every=10,
+                  overrides={**extra, "steps": steps, "lr": lr})  # fmt: skip
+    rows = read_log(Path(s["run_dir"]) / "train_log.jsonl")
+    first, last = rows[0]["loss"], rows[-1]["loss"]
+    print(f"{policy} overfit: loss {first:.4g} -> {last:.4g} ({first / last:.1f}x)")
+    assert last * 10 <= first, [r["loss"] for r in rows]
+
+
+def test_resume_reproduces_the_uninterrupted_loss_curve(ws, seg):
+    common = {"masks": "oracle", "checkpoint_every": 3, "log_every": 1}
+    ov = {"steps": 8, "batch_size": 4}
+    whole = lib_train(ws, seg, "dp", "whole", overrides=ov, **common)
+    part = lib_train(ws, seg, "dp", "parts", stop_after=5, overrides=ov, **common)
+    assert part["step"] == 5 and not part["complete"]
+    rest = train(Workspace.open(ws), TrainOptions("dp", TASK, run="parts", resume=True, **common),
+                 segmenter=seg)  # fmt: skip
+    assert rest["complete"] and rest["step"] == 8
+    a = read_log(Path(whole["run_dir"]) / "train_log.jsonl")
+    b = read_log(Path(rest["run_dir"]) / "train_log.jsonl")
+    assert [r["step"] for r in b] == list(range(1, 9))
+    assert [r["loss"] for r in a] == [r["loss"] for r in b]
+    assert [r.get("val_loss") for r in a] == [r.get("val_loss") for r in b]
+    ck_a = torch.load(Path(whole["run_dir"]) / "last.pt", weights_only=False)
+    ck_b = torch.load(Path(rest["run_dir"]) / "last.pt", weights_only=False)
+    for k, v in ck_a["ema"]["module"].items():
+        torch.testing.assert_close(v, ck_b["ema"]["module"][k])
+
+
+@pytest.mark.parametrize("policy", ["dp-scene", "act-scene", "dp-s2"])
+def test_baselines_train(ws, seg, policy):
+    out = lib_train(ws, seg, policy, f"base_{policy}", overrides={"steps": 2, "batch_size": 4})
+    assert out["complete"] and np.isfinite(out["last_loss"]) and out["masks"] is None
+    ck = torch.load(Path(out["run_dir"]) / "last.pt", weights_only=False)
+    assert ck["vision"] == ("s2" if policy == "dp-s2" else "scene")
+    if policy == "dp-s2":
+        key = ck["cache_key"]
+        assert key["kind"] == "s2" and key["segmenter"]
+
+
+def test_policy_api_steps_dp_and_act(ws, seg):
+    from fomtool.memory import bank
+    from fomtool.policies.inference import Policy
+    from fomtool.robots.recording import episode_paths, read_episode
+
+    w = Workspace.open(ws)
+    ep = read_episode(episode_paths(w.demos_dir(TASK))[0])
+    for policy in ("dp", "act"):
+        lib_train(ws, seg, policy, f"api_{policy}", overrides={"steps": 2, "batch_size": 4})
+        p = Policy.load(w, f"policies/{TASK}/{policy}/api_{policy}", segmenter=seg)
+        p.set_fos(bank.load(w, ACTIVE, p.seg), bank.load(w, PASSIVE, p.seg))
+        actions = []
+        for i in range(3):
+            s = ep[i]
+            actions.append(p.step({"static": s.images["static"], "wrist": s.images["wrist"]},
+                                  s.end_pose, s.gripper_m))  # fmt: skip
+        a = np.stack(actions)
+        assert a.shape == (3, 7) and np.isfinite(a).all()
+        if policy == "dp":  # the first chunk's 16 actions are executed one per step
+            assert len(p._queue) == 16 - 3
+    # a policy refuses a segmenter other than its own
+    from fomtool.errors import FomtoolError
+    from fomtool.seg.config import tiny_segmenter
+
+    with pytest.raises(FomtoolError, match="trained on segmenter"):
+        Policy.load(w, f"policies/{TASK}/dp/api_dp", segmenter=tiny_segmenter(3))
+
+
+def test_bad_inputs_give_one_line(ws, cli, tmp_path):
+    base = ["train", "--task", TASK, "--steps", "1", *TINY["dp"]]
+    assert "unknown task" in one_line_error(
+        cli("train", "--policy", "dp", "--task", "Fly", "-w", ws))
+    assert "unknown policy" in one_line_error(
+        cli("train", "--policy", "dq", "--task", TASK, "-w", ws))
+    # an existing run without --resume
+    (ws / "policies" / TASK / "dp" / "taken").mkdir(parents=True)
+    (ws / "policies" / TASK / "dp" / "taken" / "train_log.jsonl").write_text("")
+    err = one_line_error(cli(*base, "--policy", "dp", "--run", "taken", "-w", ws))
+    assert "exists" in err and "--resume" in err
+    assert "nothing to resume" in one_line_error(
+        cli(*base, "--policy", "dp", "--run", "never", "--resume", "-w", ws))
+    assert "applies to dp and act" in one_line_error(
+        cli(*base, "--policy", "dp-scene", "--masks", "oracle", "-w", ws))
+    # no demonstrations
+    empty = tmp_path / "empty"
+    Workspace.create(empty)
+    assert "no demonstrations" in one_line_error(cli(*base, "--policy", "dp", "-w", empty))
+    # an incomplete episode, an unregistered FO
+    other = tmp_path / "other"
+    shutil.copytree(ws, other, ignore=shutil.ignore_patterns("policies", "cache"))
+    toml = (other / "fomtool.toml").read_text().replace(str(ws), str(other))
+    (other / "fomtool.toml").write_text(toml)
+    demos = other / "demos" / TASK
+    (demos / "episode_000002.mcap").rename(demos / "episode_000002.mcap.partial")
+    assert "incomplete episode" in one_line_error(cli(*base, "--policy", "dp", "-w", other))
+    (demos / "episode_000002.mcap.partial").rename(demos / "episode_000002.mcap")
+    (other / "memory" / f"{PASSIVE}.safetensors").unlink()
+    err = one_line_error(cli(*base, "--policy", "dp", "-w", other))
+    assert f"{PASSIVE!r}" in err and "register" in err and "--masks oracle" in err
