@@ -141,11 +141,13 @@ class Policy:
     def step(self, images: dict[str, np.ndarray], end_pose: Any, gripper_m: float,
              truth: dict[str, dict[str, np.ndarray]] | None = None) -> np.ndarray:  # fmt: skip
         """The action (7,) to execute now, from this observation."""
+        if self.family == "diffusion" and self._queue:  # executing a chunk: no new plan
+            self._prev = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
+            return self._queue.popleft()
         obs = self.observation(images, end_pose, gripper_m, truth)
         if self.family == "act":
             with torch.no_grad():
                 chunk = self.model.predict_chunk(obs)
             return self.ensembler.update(chunk.cpu())[0].numpy()
-        if not self._queue:
-            self._queue.extend(self.chunk(obs))
+        self._queue.extend(self.chunk(obs))
         return self._queue.popleft()
