@@ -890,7 +890,9 @@ def train_cmd(
         str, typer.Option("--preset", help="paper (section IV-B; a GPU job) or cpu.")
     ] = "cpu",
     run: Annotated[
-        str, typer.Option("--run", help="Run name: policies/<task>/<policy>/<run>/.")
+        str,
+        typer.Option("--run", "--run-name",
+                     help="Run name: policies/<task>/<policy>/<run>/ (torchrun: --run-name)."),
     ] = "run1",
     masks: Annotated[
         str,

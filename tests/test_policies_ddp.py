@@ -23,7 +23,7 @@ def test_torchrun_two_processes_with_gloo(ws):
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
            "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}  # fmt: skip
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "fomtool.cli", "train", "--policy", "act", "--task", TASK, "--run", "ddp",
+           "-m", "fomtool.cli", "train", "--policy", "act", "--task", TASK, "--run-name", "ddp",
            "--masks", "oracle", "--steps", "3", "--batch-size", "4", "--log-every", "1",
            "--threads", "1", "--val-episodes", "1", "--set", "dim_model=32", "--set", "n_heads=2",
            "--set", "dim_feedforward=64", "--set", "n_encoder_layers=1",
