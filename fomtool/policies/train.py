@@ -287,7 +287,13 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 def read_log(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # the line a kill cut short
+            continue
+    return rows
 
 
 def loss_curve_png(rows: list[dict[str, Any]], title: str, size: tuple[int, int] = (640, 360)
@@ -415,6 +421,10 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
     paths = task_episodes(ws, opts.task)
     ck = load_checkpoint(folder / "last.pt") if opts.resume else None
     if ck is not None:
+        changed = sorted(set(opts.overrides) - {"steps"})
+        if changed:
+            raise FomtoolError(f"--resume continues the run with its own settings; only --steps "
+                               f"may change (not {', '.join(changed)})")  # fmt: skip
         config = config_from_dict(family, ck["config"])
         if "steps" in opts.overrides:
             config.steps = int(opts.overrides["steps"])
