@@ -22,6 +22,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from fomtool.progress import set_enabled  # noqa: E402
@@ -65,7 +66,7 @@ def bench_cache(ws: Workspace) -> None:
         label = spec.kind + (f" ({spec.masks} masks)" if spec.kind == "fsae" else "")
         print(f"cache pass {label:20s}: {s['frames']} frames (both views) in {s['compute_s']:.2f} s"
               f" = {s['frames'] / s['compute_s']:.1f} frames/s; a second run reads it back in "
-              f"{hit:.2f} s  [segmenter {seg.image_size} px, D = {seg.hidden_size}]")
+              f"{hit:.2f} s  [segmenter {seg.image_size} px, hidden size {seg.hidden_size}]")
 
 
 def bench_training(ws: Workspace, steps: int, threads: int) -> dict[str, str]:
@@ -131,21 +132,66 @@ def bench_inference(ws: Workspace, runs: dict[str, str], repeats: int) -> None:
               f"{(time.perf_counter() - t) / n * 1000:.0f} ms per chunk")
 
 
+def bench_paper_training(feature_dim: int, steps: int) -> None:
+    """Paper-preset training steps/s on this CPU, batch 16 (inputs of the cached shapes; the
+    time does not depend on their values)."""
+    from fomtool.policies.train import build_model, make_config
+
+    g = torch.Generator().manual_seed(0)
+    for family, name, t in (("diffusion", "dp", 24), ("act", "act", 30)):
+        cfg = make_config(family, "fsae", "paper", {})
+        cfg.feature_dim = feature_dim
+        model = build_model(family, cfg)
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        batch = {"fsae": torch.randn(16, 4, feature_dim, 16, 16, generator=g).half(),
+                 "boxes": torch.rand(16, 4, 4, generator=g),
+                 "present": torch.ones(16, 4, dtype=torch.uint8),
+                 "state": torch.randn(16, 20, generator=g),
+                 "action": torch.randn(16, t, 7, generator=g),
+                 "action_is_pad": torch.zeros(16, t, dtype=torch.bool)}  # fmt: skip
+        for i in range(steps + 1):
+            if i == 1:  # the first step pays for allocation
+                t0 = time.perf_counter()
+            loss = model.loss(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        rate = steps / (time.perf_counter() - t0)
+        print(f"train {name:9s} paper preset, batch 16: {rate:.3f} steps/s on this CPU "
+              f"({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters)")
+
+
+def feature_dim() -> int:
+    """D of the workspace default segmenter's FPN map, read from one vision pass."""
+    from fomtool.seg.sam3 import Segmenter
+    from fomtool.workspace import DEFAULT_SETTINGS
+
+    seg = Segmenter.from_settings(DEFAULT_SETTINGS["segmenter"])
+    vis = seg.vision(seg.preprocess([np.zeros((64, 64, 3), np.uint8)]))
+    return int(seg.fpn_features(vis, level=2).shape[1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=30, help="training steps timed per policy")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each of 3 episodes")
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--paper-steps", type=int, default=2, help="paper-preset steps timed")
+    ap.add_argument("--only-paper", action="store_true", help="only the paper-preset timing")
     args = ap.parse_args()
     set_enabled(False)
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), {os.cpu_count()} CPUs")
+    if args.only_paper:
+        bench_paper_training(feature_dim(), args.paper_steps)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         ws = setup(Path(tmp), args.seconds)
         bench_cache(ws)
         runs = bench_training(ws, args.steps, args.threads)
         bench_inference(ws, runs, args.repeats)
+    bench_paper_training(feature_dim(), args.paper_steps)
 
 
 if __name__ == "__main__":
