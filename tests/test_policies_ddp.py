@@ -19,6 +19,7 @@ def ws(tmp_path_factory) -> Path:
     return make_policy_ws(tmp_path_factory.mktemp("ddp_ws"), episodes=2, seconds=1.2)
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_with_gloo(ws):
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
            "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}  # fmt: skip
@@ -41,6 +42,7 @@ def test_torchrun_two_processes_with_gloo(ws):
     assert (folder / "last.pt").is_file()
 
 
+@pytest.mark.slow
 def test_torchrun_bad_input_exits_every_rank(ws):
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
            "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}  # fmt: skip
