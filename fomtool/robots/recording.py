@@ -1,7 +1,7 @@
 """Demonstration recordings: one MCAP file per episode, written crash-safe, read back as
 aligned 10 Hz samples.
 
-Layout of `demos/<task>/episode_NNNNNN.mcap` (README, "record-demo"):
+Layout of `demos/<task>/episode_NNNNNN.mcap` (docs/demonstrations.md):
 
 | topic | encoding | one message per | content |
 |---|---|---|---|

@@ -2,7 +2,7 @@
 sequence, clamped and step-capped joint/gripper commands, a watchdog, quick stop on signals,
 and a passive `LeaderSniffer` for teleoperation.
 
-Safety rules this file keeps (README, "Robot I/O"):
+Safety rules this file keeps (docs/robot-io.md):
 - every command is clamped to the joint limits and moves at most `max_step_rad` per call
   from the last *measured* position;
 - feedback older than `watchdog_s` latches the driver as lost: it sends nothing more and

@@ -1,6 +1,6 @@
 """The AgileX PiPER CAN protocol: every frame fomtool sends or reads, as plain functions.
 
-Facts from the vendor SDK piper_sdk 0.6.2 (see the README, "Robot I/O"): classic CAN at
+Facts from the vendor SDK piper_sdk 0.6.2 (see docs/robot-io.md): classic CAN at
 1 Mbit/s, 11-bit ids, DLC 8, every multi-byte field big-endian, unused bytes 0. Angles travel
 in 0.001 degree, lengths in 0.001 mm (= 1 micrometre). Each frame kind has a frozen dataclass
 holding the raw integers the wire carries, with SI properties (rad, m, N m, A, V) beside them;
