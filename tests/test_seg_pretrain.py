@@ -285,3 +285,22 @@ def test_cached_backbone_maps_train_the_neck_and_heads_like_pixels_do(tmp_path):
     assert np.isfinite(logs["total"])
     assert seg.tower.neck.lateral[2].weight.grad.abs().sum() > 0
     assert seg.model.detr_decoder.query_embed.weight.grad.abs().sum() > 0
+
+
+def test_generation_flags_pick_the_recipe_and_given_flags_override_it():
+    import argparse
+
+    def args(**kw):
+        base = dict(generation=2, minutes=None, absent_frac=None, colour_near_miss=None,
+                    pattern_frac=None, pattern_near_miss=None, instance_weight=None,
+                    init_from=None, class_loss="bce")  # fmt: skip
+        return argparse.Namespace(**{**base, **kw})
+
+    second = pretrain.recipe_from_args(args())
+    assert second.tower == "efficientnet-lite0" and second.image_size == 336
+    assert pretrain.render_size(second) == 384
+    first = pretrain.recipe_from_args(args(generation=1, class_loss="focal", minutes=108.0))
+    assert first.tower == "" and first.image_size == 168 and first.model["vit_layers"] == 4
+    assert first.minutes == 108.0 and first.absent_frac == 0.25 and first.weights.class_focal
+    assert pretrain.build_segmenter(first).tower is None  # SAM3's own ViT, from scratch
+    assert pretrain.recipe_from_args(args(generation=1, absent_frac=0.4)).absent_frac == 0.4

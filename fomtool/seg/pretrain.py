@@ -36,7 +36,6 @@ import torch.nn.functional as F
 from fomtool.seg.losses import LossWeights, Target, layer_outputs, mask_iou, sam3_loss
 from fomtool.seg.sam3 import (
     BUILTIN_DIR,
-    BUILTIN_IMAGE_SIZE,
     ConceptTokenizer,
     Segmenter,
     resolve_device,
@@ -52,7 +51,7 @@ MIN_PIXELS = 12  # instances with fewer visible pixels are dropped from the targ
 class Recipe:
     # model: SAM3's heads (see embedded_config) over a frozen packaged CNN and a trained neck
     # (fomtool.seg.tower); tower "" = the first generation's ViT from scratch (small_config)
-    image_size: int = BUILTIN_IMAGE_SIZE
+    image_size: int = 336  # the CNN sees 384 px: SAM3's FPN levels 96, 48, 24, 12
     tower: str = "efficientnet-lite0"
     model: dict[str, Any] = field(
         default_factory=lambda: {
@@ -84,7 +83,7 @@ class Recipe:
     instance_scenes: int = 8
     instance_temperature: float = 0.1
     # optimisation
-    minutes: float = 75.0  # training wall-time budget; the lr schedule spans it
+    minutes: float = 68.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
     prompts_per_scene: int = 2
     lr: float = 4e-4
@@ -108,6 +107,16 @@ class Recipe:
     ckpt_every_min: float = 5.0
     eval_every_min: float = 10.0
     quick_eval_scenes: int = 60
+
+
+# The first embedded model (shipped in fomtool/seg/builtin/): a ViT trained from scratch. Its
+# features do not tell look-alikes apart (docs/pretrain/first-generation.md).
+FIRST_GENERATION: dict[str, Any] = {
+    "image_size": 168, "tower": "", "train_worlds": (1000, 1300), "minutes": 78.0,
+    "model": {"vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
+              "decoder_layers": 3, "queries": 10, "text_dim": 96, "text_layers": 2},
+    "absent_frac": 0.25, "colour_near_miss": 0.0, "pattern_frac": 0.0, "pattern_near_miss": 0.0,
+}  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1004,10 +1013,32 @@ def _param_count(path: Path) -> int:
         return sum(int(np.prod(f.get_slice(k).get_shape())) for k in f.keys())
 
 
+def recipe_from_args(a: argparse.Namespace) -> Recipe:
+    """The generation's recipe with the flags that were given in place of its defaults."""
+    base = Recipe(**FIRST_GENERATION) if a.generation == 1 else Recipe()
+    given = {
+        k: getattr(a, k)
+        for k in ("minutes", "absent_frac", "colour_near_miss", "pattern_frac",
+                  "pattern_near_miss", "instance_weight")  # fmt: skip
+        if getattr(a, k) is not None
+    }
+    return dataclasses.replace(
+        base,
+        init_from=str(a.init_from) if a.init_from else None,
+        weights=LossWeights(semantic=5.0, class_focal=a.class_loss == "focal"),
+        **given,
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", type=Path, default=RUN_DIR)
-    ap.add_argument("--minutes", type=float, default=Recipe.minutes)
+    ap.add_argument(
+        "--generation", type=int, choices=(1, 2), default=2,
+        help="2: SAM3's heads over the frozen packaged CNN (default); 1: the first embedded "
+        "model, a ViT trained from scratch at 168 px (the shipped builtin's recipe)",
+    )  # fmt: skip
+    ap.add_argument("--minutes", type=float, default=None, help="budget [default: the recipe's]")
     ap.add_argument("--fresh", action="store_true", help="ignore runs/<run>/last.pt")
     ap.add_argument("--cache-only", action="store_true", help="render the scene cache, stop")
     ap.add_argument("--export-only", action="store_true", help="export <run>/best, stop")
@@ -1022,22 +1053,13 @@ def main(argv: list[str] | None = None) -> None:
         ("instance_weight", "weight of the instance-contrast term on pooled features (0: off)"),
     ):  # fmt: skip
         flag = "--" + name.replace("_", "-")
-        ap.add_argument(flag, type=float, default=getattr(Recipe, name), help=text)
+        ap.add_argument(flag, type=float, default=None, help=f"{text} [default: the recipe's]")
     ap.add_argument(
         "--class-loss", choices=("bce", "focal"), default="bce",
         help="query-score loss: the official weighted BCE, or focal (the first runs)",
     )  # fmt: skip
     a = ap.parse_args(argv)
-    r = Recipe(
-        minutes=a.minutes,
-        init_from=str(a.init_from) if a.init_from else None,
-        weights=LossWeights(semantic=5.0, class_focal=a.class_loss == "focal"),
-        absent_frac=a.absent_frac,
-        colour_near_miss=a.colour_near_miss,
-        pattern_frac=a.pattern_frac,
-        pattern_near_miss=a.pattern_near_miss,
-        instance_weight=a.instance_weight,
-    )
+    r = recipe_from_args(a)
     if a.export_only:
         print(f"exported to {export(a.run)}")
         return

@@ -32,7 +32,7 @@ from fomtool.errors import FomtoolError
 BUILTIN_DIR = Path(__file__).parent / "builtin"
 MAX_TOKENS = 32  # SAM3 pads every prompt to 32 text tokens
 REAL_SAM3_IMAGE_SIZE = 504  # default input size for a real SAM3 checkpoint (evaluation)
-BUILTIN_IMAGE_SIZE = 336  # the embedded model's input size (its CNN sees 384 px: seg/tower.py)
+BUILTIN_IMAGE_SIZE = 168  # the shipped embedded model's input size (fomtool.seg.pretrain)
 FOMTOOL_META = "fomtool.json"  # written beside a checkpoint pretrained by fomtool
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
