@@ -9,6 +9,7 @@ import uuid
 import can
 import numpy as np
 import pytest
+from polling import wait_for
 
 from fomtool.errors import FomtoolError
 from fomtool.robots.piper import protocol as P
@@ -58,13 +59,6 @@ class FirstOrderTestPlant:
         return (0.1 * q[0], 0.1 * q[1], 0.2 + 0.1 * q[2], q[3], q[4], q[5])
 
 
-def wait_for(cond, timeout=3.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ import time
 import mujoco
 import numpy as np
 import pytest
+from polling import wait_for
 
 piper_sdk = pytest.importorskip(
     "piper_sdk",
@@ -25,13 +26,6 @@ from fomtool.sim.piper import SimPiper  # noqa: E402
 pytestmark = pytest.mark.filterwarnings("ignore:.*bustype.*:DeprecationWarning")
 
 
-def wait_for(cond, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.fixture

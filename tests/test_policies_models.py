@@ -16,14 +16,7 @@ from fomtool.policies.diffusion import DiffusionPolicy
 from fomtool.policies.diffusion.configuration_diffusion import preset as dp_preset
 from fomtool.policies.train import EMA, make_config
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: on a shared 2-core machine two threads spin against each other."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def fsae_batch(b: int, d: int, t: int) -> dict[str, torch.Tensor]:

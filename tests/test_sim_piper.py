@@ -10,6 +10,7 @@ import time
 import mujoco
 import numpy as np
 import pytest
+from polling import wait_for
 
 from fomtool.errors import FomtoolError
 from fomtool.robots.piper import protocol as P
@@ -20,13 +21,6 @@ from fomtool.sim.piper import SimPiper
 RELAXED_WATCHDOG_S = 1.0  # the suite shares 2 cores: normal operation gets slack
 
 
-def wait_for(cond, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.fixture
