@@ -7,7 +7,7 @@ DEMO ?= demo-ws
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint man bench clean-demo pretrain pretrain-v2
+.PHONY: demo test lint man bench clean-demo pretrain pretrain-gen1 pretrain-cnn-only
 
 # On a machine without CUDA, the CPU build of torch goes in first, so nothing pulls a CUDA build.
 $(VENV)/.installed: pyproject.toml
@@ -58,28 +58,29 @@ demo: $(VENV)/.installed
 	$(FOMTOOL) train -w $(DEMO) --policy act --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
 
 # --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
-# The shipped checkpoint (the first generation, a ViT from scratch at 168 px), three runs (each
-# resumes from its own last.pt):
-#   1. from scratch, focal query scores, a 78-minute cosine;
-#   2. the same run resumed with a 108-minute budget (the cosine re-entered part-way);
-#   3. a warm start from 2's result with the official weighted-BCE query scores, 95 minutes.
-# Then the held-out evaluation and the export into fomtool/seg/builtin/ with MODEL_CARD.md.
-# Time-budgeted: on another machine the step counts differ (see the card for these).
+# The shipped checkpoint, the second generation (the Recipe defaults): SAM3's heads over the
+# first generation's ViT (frozen) fused with the frozen EfficientNet-Lite0 from its package,
+# warm-started from the first generation (docs/pretrain/gen1, what `pretrain-gen1` made);
+# concept + artwork prompts on 1,500 scenes rendered at 384 px; the frozen parts' maps are
+# computed once (resumable), then a 60-minute budget; then the held-out evaluation and the
+# export into fomtool/seg/builtin/ with MODEL_CARD.md. Time-budgeted: on another machine the
+# step counts differ (see the card for these).
 pretrain: $(VENV)/.installed
+	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --run runs/pretrain-v3
+
+# The first generation (docs/pretrain/gen1, the second's warm start): a ViT from scratch at
+# 168 px, three runs (each resumes from its own last.pt): 1. focal query scores, a 78-minute
+# cosine; 2. the same run resumed with a 108-minute budget; 3. a warm start from 2's result
+# with the official weighted-BCE query scores, 95 minutes. Its best/ is docs/pretrain/gen1.
+pretrain-gen1: $(VENV)/.installed
 	$(PY) -m fomtool.seg.pretrain --generation 1 --run runs/pretrain --minutes 78 --class-loss focal --no-export
 	$(PY) -m fomtool.seg.pretrain --generation 1 --run runs/pretrain --minutes 108 --class-loss focal --no-export
 	mkdir -p runs/pretrain-warm && ln -sfn ../pretrain/cache runs/pretrain-warm/cache
 	$(PY) -m fomtool.seg.pretrain --generation 1 --run runs/pretrain-warm --init-from runs/pretrain/best \
-	  --minutes 95 --class-loss bce
+	  --minutes 95 --class-loss bce --no-export
 
-# The second generation (the Recipe defaults), not shipped yet (below the first on concept
-# quality after 68 minutes: docs/pretrain/second-generation.md): SAM3's heads and a trained FPN
-# neck over the frozen EfficientNet-Lite0 from its package, 336 px (the CNN sees 384), concept +
-# artwork prompts; renders its scene cache and the backbone's maps once (resumable), then trains
-# for a 68-minute budget (the run of 2026-12-17 was started with 60, extended to 75 at minute 30
-# and cut to 68 at minute 64). It continues from the committed checkpoint with
-# INIT=docs/pretrain/run6 (a warm start); export with `--export-only` once it meets its bars.
-INIT ?=
-pretrain-v2: $(VENV)/.installed
-	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --run runs/pretrain-v2 --minutes 68 \
-	  $(if $(INIT),--init-from $(INIT)) --no-export
+# The second generation's first attempt, run 6 (docs/pretrain/run6, not shipped: presence at
+# chance after 68 minutes, docs/pretrain/second-generation.md): the CNN alone under a trained
+# FPN neck and SAM3's heads from scratch at 336 px.
+pretrain-cnn-only: $(VENV)/.installed
+	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --cnn-only --run runs/pretrain-v2 --no-export

@@ -23,7 +23,7 @@ from fomtool.seg.sam3 import (
 )
 
 
-@pytest.fixture(scope="module", params=["vit", "cnn"])
+@pytest.fixture(scope="module", params=["vit", "cnn", "fused"])
 def seg(request) -> Segmenter:
     return tiny_segmenter(seed=0, tower=request.param)
 

@@ -36,7 +36,7 @@ def test_source_history_counts_every_earlier_run(tmp_path):
     _, second = _exported(tmp_path, seed=3, history={"steps": 900, "minutes": 40.0})
     h = pretrain.source_history(pretrain.Recipe(init_from=str(second)))
     assert (h["steps"], h["minutes"]) == (900, 40.0)
-    assert pretrain.source_history(pretrain.Recipe()) is None
+    assert pretrain.source_history(pretrain.Recipe(init_from=None)) is None
 
 
 def test_warm_start_refuses_another_vocabulary(tmp_path):
@@ -232,8 +232,8 @@ def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_neck_onl
         ])  # fmt: skip
     images = np.random.default_rng(0).integers(0, 255, (8, size, size, 3), dtype=np.uint8)
     data = pretrain.SceneSet(images, ids, instances)
-    r = pretrain.Recipe(scenes_per_world=per_world, instance_scenes=2, image_size=size,
-                        batch_scenes=1, prompts_per_scene=1)  # fmt: skip
+    r = pretrain.Recipe(**{**pretrain.CNN_ONLY, "image_size": size}, scenes_per_world=per_world,
+                        instance_scenes=2, batch_scenes=1, prompts_per_scene=1)  # fmt: skip
     seg = pretrain.build_segmenter(r)
     seg.model.train().requires_grad_(True)
     rng = np.random.default_rng(0)
@@ -250,12 +250,16 @@ def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_neck_onl
     assert all(p.grad is None for p in seg.tower.backbone.parameters())  # frozen
 
 
-def test_cached_backbone_maps_train_the_neck_and_heads_like_pixels_do(tmp_path):
-    """The backbone's maps cached per scene give the same features as the pixel path, and a
-    step on them trains the neck and heads (the frozen backbone is never run again)."""
+@pytest.mark.parametrize("tower", ["efficientnet-lite0", "vit+efficientnet-lite0"])
+def test_cached_frozen_maps_train_the_neck_and_heads_like_pixels_do(tmp_path, tower):
+    """The frozen parts' maps cached per scene give the same features as the pixel path, and
+    a step on them trains the neck (or fusion) and heads (the frozen parts never run again)."""
     import numpy as np
 
-    size = 32  # a 28 px segmenter input: the CNN sees 32 px
+    recipe = pretrain.CNN_ONLY if tower == "efficientnet-lite0" else {"init_from": None}
+    r = pretrain.Recipe(**{**recipe, "image_size": 28}, batch_scenes=2, prompts_per_scene=1)
+    size = pretrain.render_size(r)  # a 28 px segmenter input: the CNN sees 32 or 64 px
+    assert size == (32 if tower == "efficientnet-lite0" else 64)
     rng = np.random.default_rng(0)
     images = rng.integers(0, 255, (3, size, size, 3), dtype=np.uint8)
     ids = np.zeros((3, size, size), np.uint8)
@@ -263,8 +267,6 @@ def test_cached_backbone_maps_train_the_neck_and_heads_like_pixels_do(tmp_path):
     inst = [[{"fo_id": "red_can_1", "category": "can", "colour": "red", "phrase": "red can"}]] * 3
     shard = tmp_path / "train_0000.npz"
     np.savez(shard, images=images, ids=ids, instances=np.array(json.dumps(inst)))
-    r = pretrain.Recipe(image_size=28, batch_scenes=2, prompts_per_scene=1)
-    assert pretrain.render_size(r) == size
     seg = pretrain.build_segmenter(r)
     maps = pretrain.map_cache(seg, [shard])
     assert all(p.exists() for p in maps[0])
@@ -278,12 +280,15 @@ def test_cached_backbone_maps_train_the_neck_and_heads_like_pixels_do(tmp_path):
     for a, b in zip(cached.fpn, direct.fpn, strict=True):
         assert torch.allclose(a, b, atol=2e-2 * b.abs().max())  # fp16 cache
     seg.model.train().requires_grad_(True)
-    seg.tower.backbone.requires_grad_(False)
+    for m in seg.tower.frozen():
+        m.requires_grad_(False)
     batch = pretrain.make_batch(data, seg, np.random.default_rng(1), r)
     assert isinstance(batch[0], tuple) and batch[0][0].shape[0] == 2
     logs = pretrain.train_step(seg, batch, r)
     assert np.isfinite(logs["total"])
-    assert seg.tower.neck.lateral[2].weight.grad.abs().sum() > 0
+    learned = seg.tower.fuse[2] if hasattr(seg.tower, "fuse") else seg.tower.neck.lateral[2]
+    assert learned.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for m in seg.tower.frozen() for p in m.parameters())
     assert seg.model.detr_decoder.query_embed.weight.grad.abs().sum() > 0
 
 
@@ -293,14 +298,43 @@ def test_generation_flags_pick_the_recipe_and_given_flags_override_it():
     def args(**kw):
         base = dict(generation=2, minutes=None, absent_frac=None, colour_near_miss=None,
                     pattern_frac=None, pattern_near_miss=None, instance_weight=None,
-                    init_from=None, class_loss="bce")  # fmt: skip
+                    init_from=None, class_loss="bce", cnn_only=False)  # fmt: skip
         return argparse.Namespace(**{**base, **kw})
 
     second = pretrain.recipe_from_args(args())
-    assert second.tower == "efficientnet-lite0" and second.image_size == 336
-    assert pretrain.render_size(second) == 384
+    assert second.tower == "vit+efficientnet-lite0" and second.image_size == 168
+    assert pretrain.render_size(second) == 384 and second.init_from == "docs/pretrain/gen1"
+    run6 = pretrain.recipe_from_args(args(cnn_only=True))
+    assert run6.tower == "efficientnet-lite0" and run6.image_size == 336 and not run6.init_from
+    assert pretrain.render_size(run6) == 384
     first = pretrain.recipe_from_args(args(generation=1, class_loss="focal", minutes=108.0))
     assert first.tower == "" and first.image_size == 168 and first.model["vit_layers"] == 4
     assert first.minutes == 108.0 and first.absent_frac == 0.25 and first.weights.class_focal
     assert pretrain.build_segmenter(first).tower is None  # SAM3's own ViT, from scratch
     assert pretrain.recipe_from_args(args(generation=1, absent_frac=0.4)).absent_frac == 0.4
+
+
+def test_a_first_generation_checkpoint_warm_starts_the_fused_tower_as_itself(tmp_path):
+    """The second generation starts as the first: the ViT side and the heads take its
+    weights, the CNN enters through fusion convolutions that start at zero."""
+    import numpy as np
+    import torch.nn.functional as F
+
+    first = pretrain.build_segmenter(pretrain.Recipe(**{**pretrain.FIRST_GENERATION,
+                                                        "image_size": 56}))  # fmt: skip
+    path = first.save(tmp_path / "gen1", {"step": 10, "minutes": 1.0})
+    r = pretrain.Recipe(init_from=None, image_size=56, seed=3, pattern_frac=0, pattern_near_miss=0)
+    fused = pretrain.build_segmenter(r)
+    assert fused.pixel_size == 4 * 32 and first.pixel_size == 56
+    pretrain.warm_start(fused, path)
+    im = np.random.default_rng(0).integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    pixels = fused.preprocess([im])
+    small = F.interpolate(pixels, size=(56, 56), mode="bilinear", antialias=True)
+    a, b = fused.vision(pixels), first.vision(small)
+    for x, y in zip(a.fpn, b.fpn, strict=True):
+        assert torch.allclose(x, y, atol=1e-5)
+    tokens, valid = first.concept_tokens(["red can"])
+    out_a = fused.forward(a, tokens, valid)
+    out_b = first.forward(b, tokens, valid)
+    assert torch.allclose(out_a.presence, out_b.presence, atol=1e-5)
+    assert all(float(c.weight.abs().sum()) == 0 for c in fused.tower.fuse)

@@ -87,3 +87,41 @@ def test_a_memory_of_another_tower_is_refused(tmp_path):
     mem.backbone_sha256, mem.image_size, mem.fo_id = vit.sha256, vit.image_size, "red_can_1"
     with pytest.raises(FomtoolError, match="backbone"):
         bank.check_backbone(mem, cnn)
+
+
+def test_fused_tower_adds_the_cnn_to_the_vits_levels_at_the_vits_grid():
+    seg = tiny_segmenter(tower="fused")
+    grid = seg.image_size // 14
+    assert seg.pixel_size == 32 * grid  # the CNN's stride 8 on the x4 level
+    pixels = seg.preprocess([np.zeros((60, 80, 3), np.uint8)])
+    fused = seg.vision(pixels)
+    assert [f.shape[-1] for f in fused.fpn] == [4 * grid, 2 * grid, grid, grid // 2]
+    for conv in seg.tower.fuse:  # without the CNN's contribution: the ViT's own levels
+        conv.weight.data.zero_()
+        conv.bias.data.zero_()
+    vit = seg.vision(pixels)
+    assert not torch.allclose(fused.fpn[2], vit.fpn[2])
+    assert torch.equal(fused.fpn[3], vit.fpn[3])  # x0.5 is the ViT's alone
+    seg.model.train()
+    assert seg.tower.fuse.training and not seg.tower.vit.training
+    assert not seg.tower.backbone.training
+
+
+def test_fused_checkpoint_ships_the_vit_not_the_cnn_and_round_trips(tmp_path):
+    seg = tiny_segmenter(tower="fused")
+    seg.save(tmp_path / "ck")
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "ck" / "model.safetensors"), "pt") as f:
+        keys = list(f.keys())
+    assert not any(k.startswith("vision_encoder.backbone.") for k in keys)
+    assert any(k.startswith("vision_encoder.vit.") for k in keys)
+    assert any(k.startswith("vision_encoder.fuse.") for k in keys)
+    again = Segmenter.load(tmp_path / "ck", device="cpu")
+    assert type(again.tower).__name__ == "FusedTower" and again.pixel_size == seg.pixel_size
+    assert again.sha256 == combined_sha256(
+        file_sha256(tmp_path / "ck" / "model.safetensors"), file_sha256(weights_path())
+    )
+    im = np.random.default_rng(0).integers(0, 256, (50, 70, 3), dtype=np.uint8)
+    a, b = seg.segment([im], ["red can"]), again.segment([im], ["red can"])
+    assert torch.allclose(a.mask_logits, b.mask_logits, atol=1e-5)

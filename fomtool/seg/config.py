@@ -102,8 +102,10 @@ def tiny_segmenter(
     seed: int = 0, image_size: int = 56, words: list[str] | None = None, tower: str = "vit"
 ):
     """A random tiny Segmenter over the concept vocabulary: for tests (no checkpoint needed).
-    tower "vit": SAM3's own tower, as the real SAM3; "cnn": the embedded model's packaged
-    (pretrained, frozen) CNN under a random neck and heads."""
+    tower "vit": SAM3's own tower, as the real SAM3; "cnn": the packaged (pretrained, frozen)
+    CNN under a random neck and heads; "fused": the embedded model's shape, a random ViT fused
+    with the packaged CNN (random fusion weights: at their zero start the CNN would not
+    show)."""
     import torch
     from transformers import Sam3Model
 
@@ -113,8 +115,12 @@ def tiny_segmenter(
     tok = ConceptTokenizer.build_word_level(words or concept_words())
     torch.manual_seed(seed)
     model = Sam3Model(tiny_config(tok.vocab_size, image_size=image_size))
-    if tower == "cnn":
+    if tower in ("cnn", "fused"):
         from fomtool.seg.tower import attach
 
-        attach(model, {"backbone": "efficientnet-lite0", "dim": 32})
+        spec = {"backbone": "efficientnet-lite0", "dim": 32, "fused_with_vit": tower == "fused"}
+        fused = attach(model, spec)
+        if tower == "fused":
+            for conv in fused.fuse:
+                torch.nn.init.normal_(conv.weight, std=0.05)
     return Segmenter(model, tok, image_size, sha256=f"random-tiny-{tower}-{seed}")

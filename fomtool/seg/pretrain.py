@@ -49,14 +49,17 @@ MIN_PIXELS = 12  # instances with fewer visible pixels are dropped from the targ
 
 @dataclass
 class Recipe:
-    # model: SAM3's heads (see embedded_config) over a frozen packaged CNN and a trained neck
-    # (fomtool.seg.tower); tower "" = the first generation's ViT from scratch (small_config)
-    image_size: int = 336  # the CNN sees 384 px: SAM3's FPN levels 96, 48, 24, 12
-    tower: str = "efficientnet-lite0"
+    # model: SAM3's heads over the first generation's ViT (frozen) fused with the frozen
+    # packaged CNN (fomtool.seg.tower.FusedTower); warm-started from the first generation, so
+    # it starts with that model's concept quality. tower "" = a ViT alone (the first
+    # generation, from scratch); "efficientnet-lite0" = the CNN alone under a trained neck
+    # (run 6: CNN_ONLY)
+    image_size: int = 168  # the CNN sees 384 px (32 per cell), the ViT 168: levels 48 .. 6
+    tower: str = "vit+efficientnet-lite0"
     model: dict[str, Any] = field(
         default_factory=lambda: {
-            "dim": 64, "encoder_layers": 2, "decoder_layers": 3, "queries": 10,
-            "text_dim": 64, "text_layers": 2,
+            "vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
+            "decoder_layers": 3, "queries": 10, "text_dim": 96, "text_layers": 2,
         }
     )  # fmt: skip
     # data
@@ -83,10 +86,10 @@ class Recipe:
     instance_scenes: int = 8
     instance_temperature: float = 0.1
     # optimisation
-    minutes: float = 68.0  # training wall-time budget; the lr schedule spans it
+    minutes: float = 60.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
     prompts_per_scene: int = 2
-    lr: float = 4e-4
+    lr: float = 2e-4  # a fine-tune of trained heads; the fusion starts at zero
     min_lr_frac: float = 0.02
     warmup_steps: int = 200
     weight_decay: float = 0.05
@@ -102,7 +105,7 @@ class Recipe:
     seed: int = 1000
     # warm start: initial weights from an exported checkpoint (a fresh optimiser and schedule);
     # its own history (steps, minutes) is recorded and counted in the card
-    init_from: str | None = None
+    init_from: str | None = "docs/pretrain/gen1"  # the first generation, as it shipped
     # bookkeeping
     ckpt_every_min: float = 5.0
     eval_every_min: float = 10.0
@@ -116,6 +119,17 @@ FIRST_GENERATION: dict[str, Any] = {
     "model": {"vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
               "decoder_layers": 3, "queries": 10, "text_dim": 96, "text_layers": 2},
     "absent_frac": 0.25, "colour_near_miss": 0.0, "pattern_frac": 0.0, "pattern_near_miss": 0.0,
+    "lr": 4e-4, "init_from": None,
+}  # fmt: skip
+
+# The second generation's first attempt (run 6, docs/pretrain/second-generation.md): the CNN
+# alone under a trained FPN neck and SAM3's heads from scratch, at 336 px. Presence stayed at
+# chance after 68 minutes; kept to reproduce that measurement (`--cnn-only`).
+CNN_ONLY: dict[str, Any] = {
+    "image_size": 336, "tower": "efficientnet-lite0", "minutes": 68.0, "lr": 4e-4,
+    "init_from": None,
+    "model": {"dim": 64, "encoder_layers": 2, "decoder_layers": 3, "queries": 10,
+              "text_dim": 64, "text_layers": 2},
 }  # fmt: skip
 
 
@@ -219,7 +233,8 @@ class SceneSet:
         levels = None
         if maps:
             levels = tuple(
-                np.concatenate([np.load(m[k], mmap_mode="r") for m in maps]) for k in range(4)
+                np.concatenate([np.load(m[k], mmap_mode="r") for m in maps])
+                for k in range(len(maps[0]))
             )
         return cls(np.concatenate(ims), np.concatenate(ids), inst, levels)
 
@@ -321,7 +336,12 @@ def build_segmenter(r: Recipe) -> Segmenter:
 
     tok = ConceptTokenizer.build_word_level(concept_words(uses_patterns(r)))
     torch.manual_seed(r.seed)
-    if r.tower:
+    if r.tower.startswith("vit+"):  # the first generation's ViT, fused with a frozen CNN
+        from fomtool.seg.tower import attach
+
+        model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size, **r.model))
+        attach(model, {"backbone": r.tower[4:], "dim": r.model["dim"], "fused_with_vit": True})
+    elif r.tower:
         model = Sam3Model(embedded_config(tok.vocab_size, image_size=r.image_size, **r.model))
         from fomtool.seg.tower import attach
 
@@ -334,24 +354,33 @@ def build_segmenter(r: Recipe) -> Segmenter:
 
 def render_size(r: Recipe) -> int:
     """The side the scene cache is rendered at: the tower's input (no resampling later)."""
-    return r.image_size // 14 * 16 if r.tower else r.image_size
+    from fomtool.seg.tower import FUSED_PX_PER_CELL, PX_PER_CELL
+
+    if not r.tower:
+        return r.image_size
+    return r.image_size // 14 * (FUSED_PX_PER_CELL if r.tower.startswith("vit+") else PX_PER_CELL)
 
 
 def map_cache(seg: Segmenter, shards: list[Path], batch: int = 16) -> list[list[Path]]:
-    """The frozen backbone's maps of every cached scene, fp16, one `.npy` per shard and level
-    beside the shard (memory-mapped when loaded); existing ones are kept (resumable)."""
+    """The frozen tower parts' maps of every cached scene (`tower.map_names`), fp16, one `.npy`
+    per shard and map beside the shard (memory-mapped when loaded); existing ones are kept
+    (resumable). Maps of a frozen ViT carry its weights' digest in their name."""
     from fomtool.progress import track
 
+    tag = ""
+    if hasattr(seg.tower, "vit"):
+        tag = "-" + module_digest(seg.tower.vit)[:10]
+    names = [n + (tag if n.startswith("vit") else "") for n in seg.tower.map_names]
     out = []
-    for shard in track(shards, "backbone maps"):
-        paths = [shard.with_suffix(f".s{s}.npy") for s in (4, 8, 16, 32)]
+    for shard in track(shards, "frozen maps"):
+        paths = [shard.with_suffix(f".{n}.npy") for n in names]
         out.append(paths)
         if all(p.exists() for p in paths):
             continue
         images = np.load(shard)["images"]
-        levels: list[list[np.ndarray]] = [[], [], [], []]
+        levels: list[list[np.ndarray]] = [[] for _ in names]
         for lo in range(0, len(images), batch):
-            maps = seg.tower.backbone_maps(seg.preprocess(list(images[lo : lo + batch])))
+            maps = seg.tower.frozen_maps(seg.preprocess(list(images[lo : lo + batch])))
             for k, m in enumerate(maps):
                 levels[k].append(m.half().cpu().numpy())
         for p, chunks in zip(paths, levels, strict=True):
@@ -359,6 +388,17 @@ def map_cache(seg: Segmenter, shards: list[Path], batch: int = 16) -> list[list[
             np.save(tmp, np.concatenate(chunks))
             os.replace(tmp, p)
     return out
+
+
+def module_digest(module: torch.nn.Module) -> str:
+    """sha256 of a module's weights (names, shapes and values)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in sorted(module.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().float().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def uses_patterns(r: Recipe) -> bool:
@@ -377,6 +417,16 @@ def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
         raise SystemExit(f"{source}: its vocabulary differs from the recipe's; cannot warm-start")
     weights = load_file(str(source / "model.safetensors"))
     own = seg.model.state_dict()
+    if seg.tower is not None and hasattr(seg.tower, "vit"):
+        # a first-generation source into a fused tower: its whole vision encoder is the ViT
+        # side; the fusion convolutions keep their zero start
+        prefix = "vision_encoder."
+        for k in [k for k in weights if k.startswith(prefix)]:
+            fused = prefix + "vit." + k[len(prefix) :]
+            if fused in own:
+                weights[fused] = weights.pop(k)
+        weights.update({k: v for k, v in own.items() if k.startswith("vision_encoder.fuse.")
+                        and k not in weights})  # fmt: skip
     for k, v in weights.items():
         if k in own and v.shape != own[k].shape and v.shape[0] == len(theirs) < own[k].shape[0]:
             grown = v.mean(0, keepdim=True).repeat(own[k].shape[0], *([1] * (v.ndim - 1)))
@@ -539,6 +589,13 @@ def train(
         cache, "eval", r.eval_worlds, r.eval_scenes_per_world, size, n_obj
     )
     seg = build_segmenter(r)
+    last = run / "last.pt"
+    ck = torch.load(last, weights_only=False) if resume and last.exists() else None
+    # the weights first: a frozen ViT's cached maps are those of the weights it starts from
+    if ck is not None:
+        seg.model.load_state_dict(ck["model"])
+    elif r.init_from:
+        warm_start(seg, Path(r.init_from))
     maps = map_cache(seg, train_shards) if seg.tower is not None else None
     data, held_out = SceneSet.load(train_shards, maps), SceneSet.load(eval_shards)
     if uses_patterns(r):
@@ -546,11 +603,10 @@ def train(
         attach_patterns(held_out, r.eval_worlds, r.eval_scenes_per_world)
     print(f"data: {len(data)} training scenes, {len(held_out)} held-out scenes", flush=True)
 
-    if r.init_from and not (resume and (run / "last.pt").exists()):
-        warm_start(seg, Path(r.init_from))
     seg.model.train().requires_grad_(True)
     if seg.tower is not None:
-        seg.tower.backbone.requires_grad_(False)  # frozen: only the neck and the heads learn
+        for m in seg.tower.frozen():  # frozen: only the neck (or fusion) and the heads learn
+            m.requires_grad_(False)
     params = [(n, p) for n, p in seg.model.named_parameters() if p.requires_grad]
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     other = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
@@ -559,10 +615,7 @@ def train(
         lr=r.lr,
     )
     state = {"step": 0, "elapsed": 0.0, "best_score": -1.0, "best_step": -1, "evals": []}
-    last = run / "last.pt"
-    if resume and last.exists():
-        ck = torch.load(last, weights_only=False)
-        seg.model.load_state_dict(ck["model"])
+    if ck is not None:
         opt.load_state_dict(ck["opt"])
         state = ck["state"]
         print(f"resumed at step {state['step']}, {state['elapsed'] / 60:.1f} min", flush=True)
@@ -829,11 +882,16 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
         "",
         "SAM3's heads (`transformers.Sam3Model`: fusion encoder, DETR decoder, presence and",
         "scoring heads, mask decoder) and a small text encoder, trained by `make pretrain`",
-        "(`fomtool/seg/pretrain.py`) on scenes rendered from random simulated worlds, over a",
-        "frozen",
-        "ImageNet-pretrained CNN with a trained FPN neck (`fomtool/seg/tower.py`). It finds a",
-        'concept ("red can"); telling look-alikes of one concept apart is the FO memory\'s job,',
-        "which the pretrained features make possible (the look-alike probe,",
+        "(`fomtool/seg/pretrain.py`) on scenes rendered from random simulated worlds, over "
+        + (
+            "SAM3's own ViT + FPN neck (the first generation's, frozen) fused level by level "
+            "with a frozen ImageNet-pretrained CNN (`fomtool/seg/tower.py`, `FusedTower`)."
+            if str(r.get("tower", "")).startswith("vit+")
+            else "a frozen ImageNet-pretrained CNN with a trained FPN neck "
+            "(`fomtool/seg/tower.py`)."
+        ),
+        'It finds a concept ("red can"); telling look-alikes of one concept apart is the FO',
+        "memory's job, which the pretrained features make possible (the look-alike probe,",
         "docs/reproduction-syn30.md).",
         "",
         "## Model",
@@ -951,7 +1009,8 @@ def _model_lines(r: dict, cfg: dict, params: int, dest: Path) -> list[str]:
         "(`tokenizer.json`)"
     )
     lines = [
-        f"- shipped weights (heads, neck, text encoder): {params / 1e6:.2f} M parameters, fp32, "
+        f"- shipped weights (heads, neck or ViT + fusion, text encoder): {params / 1e6:.2f} M "
+        "parameters, fp32, "
         f"`model.safetensors` {size:.1f} MB; identity (sha256 of these weights and the "
         f"backbone's together, what a memory records): `{checkpoint_sha256(dest)}`",
     ]
@@ -962,13 +1021,29 @@ def _model_lines(r: dict, cfg: dict, params: int, dest: Path) -> list[str]:
     from fomtool.seg.sam3 import file_sha256
 
     grid = r["image_size"] // 14
+    backbone = (
+        f"- backbone: {r['tower'].removeprefix('vit+')}, ImageNet weights, frozen (not in "
+        f"`model.safetensors`): from the pip package `{PACKAGE}` 0.1.0 (Apache-2.0, ML "
+        f"Illustrated), file `{weights_path().name}`, sha256 `{file_sha256(weights_path())}`."
+    )
+    if r["tower"].startswith("vit+"):
+        return lines + [
+            f"- input {r['image_size']} px (a {grid} x {grid} grid of SAM3's stride 14) for the "
+            f"ViT ({m.get('vit_dim')}-d x {m.get('vit_layers')} layers and SAM3's FPN neck, "
+            f"from the first generation, frozen); the CNN sees the same image at {grid * 32} "
+            f"px, so its strides 8 / 16 / 32 land on the x4 / x2 / x1 levels ({4 * grid}, "
+            f"{2 * grid}, {grid}).",
+            backbone,
+            f"- fusion: each of the x4, x2, x1 levels adds a 1x1 convolution ({m['dim']} "
+            "channels out, zero at the start) of the CNN maps of its cells, the finer maps "
+            "folded into channels (pixel-unshuffle); x0.5 is the ViT's alone.",
+            f"- heads: {heads}.",
+        ]
     return lines + [
         f"- input {r['image_size']} px (a {grid} x {grid} grid of SAM3's stride 14); the tower "
         f"sees {grid * 16} px, so the CNN's strides 4 / 8 / 16 / 32 give SAM3's FPN levels "
         f"x4 / x2 / x1 / x0.5 ({4 * grid}, {2 * grid}, {grid}, {grid // 2}).",
-        f"- backbone: {r['tower']}, ImageNet weights, frozen (not in `model.safetensors`): from "
-        f"the pip package `{PACKAGE}` 0.1.0 (Apache-2.0, ML Illustrated), file "
-        f"`{weights_path().name}`, sha256 `{file_sha256(weights_path())}`.",
+        backbone,
         f"- neck: 1x1 laterals to {m['dim']} channels, top-down pathway, 3x3 smoothing on the x2, "
         "x1 and x0.5 levels; the x1 level also receives the stride-8 map folded into channels.",
         f"- heads: {heads}.",
@@ -1016,6 +1091,8 @@ def _param_count(path: Path) -> int:
 def recipe_from_args(a: argparse.Namespace) -> Recipe:
     """The generation's recipe with the flags that were given in place of its defaults."""
     base = Recipe(**FIRST_GENERATION) if a.generation == 1 else Recipe()
+    if a.generation == 2 and getattr(a, "cnn_only", False):
+        base = Recipe(**CNN_ONLY)
     given = {
         k: getattr(a, k)
         for k in ("minutes", "absent_frac", "colour_near_miss", "pattern_frac",
@@ -1024,7 +1101,7 @@ def recipe_from_args(a: argparse.Namespace) -> Recipe:
     }
     return dataclasses.replace(
         base,
-        init_from=str(a.init_from) if a.init_from else None,
+        init_from=str(a.init_from) if a.init_from else base.init_from,
         weights=LossWeights(semantic=5.0, class_focal=a.class_loss == "focal"),
         **given,
     )
@@ -1035,9 +1112,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run", type=Path, default=RUN_DIR)
     ap.add_argument(
         "--generation", type=int, choices=(1, 2), default=2,
-        help="2: SAM3's heads over the frozen packaged CNN (default); 1: the first embedded "
-        "model, a ViT trained from scratch at 168 px (the shipped builtin's recipe)",
+        help="2: SAM3's heads over the first generation's ViT fused with the frozen packaged "
+        "CNN (default); 1: the first embedded model, a ViT trained from scratch at 168 px",
     )  # fmt: skip
+    ap.add_argument("--cnn-only", action="store_true",
+                    help="generation 2's first attempt (run 6): the CNN alone, heads from scratch")
     ap.add_argument("--minutes", type=float, default=None, help="budget [default: the recipe's]")
     ap.add_argument("--fresh", action="store_true", help="ignore runs/<run>/last.pt")
     ap.add_argument("--cache-only", action="store_true", help="render the scene cache, stop")

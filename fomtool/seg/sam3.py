@@ -350,14 +350,14 @@ class Segmenter:
         self.sha256 = sha256
         self.checkpoint = checkpoint
         self.hidden_size = int(model.config.detr_encoder_config.hidden_size)
-        from fomtool.seg.tower import PX_PER_CELL, CnnTower
+        from fomtool.seg.tower import CnnTower
 
-        # the vision tower: SAM3's own ViT, or (fomtool's embedded model) a CNN + neck that
-        # reads PX_PER_CELL pixels per cell of the same stride-14 grid
+        # the vision tower: SAM3's own ViT, or (fomtool's embedded model) one with a frozen
+        # CNN that reads `px_per_cell` pixels per cell of the same stride-14 grid
         tower = model.vision_encoder
         self.tower = tower if isinstance(tower, CnnTower) else None
         grid = self.image_size // 14
-        self.pixel_size = grid * PX_PER_CELL if self.tower is not None else self.image_size
+        self.pixel_size = grid * tower.px_per_cell if self.tower is not None else self.image_size
         p = next(model.parameters())
         self.device, self.dtype = p.device, p.dtype
 

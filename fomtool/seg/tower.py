@@ -67,6 +67,9 @@ class CnnTower(nn.Module):
     only the neck trains. `backbone_maps` and `from_maps` split the pass so that pretraining can
     cache the backbone's maps once per scene."""
 
+    px_per_cell = PX_PER_CELL
+    map_names = ("s4", "s8", "s16", "s32")
+
     def __init__(self, backbone: str = "efficientnet-lite0", dim: int = 128, pretrained=True):
         super().__init__()
         from transformers.models.sam3.modeling_sam3 import Sam3SinePositionEmbedding
@@ -82,8 +85,16 @@ class CnnTower(nn.Module):
 
     def train(self, mode: bool = True) -> CnnTower:
         super().train(mode)
-        self.backbone.eval()  # frozen: ImageNet statistics, never updated
+        for m in self.frozen():
+            m.eval()  # frozen: ImageNet statistics, never updated
         return self
+
+    def frozen(self) -> list[nn.Module]:
+        return [self.backbone]
+
+    def frozen_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
+        """Everything the frozen parts compute (`map_names`), cacheable per image."""
+        return self.backbone_maps(pixel_values)
 
     @torch.no_grad()
     def backbone_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
@@ -115,6 +126,86 @@ class CnnTower(nn.Module):
         return {"backbone": self.backbone_name, "dim": int(self.neck.smooth[0].out_channels)}
 
 
+FUSED_PX_PER_CELL = 32  # the CNN's stride 8 lands on the x4 level of the ViT's grid
+
+
+class FusedTower(CnnTower):
+    """The second generation's tower: the first generation's ViT + FPN neck (SAM3's own tower,
+    pretrained here on concepts, frozen) and the frozen ImageNet CNN, fused level by level.
+
+    `pixel_values` come at `FUSED_PX_PER_CELL` px per grid cell (384 px for the 168 px, 12-cell
+    grid); the ViT reads them down-sampled to its own 14 px per cell. Each of the x4, x2, x1
+    levels becomes `vit_level + conv1x1(CNN maps of the same cell)`, the CNN's finer maps
+    folded into channels (pixel-unshuffle) so nothing finer than the level is averaged away.
+    The 1x1 convolutions start at zero: the fused model starts as exactly the first
+    generation (its concept quality) and learns what the CNN adds (the label artwork that
+    tells look-alikes apart). Why not a CNN alone: a CNN + neck trained from scratch under
+    SAM3's heads at 336 px stayed at chance presence after 68 CPU minutes (run 6,
+    docs/pretrain/second-generation.md), while the first generation's heads already find
+    concepts; and at 12 cells the heads cost a quarter of what they cost at 24."""
+
+    px_per_cell = FUSED_PX_PER_CELL
+    map_names = ("s4", "s8", "s16", "s32", "vit4", "vit2", "vit1", "vit05")
+
+    def __init__(self, vit: nn.Module, backbone: str = "efficientnet-lite0", dim: int = 96,
+                 pretrained: bool = True):  # fmt: skip
+        super().__init__(backbone, dim, pretrained)
+        del self.neck, self.position_encoding
+        self.vit = vit
+        c4, c8, c16, c32 = BACKBONES[backbone].channels
+        self.fuse = nn.ModuleList(
+            [nn.Conv2d(c8 + 4 * c4, dim, 1), nn.Conv2d(c16 + 4 * c8, dim, 1),
+             nn.Conv2d(c32 + 4 * c16 + 16 * c8, dim, 1)]
+        )  # fmt: skip
+        for conv in self.fuse:
+            nn.init.zeros_(conv.weight)
+            nn.init.zeros_(conv.bias)
+
+    def frozen(self) -> list[nn.Module]:
+        return [self.backbone, self.vit]
+
+    @torch.no_grad()
+    def frozen_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
+        side = pixel_values.shape[-1] // self.px_per_cell * 14
+        # in fp32: antialiased resampling has no bf16 kernel
+        small = F.interpolate(pixel_values.float(), size=(side, side), mode="bilinear",
+                              align_corners=False, antialias=True)  # fmt: skip
+        vit = self.vit(small.to(next(self.vit.parameters()).dtype))
+        return (*self.backbone_maps(pixel_values), *vit.fpn_hidden_states)
+
+    def from_maps(self, maps: tuple[Tensor, ...]) -> Any:
+        from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
+
+        dtype = self.fuse[0].weight.dtype
+        s4, s8, s16, s32, *vit = (m.to(dtype) for m in maps)
+        g = vit[2].shape[-1]  # the x1 level's side: the grid
+        cnn = (
+            torch.cat([s8, _fold(s4, 4 * g)], 1),
+            torch.cat([s16, _fold(s8, 2 * g)], 1),
+            torch.cat([s32, _fold(s16, g), _fold(s8, g)], 1),
+        )
+        fpn = [v + conv(c) for v, conv, c in zip(vit[:3], self.fuse, cnn, strict=True)] + [vit[3]]
+        pos = tuple(
+            self.vit.neck.position_encoding(f.shape, f.device, f.dtype) for f in fpn
+        )
+        return Sam3VisionEncoderOutput(
+            last_hidden_state=fpn[2], fpn_hidden_states=tuple(fpn), fpn_position_encoding=pos
+        )
+
+    def forward(self, pixel_values: Tensor, **_: Any) -> Any:
+        return self.from_maps(self.frozen_maps(pixel_values))
+
+    def spec(self) -> dict[str, Any]:
+        return {"backbone": self.backbone_name, "dim": int(self.fuse[0].out_channels),
+                "fused_with_vit": True}  # fmt: skip
+
+
+def _fold(x: Tensor, side: int) -> Tensor:
+    """A map of `side * k` cells folded into k*k times the channels at `side` cells."""
+    k = x.shape[-1] // side
+    return F.pixel_unshuffle(x[..., : side * k, : side * k], k) if k > 1 else x
+
+
 def tower_state(model: nn.Module) -> dict[str, Tensor]:
     """The weights a fomtool checkpoint ships: everything but the packaged backbone."""
     return {
@@ -130,8 +221,12 @@ def combined_sha256(weights_sha: str, backbone_sha: str) -> str:
 
 
 def attach(model: nn.Module, spec: dict[str, Any], pretrained: bool = True) -> CnnTower:
-    """Put a CNN tower in place of a Sam3Model's vision encoder (fomtool's own models only)."""
-    tower = CnnTower(spec["backbone"], int(spec["dim"]), pretrained=pretrained)
+    """Put a CNN tower in place of a Sam3Model's vision encoder, or (`fused_with_vit`) fuse one
+    with it (fomtool's own models only)."""
+    if spec.get("fused_with_vit"):
+        tower = FusedTower(model.vision_encoder, spec["backbone"], int(spec["dim"]), pretrained)
+    else:
+        tower = CnnTower(spec["backbone"], int(spec["dim"]), pretrained=pretrained)
     p = next(model.parameters())
     model.vision_encoder = tower.to(device=p.device, dtype=p.dtype)
     return tower
