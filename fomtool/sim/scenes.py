@@ -90,6 +90,24 @@ def place_objects(
     ids: list[str],
     rng: np.random.Generator,
     *,
+    radii: dict[str, float] | None = None,
+    **spots: Any,
+) -> dict[str, tuple[float, float, float]]:
+    """Stand `ids` upright at random table positions drawn by `draw_spots` (its keyword
+    arguments pass through) and park every other object. `radii` = footprints(model),
+    computed once by a caller that places many times. Returns id -> (x, y, yaw) of those
+    placed; an id that finds no room is left parked. Calls mj_forward, so `data` is ready
+    to render."""
+    placed = draw_spots(ids, radii or footprints(model), rng, **spots)
+    pose_objects(model, data, placed)
+    return placed
+
+
+def draw_spots(
+    ids: list[str],
+    radius: dict[str, float],
+    rng: np.random.Generator,
+    *,
     near: dict[str, str] | None = None,
     gap: tuple[float, float] = (0.004, 0.05),
     x_range: tuple[float, float] = WORKSPACE_X,
@@ -97,23 +115,17 @@ def place_objects(
     clearance: float = 0.004,
     keep_out: list[tuple[float, float, float]] | None = None,
     tries: int = 200,
-    radii: dict[str, float] | None = None,
 ) -> dict[str, tuple[float, float, float]]:
-    """Stand `ids` upright at random table positions (centres within x_range, y_range) with
-    random yaw, outlines at least `clearance` apart; `near` maps an id to one placed before
-    it that it should stand beside (a gap drawn from `gap`). Every other object is parked.
-    `keep_out` = (x, y, radius) discs to leave free (e.g. where the gripper is); `radii`
-    = footprints(model), computed once by a caller that places many times.
-    Returns id -> (x, y, yaw) of those placed; an id that finds no room is left parked.
-    Calls mj_forward, so `data` is ready to render."""
-    handles = object_handles(model)
-    radius = radii or footprints(model)
-    park_all(model, data)
+    """Random upright table poses for `ids` (pure: no simulation): centres within x_range,
+    y_range, random yaw, outlines (circles of `radius[id]`) at least `clearance` apart;
+    `near` maps an id to one placed before it that it should stand beside (a gap drawn from
+    `gap`); `keep_out` = (x, y, radius) discs to leave free (e.g. where the gripper is).
+    Returns id -> (x, y, yaw); an id that finds no room is left out."""
     placed: dict[str, tuple[float, float, float]] = {}
     discs = list(keep_out or [])
     near = near or {}
     for obj_id in ids:
-        h, r = handles[obj_id], radius[obj_id]
+        r = radius[obj_id]
         anchor = placed.get(near.get(obj_id, ""))
         for attempt in range(tries):
             if anchor is not None and attempt < tries // 2:
@@ -133,11 +145,8 @@ def place_objects(
         else:
             continue
         yaw = float(rng.uniform(-np.pi, np.pi))
-        data.qpos[h.qpos : h.qpos + 3] = (x, y, REST_Z)
-        data.qpos[h.qpos + 3 : h.qpos + 7] = _yaw_quat(yaw)
         discs.append((x, y, r))
         placed[obj_id] = (float(x), float(y), yaw)
-    mujoco.mj_forward(model, data)
     return placed
 
 

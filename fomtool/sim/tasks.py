@@ -10,10 +10,12 @@ is planned from the simulation's ground truth at the moment the previous one end
 demonstrator "looks" before each move, as a person would). `style` carries the per-episode
 human-like variation (speed, approach offsets, pauses). `success(scene)` reads ground truth.
 
-Placement (`place_episode`) draws task-specific positions for the active and passive objects,
-then stands optional distractors (other coarse categories) and similar FOs (group mates of the
-active FO) around them with `fomtool.sim.scenes.place_objects`. The evaluation settings of the
-paper map to these counts (`SETTINGS`).
+Placement is a pure draw plus an apply step: `draw_placements` draws task-specific positions
+for the active and passive objects, then optional distractors (other coarse categories, with
+`fomtool.sim.scenes.draw_spots`) and similar FOs (group mates of the active FO) right beside
+it; `apply_placements` stands them in the simulation. `place_episode` (record-demo) does both
+from one rng; `fomtool.rollout.scenario` draws the rollout settings from (seed, episode,
+setting). The evaluation settings of the paper map to these counts (`SETTINGS`).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 from fomtool.errors import FomtoolError
 from fomtool.sim.arm import GRIPPER_MAX_M, READY_Q, Arm, approach_quat, quat_to_mat
 from fomtool.sim.render import ObjectHandle, object_handles
-from fomtool.sim.scenes import REST_Z, footprints, place_objects
+from fomtool.sim.scenes import REST_Z, draw_spots, footprints, park_all
 from fomtool.sim.world import ObjectSpec, WorldSpec
 
 # Evaluation settings (paper, IV-C): (distractors of other categories, similar FOs beside it)
@@ -461,32 +463,64 @@ def place_episode(
     task wants them, `distractors` objects of other coarse categories and `similar` group mates
     of the active FO elsewhere on the table, everything else parked. Returns id -> (x, y, yaw).
     """
-    model, data = arm.model, arm.data
     task.check(world, active, passive)
-    radii = radii or footprints(model)
-    handles = object_handles(model)
+    mates = [m.id for m in world.mates(active) if m.id != passive][:similar]
+    placed = draw_placements(task, world, active, passive, rng, radii or footprints(arm.model),
+                             distractors, mates)  # fmt: skip
+    apply_placements(arm, placed)
+    return placed
+
+
+def draw_placements(
+    task: Task,
+    world: WorldSpec,
+    active: str,
+    passive: str,
+    rng: np.random.Generator,
+    radii: dict[str, float],
+    distractors: int = 0,
+    beside: list[str] | tuple[str, ...] = (),
+    extra_rng: np.random.Generator | None = None,
+) -> dict[str, tuple[float, float, float]]:
+    """The poses of one episode (pure: no simulation): the active and passive objects where
+    the task wants them (drawn from `rng`), `distractors` objects of other coarse categories
+    clear of them and the objects `beside` (e.g. group mates) 5-40 mm beside the active one
+    (drawn from `extra_rng`, default `rng`: a caller that keeps the task's positions fixed
+    while the rest varies passes its own). Returns id -> (x, y, yaw); an object that finds
+    no room is left out."""
+    extra_rng = rng if extra_rng is None else extra_rng
     a, p = task.draw_positions(world.get(active), world.get(passive), rng)
     keep_out = [(a[0], a[1], radii[active] + 0.03), (p[0], p[1], radii[passive] + 0.03),
                 READY_TCP_KEEP_OUT]  # fmt: skip
     others = distractors_for(world, active)
-    extra = [str(i) for i in rng.choice(others, size=min(distractors, len(others)), replace=False)]
-    mates = [m.id for m in world.mates(active) if m.id != passive][:similar]
-    # place_objects parks everything and stands the distractors clear of the task's objects
-    placed = place_objects(model, data, extra, rng, keep_out=keep_out, radii=radii)
+    chosen = extra_rng.choice(others, size=min(distractors, len(others)), replace=False)
+    extra = [str(i) for i in chosen]
+    # the distractors stand clear of the task's objects
+    placed = draw_spots(extra, radii, extra_rng, keep_out=keep_out)
     discs = keep_out[1:] + [(x, y, radii[i]) for i, (x, y, _) in placed.items()]
-    for m in mates:  # similar FOs right beside the active one, as the paper's setting has them
-        spot = _spot_beside(a, radii[active], radii[m], discs, rng)
+    for m in beside:  # similar FOs right beside the active one, as the paper's setting has them
+        spot = _spot_beside(a, radii[active], radii[m], discs, extra_rng)
         if spot is not None:
-            _set_pose(model, data, handles[m], *spot)
             discs.append((spot[0], spot[1], radii[m]))
             placed[m] = spot
-    _set_pose(model, data, handles[active], *a)
-    _set_pose(model, data, handles[passive], *p)
     placed.update({active: tuple(map(float, a)), passive: tuple(map(float, p))})
+    return placed
+
+
+def apply_placements(arm: Arm, placed: dict[str, tuple[float, float, float]]) -> None:
+    """Stand the objects of `placed` (id -> (x, y, yaw)) at rest on the table, park and freeze
+    the rest, the arm at rest in its ready pose with the gripper open; mj_forward."""
+    model, data = arm.model, arm.data
+    handles = object_handles(model)
+    missing = sorted(set(placed) - set(handles))
+    if missing:
+        raise FomtoolError(f"object(s) {', '.join(missing)} are not in the simulated scene")
+    park_all(model, data)
+    for obj_id, pose in placed.items():
+        _set_pose(model, data, handles[obj_id], *pose)
     freeze_parked(model, handles, set(placed))
     arm.reset(READY_Q, OPEN_M)
     mujoco.mj_forward(model, data)
-    return placed
 
 
 _COMPILED: dict[int, tuple] = {}  # id(model) -> (model, compiled contact settings)
