@@ -1,0 +1,1 @@
+"""rollout: trained policies drive the PiPER; the paper's settings and Table II."""
