@@ -43,7 +43,6 @@ from fomtool.sim.tasks import Task, TaskScene, apply_placements, distractors_for
 from fomtool.sim.world import WorldSpec
 
 SETTINGS = ("demo", "distractors", "similar", "reuse")
-REUSE_CONFUSERS = 1  # the DemoFO beside the reused target
 ATTEMPTS = 20  # draws of the confusers before a scene is given up (the task's spots stay)
 MOVED_M = 0.01  # an object this far from where it was placed was touched and moved
 _TASK_KEY = zlib.crc32(b"task")  # the rng stream of the task's positions, shared by all settings
