@@ -293,28 +293,45 @@ def encode_fsae(
     fos: tuple[str, str] | list[str],
     threshold: float = DEFAULT_THRESHOLD,
     truth: dict[str, list[dict[str, np.ndarray]]] | None = None,
+    hold: Any = None,
+    timings: dict[str, float] | None = None,
 ) -> dict[str, Tensor]:
     """FSAE inputs of n frames: `images` view -> n RGB frames; the FOs' masks from FOM-SAM3
     (`memories`, in the order of `fos`) or from `truth` (view -> per frame {fo: mask}).
     Returns fsae (n, 4, D, 16, 16) fp16, boxes (n, 4, 4), present (n, 4) uint8, the FO-views
-    ordered [active@static, passive@static, active@wrist, passive@wrist]."""
+    ordered [active@static, passive@static, active@wrist, passive@wrist].
+
+    Rollouts only: `hold` (`inference.DetectionHold`) sees each frame's detections in order
+    and may keep a lost FO's last one; `timings` accumulates `segment_s` (backbone, FO
+    prompts, post-processing) and `fsae_s` (mask boxes and ROIAlign)."""
     n = len(images[VIEWS[0]])
     h_in, boxes, present = [], [], []
+    clock = time.perf_counter
     for view in VIEWS:
+        t0 = clock()
         vis = seg.vision(seg.preprocess(images[view]))
         fpn = seg.fpn_features(vis, level=2).float()  # (n, D, h, w): D and grid from the model
+        k = len(fos)
         if truth is None:
             toks = [m.batch(seg.device) for m in memories]
             tokens = torch.cat([t for t, _ in toks]).repeat(n, 1, 1)
             valid = torch.cat([v for _, v in toks]).repeat(n, 1)
             sel = vis.select([i for i in range(n) for _ in fos])
             dets = seg.detect(seg.forward(sel, tokens, valid), threshold)
-            k = len(fos)
+            if hold is not None:
+                dets = [hold.update(view, fos[i % k], dt) for i, dt in enumerate(dets)]
             masks = [[None if dt is None else torch.from_numpy(dt.mask)
                       for dt in dets[j * k:(j + 1) * k]] for j in range(n)]  # fmt: skip
         else:
             masks = [[torch.from_numpy(t[fo]) if fo in t else None for fo in fos]
                      for t in truth[view]]  # fmt: skip
+            if hold is not None:
+                for row in masks:
+                    for fo, m in zip(fos, row, strict=True):
+                        hold.oracle(view, fo, None if m is None else m.numpy())
+        t1 = clock()
+        if timings is not None:
+            timings["segment_s"] = timings.get("segment_s", 0.0) + t1 - t0
         d = fpn.shape[1]
         for j in range(n):
             for m in masks[j]:
@@ -327,6 +344,8 @@ def encode_fsae(
                     h_in.append(roi_features(fpn[j], m.float(), box).cpu())
                     boxes.append(box)
                     present.append(True)
+        if timings is not None:
+            timings["fsae_s"] = timings.get("fsae_s", 0.0) + clock() - t1
     d = h_in[0].shape[0]
     k = len(fos)
     h = torch.stack(h_in).reshape(len(VIEWS), n, k, d, ROI_SIZE, ROI_SIZE)

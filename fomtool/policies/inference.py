@@ -11,14 +11,22 @@ ACT predicts a 30-action chunk at every observation and executes the temporally 
 current action. `chunk` returns a whole predicted chunk. The segmenter runs per frame here,
 exactly as the training cache ran it (`dataset.encode_fsae`); a policy trained with
 `--masks oracle` is fed the simulator's masks through `truth=`.
+
+A rollout (fomtool/rollout/runner.py) adds `policy.hold = DetectionHold(ticks)`: a lost FO
+keeps its last detection for a few ticks, the segmenter then searches the whole frame again
+(re-localisation), and the observation runs at every step, also while DP executes a chunk,
+so every tick's detections are current. `timings` holds the seconds of the last step.
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -34,6 +42,90 @@ from fomtool.policies.dataset import (
 )
 from fomtool.policies.train import build_model, config_from_dict, load_checkpoint
 from fomtool.workspace import Workspace
+
+
+@dataclass
+class HeldDetection:
+    """What the policy saw of one FO in one view at the last step."""
+
+    box_xyxy: tuple[float, float, float, float] | None  # normalised to the frame, [0, 1]
+    score: float | None
+    state: str  # fresh | held | lost | oracle
+    age: int  # steps since the segmenter last found it (0 = this step)
+    outline: list[list[float]]  # the mask's largest contour, normalised (x, y)
+
+
+def mask_outline(mask: np.ndarray, max_points: int = 64) -> list[list[float]]:
+    """The largest outer contour of a boolean mask, simplified, in [0, 1] coordinates."""
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return []
+    c = max(contours, key=cv2.contourArea)
+    eps = 0.5
+    while len(c) > max_points:  # coarser until it fits: a recording, not a measurement
+        c = cv2.approxPolyDP(c, eps, True)
+        eps *= 2
+    h, w = m.shape
+    return [[round(float(x) / w, 4), round(float(y) / h, 4)] for x, y in c.reshape(-1, 2)]
+
+
+class DetectionHold:
+    """Keeps each (view, FO)'s last detection for `ticks` steps after the segmenter loses it
+    (a hand passing in front, motion blur), so one missed frame does not flip the policy's
+    FSAE input to "absent"; after that the FO counts as lost and the next detection anywhere
+    in the frame re-localises it. `seen` holds what each FO-view got at the last step."""
+
+    def __init__(self, ticks: int = 3):
+        if ticks < 0:
+            raise FomtoolError(f"the detection hold must be 0 or more ticks, got {ticks}")
+        self.ticks = ticks
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: dict[tuple[str, str], tuple[Any, int]] = {}
+        self.seen: dict[tuple[str, str], HeldDetection] = {}
+        self.counts = {"fresh": 0, "held": 0, "lost": 0, "relocalised": 0, "oracle": 0}
+
+    def update(self, view: str, fo: str, det: Any) -> Any:
+        """This step's detection (a `Segmenter.detect` result or None) -> the one to use."""
+        key = (view, fo)
+        last = self._last.get(key)
+        if det is not None:
+            if last is None and self.seen.get(key, None) is not None:
+                self.counts["relocalised"] += 1  # found again after it was lost
+            self._last[key] = (det, 0)
+            self._see(key, det, "fresh", 0)
+            return det
+        if last is not None and last[1] < self.ticks:
+            held, age = last[0], last[1] + 1
+            self._last[key] = (held, age)
+            self._see(key, held, "held", age)
+            return held
+        self._last.pop(key, None)
+        self.counts["lost"] += 1
+        self.seen[key] = HeldDetection(None, None, "lost", -1, [])
+        return None
+
+    def oracle(self, view: str, fo: str, mask: np.ndarray | None) -> None:
+        """Record a ground-truth mask (`--masks oracle`): nothing is held."""
+        if mask is None or not mask.any():
+            self.seen[(view, fo)] = HeldDetection(None, None, "lost", -1, [])
+            self.counts["lost"] += 1
+            return
+        ys, xs = np.nonzero(mask)
+        h, w = mask.shape
+        box = (xs.min() / w, ys.min() / h, (xs.max() + 1) / w, (ys.max() + 1) / h)
+        self.seen[(view, fo)] = HeldDetection(tuple(round(float(v), 4) for v in box), 1.0,
+                                              "oracle", 0, mask_outline(mask))  # fmt: skip
+        self.counts["oracle"] += 1
+
+    def _see(self, key: tuple[str, str], det: Any, state: str, age: int) -> None:
+        h, w = det.mask.shape
+        box = tuple(round(float(v), 4) for v in np.divide(det.box_xyxy, (w, h, w, h)))
+        self.seen[key] = HeldDetection(box, round(float(det.score), 4), state, age,  # type: ignore[arg-type]
+                                       mask_outline(det.mask))  # fmt: skip
+        self.counts[state] += 1
 
 
 class Policy:
@@ -63,6 +155,10 @@ class Policy:
         self.phrases: list[str] = []
         self.threshold = DEFAULT_THRESHOLD
         self.generator = torch.Generator(device=self.device).manual_seed(0)
+        self.hold: DetectionHold | None = None
+        self.timings: dict[str, float] = {}
+        self.last_chunk: np.ndarray | None = None  # the chunk predicted at the last step
+        self.replanned = False  # whether the last step predicted a new chunk
         self.reset()
 
     @classmethod
@@ -93,6 +189,9 @@ class Policy:
 
         self._prev: np.ndarray | None = None
         self._queue: deque[np.ndarray] = deque()
+        self.last_chunk, self.replanned = None, False
+        if self.hold is not None:
+            self.hold.reset()
         self.ensembler = None
         if self.family == "act":
             self.ensembler = ACTTemporalEnsembler(self.config.temporal_ensemble_coeff,
@@ -117,7 +216,7 @@ class Policy:
                 raise FomtoolError("set the FOs' memories first (Policy.set_fos)")
             t = None if truth is None else {v: [truth[v]] for v in VIEWS}
             obs.update(encode_fsae(self.seg, frames, self.memories, self.fo_ids,
-                                   self.threshold, t))  # fmt: skip
+                                   self.threshold, t, self.hold, self.timings))  # fmt: skip
         else:
             obs["images"] = scene_images(frames, self.config.scene_size)
             if self.vision == "s2":
@@ -141,13 +240,25 @@ class Policy:
     def step(self, images: dict[str, np.ndarray], end_pose: Any, gripper_m: float,
              truth: dict[str, dict[str, np.ndarray]] | None = None) -> np.ndarray:  # fmt: skip
         """The action (7,) to execute now, from this observation."""
+        self.timings = {}
+        self.replanned = False
         if self.family == "diffusion" and self._queue:  # executing a chunk: no new plan
-            self._prev = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
+            if self.hold is not None and self.vision == "fsae":
+                self.observation(images, end_pose, gripper_m, truth)  # keeps the hold current
+            else:
+                self._prev = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
             return self._queue.popleft()
         obs = self.observation(images, end_pose, gripper_m, truth)
+        t0 = time.perf_counter()
+        self.replanned = True
         if self.family == "act":
             with torch.no_grad():
                 chunk = self.model.predict_chunk(obs)
-            return self.ensembler.update(chunk.cpu())[0].numpy()
-        self._queue.extend(self.chunk(obs))
-        return self._queue.popleft()
+            self.last_chunk = chunk[0].cpu().numpy()
+            action = self.ensembler.update(chunk.cpu())[0].numpy()
+        else:
+            self.last_chunk = self.chunk(obs)
+            self._queue.extend(self.last_chunk)
+            action = self._queue.popleft()
+        self.timings["policy_s"] = time.perf_counter() - t0
+        return action

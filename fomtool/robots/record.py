@@ -323,32 +323,39 @@ class SimSession:
         self.lab.close()
 
 
+def open_robot_cameras(ws: Workspace, into: dict[str, Camera], camera_size: int = 336) -> None:
+    """The real static and wrist cameras of the `[cameras]` settings, each in its own reader
+    thread, added to `into` as they open (so the caller can close those that did)."""
+    from fomtool.cameras.open import open_camera
+    from fomtool.cameras.threaded import ThreadedCamera
+
+    cams = ws.settings["cameras"]
+    for name in CAMERA_NAMES:
+        spec = str(cams[name])
+        if spec == "sim":
+            raise FomtoolError(
+                f"cameras.{name} is 'sim' in {ws.root / 'fomtool.toml'}: set the real "
+                "camera there (`fomtool cameras` lists them), or use --robot sim"
+            )
+        cam = open_camera(spec, width=cams["width"], height=cams["height"],
+                          fps=cams["fps"], fourcc=cams["fourcc"])  # fmt: skip
+        into[name] = ThreadedCamera(cam, size=camera_size)
+
+
 class PiperSession:
     """The real PiPER pair on socketcan (`robot.can_channel`) and the `[cameras]` settings."""
 
     robot = "piper"
 
     def __init__(self, ws: Workspace, camera_size: int = 336):
-        from fomtool.cameras.open import open_camera
-        from fomtool.cameras.threaded import ThreadedCamera
         from fomtool.robots.piper.driver import open_bus
 
-        cams = ws.settings["cameras"]
         self.cameras: dict[str, Camera] = {}
         self.tap = CanTap()
         self.clock = WallClock()
         self._bus = None
         try:
-            for name in CAMERA_NAMES:
-                spec = str(cams[name])
-                if spec == "sim":
-                    raise FomtoolError(
-                        f"cameras.{name} is 'sim' in {ws.root / 'fomtool.toml'}: set the real "
-                        "camera there (`fomtool cameras` lists them), or use --robot sim"
-                    )
-                cam = open_camera(spec, width=cams["width"], height=cams["height"],
-                                  fps=cams["fps"], fourcc=cams["fourcc"])  # fmt: skip
-                self.cameras[name] = ThreadedCamera(cam, size=camera_size)
+            open_robot_cameras(ws, self.cameras, camera_size)
             channel = ws.settings["robot"]["can_channel"]
             self._bus = open_bus(channel, "socketcan")
             self.sniffer = LeaderSniffer(self._bus, "socketcan")

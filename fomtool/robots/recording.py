@@ -171,8 +171,11 @@ class EpisodeWriter:
     deletes the file (a re-recorded episode). Never overwrites an existing file."""
 
     def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str],
-                 file: BinaryIO | None = None, masks: bool = False):  # fmt: skip
-        """`file`: the `.partial` file `claim_episode` created (opened here when None)."""
+                 file: BinaryIO | None = None, masks: bool = False,
+                 extra: Mapping[str, Mapping[str, Any]] | None = None):  # fmt: skip
+        """`file`: the `.partial` file `claim_episode` created (opened here when None);
+        `extra`: topic -> JSON schema of further JSON topics (a rollout's policy chunk and
+        FO detections), written with `json()` like the others."""
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + PARTIAL)
         if self.path.exists():
@@ -211,6 +214,10 @@ class EpisodeWriter:
             for name in cameras:
                 topic = MASKS_TOPIC.format(name)
                 self.channels[topic] = self._writer.register_channel(topic, "json", sid)
+        for topic, schema in (extra or {}).items():
+            sid = self._writer.register_schema(schema["title"], "jsonschema",
+                                               json.dumps(schema).encode())  # fmt: skip
+            self.channels[topic] = self._writer.register_channel(topic, "json", sid)
         self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
         self._writer.add_metadata("episode", _meta_strings({**meta, "complete": False}))
         self._file.flush()
