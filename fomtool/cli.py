@@ -60,26 +60,32 @@ def command(group: typer.Typer, name: str, **kwargs: Any) -> Callable:
     ranks agree on a failure (fomtool/distributed.py), so rank 0's line covers them all."""
 
     def decorate(fn: Callable) -> Callable:
-        @functools.wraps(fn)
-        def wrapper(*args: Any, **kw: Any) -> Any:
-            progress.set_enabled(not (kw.get("quiet") or kw.get("json_out")))
-            try:
-                with _sigterm_interrupts():
-                    return fn(*args, **kw)
-            except (typer.Exit, click.exceptions.ClickException, click.exceptions.Abort):
-                raise
-            except KeyboardInterrupt as e:
-                _fail("terminated" if isinstance(e, Terminated) else "interrupted")
-                raise typer.Exit(143 if isinstance(e, Terminated) else 130) from None
-            except Exception as e:  # every failure is one line, ours or not
-                if os.environ.get("FOMTOOL_DEBUG") == "1":
-                    raise
-                _fail(f"error: {error_line(e)}")
-                raise typer.Exit(1) from None
-
-        return group.command(name, **kwargs)(wrapper)
+        return group.command(name, **kwargs)(_guarded(fn))
 
     return decorate
+
+
+def _guarded(fn: Callable) -> Callable:
+    """`fn` with the conventions of `command`: one line and exit 1 on failure, 130 / 143."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kw: Any) -> Any:
+        progress.set_enabled(not (kw.get("quiet") or kw.get("json_out")))
+        try:
+            with _sigterm_interrupts():
+                return fn(*args, **kw)
+        except (typer.Exit, click.exceptions.ClickException, click.exceptions.Abort):
+            raise
+        except KeyboardInterrupt as e:
+            _fail("terminated" if isinstance(e, Terminated) else "interrupted")
+            raise typer.Exit(143 if isinstance(e, Terminated) else 130) from None
+        except Exception as e:  # every failure is one line, ours or not
+            if os.environ.get("FOMTOOL_DEBUG") == "1":
+                raise
+            _fail(f"error: {error_line(e)}")
+            raise typer.Exit(1) from None
+
+    return wrapper
 
 
 def _fail(line: str) -> None:
@@ -1027,6 +1033,111 @@ def train_cmd(
     summary = train(ws, opts)
     if int(os.environ.get("RANK", "0")) == 0:  # torchrun: one summary, from rank 0
         finish("train", summary, json_out, quiet)
+
+
+# ---------------------------------------------------------------------------------------------
+# rollout | rollout report (fomtool/rollout/)
+
+
+rollout_app = typer.Typer(
+    help="Run a trained policy on the (simulated) arm; `rollout report` tabulates the results.",
+    rich_markup_mode=None,
+    invoke_without_command=True,
+)
+app.add_typer(rollout_app, name="rollout")
+
+
+def _rollout(
+    ctx: typer.Context,
+    policy: Annotated[
+        str | None,
+        typer.Option("--policy", help="dp, act, dp-scene, act-scene or dp-s2 (as trained)."),
+    ] = None,
+    task: Annotated[str | None, typer.Option("--task", help="The task of the policy.")] = None,
+    run: Annotated[
+        str | None, typer.Option("--run", help="policies/<task>/<policy>/<run> [default: latest].")
+    ] = None,
+    robot: Annotated[
+        str | None, typer.Option("--robot", help="sim or piper [default: robot.kind].")
+    ] = None,
+    setting: Annotated[
+        str, typer.Option("--setting", help="demo, distractors, similar or reuse.")
+    ] = "demo",
+    active: Annotated[
+        str | None,
+        typer.Option("--active", help="The FO to handle [default: the demonstrations'; reuse: "
+                     "the SimilarFO, default its first group mate]."),
+    ] = None,
+    passive: Annotated[
+        str | None, typer.Option("--passive", help="Where it goes [default: the demonstrations'].")
+    ] = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to run.")] = 10,
+    seed: Annotated[
+        int, typer.Option("--seed", min=0, help="Simulation: the scenes (placements per episode).")
+    ] = 0,
+    masks: Annotated[
+        str,
+        typer.Option("--masks", help="FSAE masks: segmenter (FOM-SAM3) or oracle (sim truth)."),
+    ] = "segmenter",
+    time_limit: Annotated[
+        float | None,
+        typer.Option("--time-limit", help="Seconds per episode [default: per task, 40-45]."),
+    ] = None,
+    hold: Annotated[
+        int, typer.Option("--hold", min=0, help="Ticks a lost FO keeps its last detection.")
+    ] = 3,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue an earlier rollout of the same settings.")
+    ] = False,
+    paced: Annotated[
+        bool, typer.Option("--paced", help="Simulation: hold the loop to the wall clock.")
+    ] = False,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:N.")] = "cpu",
+    threads: Annotated[
+        int, typer.Option("--threads", min=0, help="CPU threads for torch [default: its own].")
+    ] = 0,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run a trained policy for --episodes episodes: fomtool rollout --policy P --task T ...
+
+    Every 10 Hz tick the segmenter finds the FOs (their memories) in both views, FSAE and the
+    policy give an action, and five linearly interpolated 50 Hz commands go through the
+    driver and its safety caps. --robot sim steps the simulation in simulated time with the
+    setting's scene for each episode (fixed by --seed and the episode number); an episode
+    ends when the task's check holds, or fails at its time limit; the arm then returns to its
+    initial pose. Ctrl-C (SIGINT) or SIGTERM stops the arm, finishes the episode's recording
+    and exits 130 or 143. Writes rollouts/<task>/<policy>/<setting>/ (<policy>-oracle with
+    --masks oracle): episode_NNNNNN.mcap (the demonstration schema plus /policy/chunk,
+    /fo/detections/<camera>, /robot/commands; `fomtool demos info` reads them) and
+    summary.json. `fomtool rollout report` prints Table II from the summaries.
+    """
+    if ctx.invoked_subcommand is not None:
+        if policy or task:
+            raise FomtoolError(f"`rollout {ctx.invoked_subcommand}` takes no --policy/--task")
+        return
+    if not policy or not task:
+        raise FomtoolError("give --policy and --task (or `fomtool rollout report`)")
+    from fomtool.rollout.runner import RolloutOptions, exit_status, run_rollouts
+
+    ws = Workspace.open(workspace)
+    opts = RolloutOptions(policy=policy, task=task, run=run,
+                          robot=robot or ws.settings["robot"]["kind"], setting=setting,
+                          active=active, passive=passive, episodes=episodes, seed=seed,
+                          masks=masks, time_limit_s=time_limit, hold_ticks=hold, resume=resume,
+                          paced=paced, device=device, threads=threads)  # fmt: skip
+    summary, rows = run_rollouts(ws, opts)
+    table = {k: summary.get(k) for k in ("task", "policy", "run", "setting", "masks", "demo_fo",
+                                         "target", "successes", "n", "stopped_by", "wall_s",
+                                         "timing_ms", "command_lag_ms") if k in summary}
+    finish("rollout", summary if json_out else table, json_out, quiet,
+           rows=None if json_out else rows)  # fmt: skip
+    if status := exit_status(summary):  # stopped by SIGINT/SIGTERM, after a clean finish
+        raise typer.Exit(status)
+
+
+rollout_app.callback()(_guarded(_rollout))
 
 
 def main() -> None:
