@@ -1040,7 +1040,6 @@ def train_cmd(
 
 
 rollout_app = typer.Typer(
-    help="Run a trained policy on the (simulated) arm; `rollout report` tabulates the results.",
     rich_markup_mode=None,
     invoke_without_command=True,
 )
@@ -1100,9 +1099,10 @@ def _rollout(
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Run a trained policy for --episodes episodes: fomtool rollout --policy P --task T ...
+    """Run a trained policy on the simulated or real arm; `rollout report` prints Table II.
 
-    Every 10 Hz tick the segmenter finds the FOs (their memories) in both views, FSAE and the
+    fomtool rollout --policy P --task T [options] runs --episodes episodes; fomtool rollout
+    report [--json] tabulates every summary of the workspace. Every 10 Hz tick the segmenter finds the FOs (their memories) in both views, FSAE and the
     policy give an action, and five linearly interpolated 50 Hz commands go through the
     driver and its safety caps. --robot sim steps the simulation in simulated time with the
     setting's scene for each episode (fixed by --seed and the episode number); an episode
@@ -1138,6 +1138,30 @@ def _rollout(
 
 
 rollout_app.callback()(_guarded(_rollout))
+
+
+@command(rollout_app, "report")
+def rollout_report_cmd(
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Table II (task x setting, successes out of n, totals) and the reuse table from every
+    rollouts/<task>/<policy>/<setting>/summary.json; a cell not run shows as a dash."""
+    from fomtool.rollout.report import load_summaries, render, table2, to_json
+
+    ws = Workspace.open(workspace)
+    problems: list[str] = []
+    table = table2(load_summaries(ws.root, problems))
+    table["problems"] = problems + table["problems"]
+    if json_out:
+        sys.stdout.write(to_json(table) + "\n")
+        return
+    for line in table["problems"]:
+        progress.stderr.print(f"warning: {line}", markup=False, highlight=False)
+    if not quiet:
+        for t in render(table):
+            stdout.print(t)
 
 
 def main() -> None:

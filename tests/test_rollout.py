@@ -1,0 +1,285 @@
+"""`fomtool rollout` against the simulated PiPER with tiny trained policies (three 1.5 s
+Collect_Can demonstrations, a random tiny segmenter, random FO memories, 2 training steps):
+short episodes end to end and their recordings, the 50 Hz interpolator, the detection hold,
+reuse, resume, an episode stopped by SIGINT, and bad inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
+
+from fomtool.errors import FomtoolError
+from fomtool.policies.inference import DetectionHold
+from fomtool.policies.train import TrainOptions, train
+from fomtool.robots import recording as R
+from fomtool.rollout.interpolate import COMMANDS_PER_TICK, interpolate
+from fomtool.rollout.runner import CHUNK_TOPIC, COMMANDS_TOPIC, DETECTIONS_TOPIC
+from fomtool.workspace import Workspace
+
+MATE = "red_can_2"  # red_can_1's SimilarFO in the world of seed 0
+TINY = {
+    "dp": {"down_dims": (16, 32, 64), "warmup_steps": 5, "steps": 2, "batch_size": 4},
+    "act": {"dim_model": 32, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
+            "n_vae_encoder_layers": 1, "latent_dim": 8, "steps": 2, "batch_size": 4},
+}  # fmt: skip
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory) -> Path:
+    root = make_policy_ws(tmp_path_factory.mktemp("rollout_ws"))
+    w = Workspace.open(root)
+    from fomtool.seg.sam3 import Segmenter
+
+    seg = Segmenter.from_settings(w.settings["segmenter"])
+    for policy in ("dp", "act"):
+        train(w, TrainOptions(policy, TASK, overrides=TINY[policy]), segmenter=seg)
+    write_memory(w, seg, MATE, 7)
+    return root
+
+
+@pytest.fixture(scope="module")
+def seg(ws):
+    from fomtool.seg.sam3 import Segmenter
+
+    return Segmenter.from_settings(Workspace.open(ws).settings["segmenter"])
+
+
+def rollout(ws, seg, **kw):
+    from fomtool.rollout.runner import RolloutOptions, run_rollouts
+
+    return run_rollouts(Workspace.open(ws), RolloutOptions(task=TASK, **kw), segmenter=seg)
+
+
+def one_line_error(r) -> str:
+    assert r.exit_code == 1, (r.stdout, r.stderr)
+    err = r.stderr.strip()
+    assert err.startswith("fomtool: error: ") and "\n" not in err, err
+    return err
+
+
+def _by_tick(ep: R.Episode, topic: str) -> list[dict]:
+    raw = R.read_mcap(ep.path)
+    return [json.loads(m.data) for m in raw.messages[topic]]
+
+
+# ---------------------------------------------------------------------------------------------
+# The pieces
+
+
+def test_interpolator_gives_five_commands_ending_at_the_target():
+    prev = np.array([0.1, -0.2, 0.3, 0.0, 0.5, -0.1, 0.07])
+    new = np.array([0.2, -0.1, 0.1, 0.3, 0.5, 0.4, 0.0])
+    c = interpolate(prev, new)
+    assert COMMANDS_PER_TICK == 5 and c.shape == (5, 7)
+    assert np.array_equal(c[-1], new)  # exactly the target
+    np.testing.assert_allclose(c[0], prev + (new - prev) / 5)
+    np.testing.assert_allclose(np.diff(c, axis=0), np.tile((new - prev) / 5, (4, 1)), atol=1e-12)
+    held = interpolate(new, new)
+    assert np.array_equal(held, np.tile(new, (5, 1)))
+    with pytest.raises(FomtoolError, match="NaN"):
+        interpolate(prev, np.full(7, np.nan))
+    with pytest.raises(FomtoolError, match="one size"):
+        interpolate(prev, new[:6])
+
+
+def _det(x: int) -> types.SimpleNamespace:
+    mask = np.zeros((20, 20), bool)
+    mask[5:10, x : x + 4] = True
+    return types.SimpleNamespace(mask=mask, box_xyxy=(x, 5, x + 4, 10), score=0.9)
+
+
+def test_detection_hold_keeps_a_lost_fo_for_a_few_ticks_then_relocalises():
+    hold = DetectionHold(ticks=2)
+    first = _det(2)
+    assert hold.update("static", "can", first) is first
+    seen = hold.seen[("static", "can")]
+    assert seen.state == "fresh" and seen.box_xyxy == (0.1, 0.25, 0.3, 0.5) and seen.outline
+    assert hold.update("static", "can", None) is first  # held, ages 1 and 2
+    assert hold.update("static", "can", None) is first
+    assert hold.seen[("static", "can")].state == "held" and hold.seen[("static", "can")].age == 2
+    assert hold.update("static", "can", None) is None  # lost after 2 ticks
+    assert hold.seen[("static", "can")].state == "lost"
+    assert hold.update("wrist", "can", None) is None  # never seen there: nothing to hold
+    again = _det(12)
+    assert hold.update("static", "can", again) is again  # found anywhere: re-localised
+    assert hold.counts["relocalised"] == 1 and hold.counts["held"] == 2
+    assert DetectionHold(ticks=0).update("static", "can", None) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts in simulation
+
+
+def test_dp_rollout_runs_an_episode_and_records_it(ws, seg, cli):
+    summary, rows = rollout(ws, seg, policy="dp", episodes=1, time_limit_s=1.0)
+    folder = Workspace.open(ws).rollout_dir(TASK, "dp", "demo")
+    on_disk = json.loads((folder / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    for key in ("task", "policy", "run", "setting", "masks", "demo_fo", "target", "seed",
+                "episodes", "successes", "n"):  # fmt: skip
+        assert key in on_disk, key
+    assert (on_disk["demo_fo"], on_disk["target"], on_disk["n"]) == (ACTIVE, ACTIVE, 1)
+    row = on_disk["episodes"][0]
+    assert row["index"] == 0 and row["ticks"] == 10 and row["reason"] == "timeout"
+    assert row["success"] is False and row["seconds"] == pytest.approx(1.0)
+
+    ep = R.read_episode(folder / "episode_000000.mcap")
+    assert ep.complete and len(ep) == 10 and ep.meta["active"] == ACTIVE
+    assert ep.meta["end_reason"] == "time_limit" and ep.meta["homed"] is True
+    for topic in (CHUNK_TOPIC, COMMANDS_TOPIC, DETECTIONS_TOPIC.format("static"),
+                  DETECTIONS_TOPIC.format("wrist")):  # fmt: skip
+        assert ep.topic_counts[topic] == 10, topic
+    chunks = _by_tick(ep, CHUNK_TOPIC)
+    # DP plans 16 actions at tick 0 and executes them one per tick: no new plan in 10 ticks
+    assert chunks[0]["replanned"] and len(chunks[0]["actions"]) == 16
+    assert not any(c["replanned"] for c in chunks[1:])
+    actions = _by_tick(ep, R.ACTION_TOPIC)
+    for tick, cmds in enumerate(_by_tick(ep, COMMANDS_TOPIC)):
+        assert len(cmds["commands"]) == 5
+        np.testing.assert_allclose(cmds["commands"][-1]["target"][:6],
+                                   actions[tick]["joints_rad"], atol=2e-6)  # fmt: skip
+        np.testing.assert_allclose(chunks[0]["actions"][tick][:6], actions[tick]["joints_rad"],
+                                   atol=2e-5)  # fmt: skip
+        times = [c["t_s"] for c in cmds["commands"]]
+        np.testing.assert_allclose(times, tick * 0.1 + np.arange(5) * 0.02, atol=1e-9)
+    # the driver's cap: no command sent more than 0.05 rad from the joints measured before it
+    joints = ep.joints
+    sent = np.array([c["sent_joints_rad"] for t in _by_tick(ep, COMMANDS_TOPIC)
+                     for c in t["commands"]])  # fmt: skip
+    assert np.abs(sent[::5] - joints).max() <= 0.05 + 1e-6
+    dets = _by_tick(ep, DETECTIONS_TOPIC.format("static"))
+    assert {d["role"] for d in dets[0]["fos"]} == {"active", "passive"}
+    assert {d["fo"] for d in dets[0]["fos"]} == {ACTIVE, PASSIVE}
+    assert all(d["state"] in ("fresh", "held", "lost") for t in dets for d in t["fos"])
+
+    r = cli("demos", "info", str(folder), "-w", ws, "--json")
+    assert r.exit_code == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["complete"] == 1 and info["topics"][CHUNK_TOPIC] == 10
+    assert info["items"][0]["setting"] == "demo" and info["items"][0]["active"] == ACTIVE
+
+
+def test_act_oracle_similar_via_the_cli(ws, cli):
+    r = cli("rollout", "--policy", "act", "--task", TASK, "--setting", "similar", "--masks",
+            "oracle", "--episodes", "1", "--time-limit", "0.5", "-w", ws, "--json")  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["masks"] == "oracle" and out["n"] == 1 and "timing_ms" in out
+    folder = Workspace.open(ws).rollout_dir(TASK, "act-oracle", "similar")
+    assert (folder / "summary.json").is_file()
+    ep = R.read_episode(folder / "episode_000000.mcap")
+    assert ep.complete and len(ep) == 5
+    assert ep.meta["scenario"]["confusers"] == [MATE]  # the SimilarFO beside the target
+    chunks = _by_tick(ep, CHUNK_TOPIC)
+    assert all(c["replanned"] and len(c["actions"]) == 30 for c in chunks)  # ACT: every tick
+    dets = [d for t in _by_tick(ep, DETECTIONS_TOPIC.format("static")) for d in t["fos"]]
+    assert {d["state"] for d in dets} <= {"oracle", "lost"} and any(
+        d["state"] == "oracle" and d["box_xyxy"] for d in dets)  # fmt: skip
+    report = cli("rollout", "report", "-w", ws, "--json")
+    assert report.exit_code == 0, report.stderr
+    rows = {row["policy"]: row for row in json.loads(report.stdout)["rows"]}
+    assert rows["act-oracle"]["cells"][f"{TASK}/similar"]["text"] == "0/1"
+
+
+def test_reuse_swaps_in_the_similar_fos_memory(ws, seg, cli):
+    summary, _ = rollout(ws, seg, policy="dp", setting="reuse", episodes=1, time_limit_s=0.3)
+    assert (summary["demo_fo"], summary["target"]) == (ACTIVE, MATE)
+    folder = Workspace.open(ws).rollout_dir(TASK, "dp", "reuse")
+    ep = R.read_episode(folder / "episode_000000.mcap")
+    assert ep.meta["active"] == MATE and ep.meta["scenario"]["confusers"] == [ACTIVE]
+    dets = _by_tick(ep, DETECTIONS_TOPIC.format("static"))
+    assert {d["fo"] for d in dets[0]["fos"]} == {MATE, PASSIVE}
+    # a scene-level baseline cannot be told which FO: refused before anything loads
+    err = one_line_error(cli("rollout", "--policy", "dp-scene", "--task", TASK, "--setting",
+                             "reuse", "-w", ws))  # fmt: skip
+    assert "cannot be told which FO" in err
+
+
+def test_an_earlier_rollout_is_continued_only_with_resume(ws, seg, cli):
+    args = ("rollout", "--policy", "dp", "--task", TASK, "--setting", "distractors",
+            "--time-limit", "0.2", "-w", ws, "--json")  # fmt: skip
+    r = cli(*args, "--episodes", "1")
+    assert r.exit_code == 0, r.stderr
+    assert "--resume" in one_line_error(cli(*args, "--episodes", "2"))
+    assert "seed differ" in one_line_error(cli(*args, "--episodes", "2", "--resume",
+                                               "--seed", "4"))  # fmt: skip
+    r = cli(*args, "--episodes", "2", "--resume")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert [e["index"] for e in out["episodes"]] == [0, 1] and out["n"] == 2
+    assert len(R.episode_paths(Workspace.open(ws).rollout_dir(TASK, "dp", "distractors"))) == 2
+
+
+def test_bad_inputs_give_one_line(ws, seg, cli):
+    from fomtool.memory import bank
+    from fomtool.seg.config import tiny_segmenter
+
+    base = ("rollout", "--task", TASK, "--episodes", "1", "--time-limit", "0.2", "-w", ws)
+    assert "no trained run" in one_line_error(cli(*base, "--policy", "act-scene"))
+    assert "no trained run" in one_line_error(cli(*base, "--policy", "dp", "--run", "nope"))
+    assert "unknown setting" in one_line_error(cli(*base, "--policy", "dp", "--setting", "x"))
+    err = one_line_error(cli(*base, "--policy", "dp", "--active", "pink_cup_1"))
+    assert "needs a can" in err and "pink_cup_1" in err
+    assert "not a SimilarFO" in one_line_error(cli(*base, "--policy", "dp", "--setting", "reuse",
+                                                   "--active", "black_can_1"))  # fmt: skip
+    assert "--robot sim" in one_line_error(cli(*base, "--policy", "dp-scene", "--masks",
+                                               "oracle"))  # fmt: skip
+    # a memory learned on another backbone
+    path = bank.memory_path(Workspace.open(ws), PASSIVE)
+    good = path.read_bytes()
+    try:
+        write_memory(Workspace.open(ws), tiny_segmenter(3), PASSIVE, 1)
+        err = one_line_error(cli(*base, "--policy", "dp", "--setting", "similar"))
+        assert "learned on backbone" in err and PASSIVE in err
+    finally:
+        path.write_bytes(good)
+    assert not Workspace.open(ws).rollout_dir(TASK, "dp", "similar").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# Ctrl-C
+
+
+def test_sigint_stops_the_arm_and_leaves_a_readable_episode(ws):
+    folder = Workspace.open(ws).rollout_dir(TASK, "act", "demo")
+    partial = folder / "episode_000000.mcap.partial"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fomtool.cli", "rollout", "--policy", "act", "--task", TASK,
+         "--episodes", "3", "--time-limit", "60", "--threads", "1", "-w", str(ws), "--json"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )  # fmt: skip
+    end = time.monotonic() + 120
+    while True:  # the first chunk is flushed after 10 ticks
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < end, "the rollout never flushed its first ticks"
+        try:
+            if partial.exists() and len(R.read_episode(partial)) >= 10:
+                break
+        except FomtoolError:  # the file is just being written
+            pass
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err.decode()
+    summary = json.loads(out)
+    assert summary["stopped_by"] == "signal SIGINT" and summary["n"] == 0
+    ep = R.read_episode(folder / "episode_000000.mcap")
+    assert ep.complete and len(ep) >= 10 and ep.meta["end_reason"] == "signal SIGINT"
+    # the arm was held where it stood: still half a second later
+    assert ep.meta["stopped"] is True and ep.meta["max_joint_speed_rad_s"] < 0.01
+    assert not partial.exists() and "homed" not in ep.meta
+    on_disk = json.loads((folder / "summary.json").read_text())
+    assert on_disk["stopped_by"] == "signal SIGINT" and on_disk["episodes"] == []
