@@ -1102,16 +1102,17 @@ def _rollout(
     """Run a trained policy on the simulated or real arm; `rollout report` prints Table II.
 
     fomtool rollout --policy P --task T [options] runs --episodes episodes; fomtool rollout
-    report [--json] tabulates every summary of the workspace. Every 10 Hz tick the segmenter finds the FOs (their memories) in both views, FSAE and the
-    policy give an action, and five linearly interpolated 50 Hz commands go through the
-    driver and its safety caps. --robot sim steps the simulation in simulated time with the
-    setting's scene for each episode (fixed by --seed and the episode number); an episode
-    ends when the task's check holds, or fails at its time limit; the arm then returns to its
-    initial pose. Ctrl-C (SIGINT) or SIGTERM stops the arm, finishes the episode's recording
-    and exits 130 or 143. Writes rollouts/<task>/<policy>/<setting>/ (<policy>-oracle with
-    --masks oracle): episode_NNNNNN.mcap (the demonstration schema plus /policy/chunk,
+    report [--json] tabulates every summary of the workspace. Every 10 Hz tick the segmenter
+    finds the FOs (their memories) in both views, FSAE and the policy give an action, and
+    five linearly interpolated 50 Hz commands go through the driver and its safety caps.
+    --robot sim steps the simulation in simulated time with the setting's scene for each
+    episode (fixed by --seed and the episode number); an episode ends when the task's check
+    holds, or fails at its time limit; the arm then returns to its initial pose. Ctrl-C
+    (SIGINT) or SIGTERM stops the arm, finishes the episode's recording and exits 130 or
+    143. Writes rollouts/<task>/<policy>/<setting>/ (<policy>-oracle with --masks oracle):
+    episode_NNNNNN.mcap (the demonstration schema plus /policy/chunk,
     /fo/detections/<camera>, /robot/commands; `fomtool demos info` reads them) and
-    summary.json. `fomtool rollout report` prints Table II from the summaries.
+    summary.json, rewritten after every episode (--resume continues it).
     """
     if ctx.invoked_subcommand is not None:
         if policy or task:

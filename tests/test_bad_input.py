@@ -140,6 +140,7 @@ def _unreadable_memory(ws: Path, d: Path) -> list[str]:
 LOC = ["locate", str(FIXTURES / "backgrounds/0000.jpg")]
 REG = ["register", "--fo", "red_can_a", "--epochs", "1", "--present", "2", "--absent", "1",
        "--val-present", "1", "--val-absent", "1"]  # fmt: skip
+ROLL = ["rollout", "--policy", "dp", "--task", "Collect_Can", "--episodes", "1"]
 CASES = [
     # 1. OS errors: one line naming the path and the cause
     Case("init-under-a-file", None, lambda ws, d: ["init", str(d / "FILE/ws")], "a file"),
@@ -248,6 +249,15 @@ CASES = [
     Case("record-demo-world-without-arm", "sim_no_arm",
          lambda ws, d: ["record-demo", "--task", "Collect_Can", "--active", "red_can_1",
                         "--passive", "basket", "-w", str(ws)], "has no arm"),
+    # 16. rollout (the cases that need a trained run are in tests/test_rollout.py)
+    Case("rollout-no-world", "blank", lambda ws, d: [*ROLL, "-w", str(ws)], "no simulated world"),
+    Case("rollout-no-trained-run", "sim", lambda ws, d: [*ROLL, "-w", str(ws)], "no trained run"),
+    Case("rollout-wrong-category", "sim",
+         lambda ws, d: [*ROLL, "--active", "pink_cup_1", "-w", str(ws)], "needs a can"),
+    Case("rollout-unknown-setting", "sim",
+         lambda ws, d: [*ROLL, "--setting", "crowded", "-w", str(ws)], "unknown setting"),
+    Case("rollout-unknown-fo", "sim",
+         lambda ws, d: [*ROLL, "--passive", "bucket", "-w", str(ws)], "not in the simulated world"),
 ]
 
 
