@@ -56,6 +56,14 @@ demo: $(VENV)/.installed
 	# FSAE from the simulator's masks (--masks oracle: the demo registers no memory of red_can_1)
 	$(FOMTOOL) train -w $(DEMO) --policy dp --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
 	$(FOMTOOL) train -w $(DEMO) --policy act --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
+	# rollout (fomtool/rollout/): the two policies drive the simulated PiPER, two episodes each,
+	# dp with the can alone (setting demo), act with its look-alike beside it (similar); FSAE
+	# from the simulator's masks as trained; episodes cut at 8 s (a run of the loop: 60 training
+	# steps make no policy that succeeds); then the episodes checked and Table II
+	$(FOMTOOL) rollout -w $(DEMO) --policy dp --task Collect_Can --setting demo --masks oracle --episodes 2 --time-limit 8 --threads 1
+	$(FOMTOOL) rollout -w $(DEMO) --policy act --task Collect_Can --setting similar --masks oracle --episodes 2 --time-limit 8 --threads 1
+	$(FOMTOOL) demos validate -w $(DEMO) $(DEMO)/rollouts/Collect_Can/act-oracle/similar
+	$(FOMTOOL) rollout report -w $(DEMO)
 
 # --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
 # The shipped checkpoint (the first generation, a ViT from scratch at 168 px), three runs (each
