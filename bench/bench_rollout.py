@@ -105,16 +105,19 @@ def bench_paced(ws: Workspace, seg: object, seconds: float, threads: int) -> Non
                                                   time_limit_s=seconds, paced=True,
                                                   threads=threads), segmenter=seg)  # fmt: skip
         folder = ws.rollout_dir(TASK, policy, "similar")
-        cmds = [c for t in _topic(folder / rows[0]["file"], COMMANDS_TOPIC) for c in t["commands"]]
-        lag = np.array([c["lag_s"] for c in cmds]) * 1000
-        actual = np.array([c["t_s"] for c in cmds]) + lag / 1000
-        gaps = np.diff(actual) * 1000
-        print(f"50 Hz commands, {policy:3s} paced by the wall clock ({len(cmds)} commands): "
-              f"lateness mean {lag.mean():.1f}, p95 {np.percentile(lag, 95):.1f}, "
-              f"max {lag.max():.1f} ms; "
-              f"interval mean {gaps.mean():.1f} ms (20 nominal), std {gaps.std():.1f} ms, max "
-              f"{gaps.max():.1f} ms; {rows[0]['overruns']} of {rows[0]['ticks']} ticks overran "
-              f"(> 20 ms late)")  # fmt: skip
+        ticks = _topic(folder / rows[0]["file"], COMMANDS_TOPIC)
+        lag = np.array([c["lag_s"] for t in ticks for c in t["commands"]]) * 1000
+        # within a tick the commands are due 20 ms apart: the stream's own jitter
+        gaps = np.concatenate([np.diff([c["slot_s"] + c["lag_s"] for c in t["commands"]])
+                               for t in ticks]) * 1000  # fmt: skip
+        starts = np.array([t["commands"][0]["slot_s"] for t in ticks])
+        print(f"50 Hz commands, {policy:3s} paced by the wall clock ({lag.size} commands in "
+              f"{len(ticks)} ticks): lateness mean {lag.mean():.2f}, p95 "
+              f"{np.percentile(lag, 95):.2f}, max {lag.max():.2f} ms; interval "
+              f"{gaps.mean():.2f} ms mean (20 nominal), std {gaps.std():.2f} ms, "
+              f"{gaps.min():.2f}-{gaps.max():.2f} ms; ticks: {rows[0]['overruns']} overran "
+              f"(> 20 ms late), {rows[0]['skipped_ticks']} skipped (a period behind), so the "
+              f"policy acted every {np.diff(starts).mean() * 1000:.0f} ms on average")  # fmt: skip
 
 
 def main() -> None:

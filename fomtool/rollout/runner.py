@@ -256,9 +256,12 @@ class SimArm:
     def wall_now(self) -> float:
         return self.wall.now()
 
-    def wait_until(self, t: float) -> None:
+    def wait_until(self, t: float, wall: float | None = None) -> None:
+        """Simulate up to episode time t; paced, first wait for wall-clock second `wall`
+        (default t) of the episode. The simulation stands still in between: paced runs
+        measure whether the loop keeps its wall-clock slots, not a world moving meanwhile."""
         if self.paced:
-            self.wall.wait_until(t)
+            self.wall.wait_until(t if wall is None else wall)
         self.lab.advance_to(self.t0 + t)
         self._sync()
 
@@ -357,8 +360,8 @@ class PiperArm:
 
     wall_now = now
 
-    def wait_until(self, t: float) -> None:
-        self.wall.wait_until(t)
+    def wait_until(self, t: float, wall: float | None = None) -> None:
+        self.wall.wait_until(t if wall is None else wall)
 
     def log_ns(self, t: float) -> int:
         return self.wall.log_ns(t)
@@ -472,6 +475,8 @@ def output_dir(ws: Workspace, task: str, policy: str, masks: str, setting: str) 
 class EpisodeResult:
     ticks: int = 0
     overruns: int = 0
+    skipped: int = 0  # paced: ticks skipped after the loop fell a period behind
+    span_ticks: int = 0  # the last tick's index + 1: the episode's length in ticks
     can_frames: int = 0
     end_reason: str = ""
     stop: bool = False
@@ -524,10 +529,18 @@ def run_episode(
     flushed, since_ok, timed_out = 0, None, False
     flush_ticks = max(1, round(FLUSH_EVERY_S * RATE_HZ))
     k = 0
-    for k in range(max_ticks):
+    while True:
+        if k >= max_ticks:
+            out.end_reason, timed_out = "time_limit", True
+            break
         scheduled = k * PERIOD_S
         arm.wait_until(scheduled)
         lag = (arm.wall_now() if arm.paced else arm.now()) - scheduled
+        if arm.paced and lag >= PERIOD_S:  # fell behind: skip the ticks missed, as record-demo
+            skip = int(lag // PERIOD_S)
+            out.skipped += skip
+            k += skip
+            continue
         overrun = arm.paced and lag > OVERRUN_S
         out.overruns += int(overrun)
         state = arm.observe()
@@ -544,14 +557,20 @@ def run_episode(
             out.timing.setdefault(key, []).append(policy.timings.get(f"{key}_s", 0.0))
         out.timing.setdefault("step", []).append(step_s)
         commands = []
+        # paced: the five commands' wall-clock slots start when the action is ready (a late
+        # tick shifts them rather than bursting them out), so their lateness is the 50 Hz
+        # stream's own jitter; on the timeline they stay 20 ms apart from the tick
+        start = max(scheduled, arm.wall_now()) if arm.paced else scheduled
         for j, c in enumerate(interpolate(prev, action, COMMANDS_PER_TICK)):
             t_cmd = scheduled + j * COMMAND_PERIOD_S
-            arm.wait_until(t_cmd)
-            c_lag = arm.wall_now() - t_cmd if arm.paced else 0.0
+            slot = start + j * COMMAND_PERIOD_S
+            arm.wait_until(t_cmd, slot)
+            c_lag = arm.wall_now() - slot if arm.paced else 0.0
             q_sent, g_sent = arm.command(c)
             if arm.paced:
                 out.command_lags.append(c_lag)
-            commands.append({"t_s": round(t_cmd, 4), "lag_s": round(c_lag, 6),
+            commands.append({"t_s": round(t_cmd, 4), "slot_s": round(slot, 6),
+                             "lag_s": round(c_lag, 6),
                              "target": np.round(c, 6).tolist(),
                              "sent_joints_rad": np.round(q_sent, 6).tolist(),
                              "sent_gripper_m": round(float(g_sent), 6)})  # fmt: skip
@@ -581,6 +600,7 @@ def run_episode(
                                     "wall_s": round(time.monotonic() - wall0, 4)},
                     t_log, t_log)  # fmt: skip
         out.ticks += 1
+        out.span_ticks = k + 1
         if out.ticks - flushed >= flush_ticks:  # a chunk per second: what a crash can lose
             writer.flush()
             flushed = out.ticks
@@ -595,8 +615,7 @@ def run_episode(
             if since_ok is not None and arm.now() - since_ok >= SUCCESS_HOLD_S - 1e-9:
                 out.end_reason = "success"
                 break
-    else:
-        out.end_reason, timed_out = "time_limit", True
+        k += 1
     if out.stop:
         out.end = {"outcome": {"success": False, "reason": out.end_reason}, **arm.stop()}
         return out
@@ -835,7 +854,8 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
     result = res.end["outcome"]
     end = {
         "complete": True, "end_reason": res.end_reason, "ticks": res.ticks,
-        "duration_s": round(res.ticks * PERIOD_S, 3), "overruns": res.overruns,
+        "duration_s": round(res.span_ticks * PERIOD_S, 3), "overruns": res.overruns,
+        "skipped_ticks": res.skipped,
         "can_frames": res.can_frames, "wall_s": round(time.monotonic() - wall0, 3),
         "finished": now_iso(), "success": result["success"], "reason": result["reason"],
         "outcome": result, "detections": detections,
@@ -844,7 +864,8 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
     final = writer.finish(end)
     row = {"index": index, "success": bool(result["success"]), "reason": result["reason"],
            "seconds": end["duration_s"], "ticks": res.ticks, "file": final.name,
-           "overruns": res.overruns, "wall_s": end["wall_s"]}  # fmt: skip
+           "overruns": res.overruns, "skipped_ticks": res.skipped,
+           "wall_s": end["wall_s"]}  # fmt: skip
     if result["success"] is None:
         row["success"] = False
         row["reason"] = result["reason"]
