@@ -223,8 +223,10 @@ class Policy:
                 if not self.phrases:
                     raise FomtoolError("set the FOs first (Policy.set_fos): dp-s2 prompts their "
                                        "category phrases")  # fmt: skip
+                t0 = time.perf_counter()
                 obs["s2mask"] = s2_masks(self.seg, frames, self.phrases, self.threshold,
                                          self.config.scene_size)  # fmt: skip
+                self.timings["segment_s"] = time.perf_counter() - t0
         return {k: v.to(self.device) for k, v in obs.items()}
 
     @torch.no_grad()

@@ -737,7 +737,7 @@ def run_rollouts(
     folder = output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting)
     check_writable(folder, "rollouts folder")
     summary = _start_summary(folder, opts, run_dir, (demo_fo, target, passive),
-                             p["time_limit_s"])
+                             p["time_limit_s"], opts.masks if p["vision"] == "fsae" else None)
     done = {e["index"] for e in summary["episodes"]}
     arm = arm or (SimArm(ws, opts.paced) if opts.robot == "sim" else PiperArm(ws, keys))
     arm.segmented = oracle
@@ -780,11 +780,13 @@ def run_rollouts(
 
 
 def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
-                   fos: tuple[str, str, str], limit: float) -> dict[str, Any]:  # fmt: skip
-    """A fresh summary, or (--resume) the earlier one, whose settings must match."""
+                   fos: tuple[str, str, str], limit: float, masks: str | None
+                   ) -> dict[str, Any]:  # fmt: skip
+    """A fresh summary, or (--resume) the earlier one, whose settings must match. `masks`:
+    where FSAE's masks come from (None: a policy without FSAE), as train's summary says."""
     demo_fo, target, passive = fos
     base = {"task": opts.task, "policy": opts.policy, "run": run_dir.name,
-            "setting": opts.setting, "masks": opts.masks, "demo_fo": demo_fo,
+            "setting": opts.setting, "masks": masks, "demo_fo": demo_fo,
             "target": target, "passive": passive, "seed": opts.seed, "robot": opts.robot,
             "time_limit_s": limit, "hold_ticks": opts.hold_ticks}  # fmt: skip
     path = folder / "summary.json"
@@ -825,7 +827,7 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
     meta = {
         "task": opts.task, "active": target, "passive": passive, "setting": opts.setting,
         "demo_fo": summary["demo_fo"], "policy": opts.policy, "run": summary["run"],
-        "masks": opts.masks, "robot": arm.robot, "camera_names": list(arm.cameras),
+        "masks": summary["masks"], "robot": arm.robot, "camera_names": list(arm.cameras),
         "cameras": {n: c.info for n, c in arm.cameras.items()}, "rate_hz": RATE_HZ,
         "command_hz": COMMAND_HZ, "seed": opts.seed, "episode": index,
         "time_limit_s": limit, "hold_ticks": opts.hold_ticks, "paced": arm.paced,
