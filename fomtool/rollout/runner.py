@@ -13,7 +13,10 @@ differs is the clock:
 - `--robot sim`: simulated time. Each command steps the simulation 20 ms (physics, the
   follower's 200 Hz feedback) and waits until the driver has received every frame, so the
   recording's timeline is simulated time and the policy's thinking takes none of it. With
-  `--paced` the loop is also held to the wall clock, as on a real arm (overruns counted).
+  `--paced` the loop is also held to the wall clock, as on a real arm: ticks that start late
+  are overruns, a tick a whole period late is skipped, and each tick's commands keep 20 ms
+  wall-clock slots from the moment its action is ready (the simulation stands still in
+  between, so this measures the loop, not a world moving on).
 - `--robot piper`: the wall clock (`record.WallClock`); a tick or command that starts late is
   counted as an overrun and the lateness of the 50 Hz commands is reported.
 
