@@ -1131,7 +1131,8 @@ def _rollout(
     summary, rows = run_rollouts(ws, opts)
     table = {k: summary.get(k) for k in ("task", "policy", "run", "setting", "masks", "demo_fo",
                                          "target", "successes", "n", "stopped_by", "wall_s",
-                                         "timing_ms", "command_lag_ms") if k in summary}
+                                         "overruns", "skipped_ticks", "timing_ms",
+                                         "command_lag_ms") if k in summary}  # fmt: skip
     finish("rollout", summary if json_out else table, json_out, quiet,
            rows=None if json_out else rows)  # fmt: skip
     if status := exit_status(summary):  # stopped by SIGINT/SIGTERM, after a clean finish

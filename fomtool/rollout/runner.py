@@ -818,6 +818,8 @@ def _totals(summary: dict[str, Any]) -> None:
     eps = summary["episodes"]
     summary["successes"] = sum(1 for e in eps if e["success"])
     summary["n"] = len(eps)
+    summary["overruns"] = sum(e.get("overruns", 0) for e in eps)  # paced / real arm only
+    summary["skipped_ticks"] = sum(e.get("skipped_ticks", 0) for e in eps)
 
 
 def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, index: int,
