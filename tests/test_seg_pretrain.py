@@ -338,3 +338,43 @@ def test_a_first_generation_checkpoint_warm_starts_the_fused_tower_as_itself(tmp
     out_b = first.forward(b, tokens, valid)
     assert torch.allclose(out_a.presence, out_b.presence, atol=1e-5)
     assert all(float(c.weight.abs().sum()) == 0 for c in fused.tower.fuse)
+
+
+def test_instance_contrast_on_cached_maps_reads_only_the_levels_asked_for(tmp_path):
+    """With cached frozen maps the contrast batch is maps too, and `instance_levels` (2 = x1,
+    what SAM3's decoder reads) sends its gradient into that level's fusion alone."""
+    import numpy as np
+
+    per_world = 3
+    r = pretrain.Recipe(init_from=None, image_size=28, scenes_per_world=per_world,
+                        instance_scenes=3, instance_weight=1.0, instance_levels=(2,))  # fmt: skip
+    size = pretrain.render_size(r)
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (per_world, size, size, 3), dtype=np.uint8)
+    ids = np.zeros((per_world, size, size), np.uint8)
+    ids[:, 4:30, 4:30], ids[:, 34:60, 34:60] = 1, 2
+    inst = [[{"fo_id": "red_can_1", "category": "can", "colour": "red", "phrase": "red can"},
+             {"fo_id": "red_can_2", "category": "can", "colour": "red", "phrase": "red can"}]
+            ] * per_world  # fmt: skip
+    shard = tmp_path / "train_0000.npz"
+    np.savez(shard, images=images, ids=ids, instances=np.array(json.dumps(inst)))
+    seg = pretrain.build_segmenter(r)
+    for conv in seg.tower.fuse:  # away from the zero start, so every level's gradient can flow
+        torch.nn.init.normal_(conv.weight, std=0.05)
+    data = pretrain.SceneSet.load([shard], pretrain.map_cache(seg, [shard]))
+    inst_batch = pretrain.instance_batch(data, seg, np.random.default_rng(1), r)
+    assert isinstance(inst_batch[0], tuple) and inst_batch[0][0].shape[0] == per_world
+    assert len(inst_batch[3]) == 2 * per_world
+    seg.model.train().requires_grad_(True)
+    for m in seg.tower.frozen():
+        m.requires_grad_(False)
+    seg.model.zero_grad()
+    z = pretrain.vision_of(seg, inst_batch[0]).mask_pooled(inst_batch[1], inst_batch[2])
+    d = z.shape[1] // 3
+    pretrain.instance_loss(z[:, 2 * d :], inst_batch[3], r.instance_temperature).backward()
+    assert seg.tower.fuse[2].weight.grad.abs().sum() > 0
+    assert seg.tower.fuse[0].weight.grad is None or seg.tower.fuse[0].weight.grad.abs().sum() == 0
+    batch = pretrain.make_batch(data, seg, np.random.default_rng(2), r)
+    seg.model.zero_grad()
+    logs = pretrain.train_step(seg, batch, r, inst_batch)
+    assert logs["instance"] > 0

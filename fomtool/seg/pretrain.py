@@ -85,6 +85,9 @@ class Recipe:
     instance_weight: float = 0.0
     instance_scenes: int = 8
     instance_temperature: float = 0.1
+    # which pooled levels the contrast reads (0 x4, 1 x2, 2 x1): SAM3's fusion encoder and
+    # DETR decoder, so presence and the query scores, read only x1
+    instance_levels: tuple[int, ...] = (0, 1, 2)
     # optimisation
     minutes: float = 60.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
@@ -499,15 +502,19 @@ def augment(
 def instance_batch(
     data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe
 ) -> tuple[torch.Tensor, torch.Tensor, list[int], list[str]]:
-    """Up to `instance_scenes` augmented scenes of one random world, and every instance's
-    mask, scene and object id: the same object recurs across scenes, its mates beside it."""
+    """Up to `instance_scenes` augmented scenes of one random world (pixels, or with cached
+    maps those maps, unflipped), and every instance's mask, scene and object id: the same
+    object recurs across scenes, its mates beside it."""
     worlds = len(data) // r.scenes_per_world
     first = int(rng.integers(worlds)) * r.scenes_per_world
     picked = rng.permutation(r.scenes_per_world)[: r.instance_scenes]
     images, masks, scene_of, labels = [], [], [], []
     for j, i in enumerate(first + picked):
-        im, ids = augment(data.images[i], data.ids[i], rng)
-        images.append(im)
+        if data.maps is None:
+            im, ids = augment(data.images[i], data.ids[i], rng)
+            images.append(im)
+        else:
+            ids = data.ids[i]
         for k, o in enumerate(data.instances[i], start=1):
             m = ids == k
             if m.sum() >= MIN_PIXELS:
@@ -515,6 +522,13 @@ def instance_batch(
                 scene_of.append(j)
                 labels.append(o["fo_id"])
     stacked = torch.from_numpy(np.stack(masks)) if masks else torch.zeros(0, *ids.shape, dtype=bool)
+    if data.maps is not None:
+        scenes = list(first + picked)
+        maps = tuple(
+            torch.from_numpy(np.stack([level[i] for i in scenes]).astype(np.float32)).to(seg.device)
+            for level in data.maps
+        )
+        return maps, stacked, scene_of, labels
     return seg.preprocess(images), stacked, scene_of, labels
 
 
@@ -560,7 +574,9 @@ def train_step(
         contrast = instances is not None and len(instances[3]) >= 2
         if contrast:
             inst_pixels, masks, inst_scene, labels = instances
-            z = seg.vision(inst_pixels).mask_pooled(masks, inst_scene)
+            pooled = vision_of(seg, inst_pixels).mask_pooled(masks, inst_scene)
+            d = pooled.shape[1] // 3
+            z = torch.cat([pooled[:, k * d : (k + 1) * d] for k in r.instance_levels], 1)
     terms = sam3_loss(out, targets, r.weights)
     loss = terms["loss"]
     for layer in layer_outputs(out):
@@ -684,7 +700,8 @@ def train(
 
 PHASE_KEYS = (
     "absent_frac", "colour_near_miss", "category_only_frac", "pattern_frac", "pattern_near_miss",
-    "instance_weight", "instance_scenes", "instance_temperature", "weights", "lr",
+    "instance_weight", "instance_scenes", "instance_temperature", "instance_levels", "weights",
+    "lr",
 )  # fmt: skip
 
 
@@ -1099,6 +1116,8 @@ def recipe_from_args(a: argparse.Namespace) -> Recipe:
                   "pattern_near_miss", "instance_weight")  # fmt: skip
         if getattr(a, k) is not None
     }
+    if getattr(a, "instance_levels", None):
+        given["instance_levels"] = tuple(int(k) for k in a.instance_levels.split(","))
     return dataclasses.replace(
         base,
         init_from=str(a.init_from) if a.init_from else base.init_from,
@@ -1133,6 +1152,8 @@ def main(argv: list[str] | None = None) -> None:
     ):  # fmt: skip
         flag = "--" + name.replace("_", "-")
         ap.add_argument(flag, type=float, default=None, help=f"{text} [default: the recipe's]")
+    ap.add_argument("--instance-levels", default=None,
+                    help="pooled levels the instance contrast reads, e.g. 2 (x1) [0,1,2]")
     ap.add_argument(
         "--class-loss", choices=("bce", "focal"), default="bce",
         help="query-score loss: the official weighted BCE, or focal (the first runs)",
