@@ -976,9 +976,8 @@ def model_card(info: dict, curve_path: Path, dest: Path) -> str:
         lines += [
             f"**Below the quality bar** on {', '.join(below)}: the best checkpoint of the "
             "budget is shipped with its measured curve (the thresholds below give what a lower "
-            "acceptance would find). Loss and held-out metrics were still improving at the "
-            "end; more training is the first lever: `python -m fomtool.seg.pretrain --run "
-            "runs/more --init-from fomtool/seg/builtin --minutes M`.",
+            "acceptance would find). More training is the first lever to try: `python -m "
+            "fomtool.seg.pretrain --run runs/more --init-from fomtool/seg/builtin --minutes M`.",
             "",
         ]
     for t, sm in info.get("sweep", {}).items():
