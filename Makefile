@@ -7,7 +7,7 @@ DEMO ?= demo-ws
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint man bench clean-demo pretrain pretrain-gen1 pretrain-cnn-only
+.PHONY: demo test lint man bench reproduce clean-demo pretrain pretrain-gen1 pretrain-cnn-only
 
 # On a machine without CUDA, the CPU build of torch goes in first, so nothing pulls a CUDA build.
 $(VENV)/.installed: pyproject.toml
@@ -26,8 +26,17 @@ lint: $(VENV)/.installed
 man: $(VENV)/.installed
 	$(PY) -m fomtool.manpages man
 
+# `make bench`: the measurements of bench/bench_*.py (minutes). `make reproduce`: the paper's
+# two tables in simulation with the scripts' defaults, the paper's recipes (days on a 2-core
+# CPU; resumable, so rerun it after an interruption): Table I (bench/reproduce_syn30.sh,
+# docs/reproduction-syn30.md), then Table II (bench/reproduce_table2.sh, docs/rollout.md) in
+# the same workspace (WS=syn30-ws), which reuses Table I's FO memories. Knobs: their headers.
 bench: $(VENV)/.installed
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+
+reproduce: $(VENV)/.installed
+	FOMTOOL=$(FOMTOOL) bash bench/reproduce_syn30.sh
+	FOMTOOL=$(FOMTOOL) bash bench/reproduce_table2.sh
 
 clean-demo:
 	rm -rf $(DEMO)

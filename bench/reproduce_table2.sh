@@ -260,6 +260,11 @@ rollout_one() {  # rollout_one TASK POLICY MASKS(segmenter|oracle) SETTING
   run=$(run_name "${3/segmenter/fom}")
   [ "$3" = oracle ] && { label="$2-oracle"; masks=(--masks oracle); }
   local summary="$WS/rollouts/$1/$label/$4/summary.json"
+  local earlier; earlier=$(json "$summary" 'd.get("run")')
+  if [ -n "$earlier" ] && [ "$earlier" != "$run" ]; then  # rollout --resume would refuse it
+    die "$(dirname "$summary") holds rollouts of run $earlier, not $run (other DEMOS or STEPS):" \
+      "move that folder away to roll out $run"
+  fi
   if [ "$(json "$summary" 'd.get("complete") and d["n"] >= '"$EPISODES")" = True ]; then
     return 0
   fi
@@ -296,6 +301,7 @@ fi
 # ------------------------------------------------------------------------------------------
 # the tables and the times
 mkdir -p "$WS/reports/rollout"
+export COLUMNS=${COLUMNS:-160}  # into a file rich would wrap the tables at 80 columns
 step report "$FOMTOOL" rollout report -w "$WS" > "$WS/reports/rollout/table2.txt"
 "$FOMTOOL" rollout report -w "$WS" --json > "$WS/reports/rollout/table2.json"
 cat "$WS/reports/rollout/table2.txt"
