@@ -127,6 +127,11 @@ def mates(i):
     g = next(o for o in objs if o["id"] == i).get("similar_group")
     return [o["id"] for o in fos if o["similar_group"] == g and o["id"] != i
             and o["category"] == active_cat]
+byid = {o["id"]: o for o in objs}
+for name, i, cat, kinds in (("DemoFO", demo, active_cat, ("fo",)),
+                            ("passive", passive, passive_cat, (passive_kind,))):
+    if i and (i not in byid or byid[i]["category"] != cat or byid[i]["kind"] not in kinds):
+        sys.exit(f"the {name} override {i!r} is not a {cat} ({'/'.join(kinds)}) of {path}")
 if not demo:
     cands = [o["id"] for o in fos if o["category"] == active_cat]
     demo = next((i for i in cands if len(mates(i)) >= 2), None) or \
@@ -141,6 +146,7 @@ print(demo, passive, m[0] if m else "-")
 EOF
 }
 
+for t in $TASKS; do categories "$t" > /dev/null; done  # an unknown task: one line, now
 mkdir -p "$WS"
 [ -f "$TIMES" ] || printf 'step\tseconds\tcommand\n' > "$TIMES"
 
