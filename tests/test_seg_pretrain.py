@@ -378,3 +378,14 @@ def test_instance_contrast_on_cached_maps_reads_only_the_levels_asked_for(tmp_pa
     seg.model.zero_grad()
     logs = pretrain.train_step(seg, batch, r, inst_batch)
     assert logs["instance"] > 0
+
+
+def test_source_history_of_a_runs_best_counts_its_own_warm_start(tmp_path):
+    """Warm-starting from a run's best/ (not exported) counts that run's steps and its own
+    prior's."""
+    _, path = _exported(tmp_path, seed=1)
+    (path / "fomtool.json").write_text(json.dumps({"image_size": 168}))  # as best/ writes it
+    (path / "training.json").write_text(json.dumps(
+        {"step": 700, "minutes": 60.0, "prior": {"steps": 14000, "minutes": 200.0}}))  # fmt: skip
+    h = pretrain.source_history(pretrain.Recipe(init_from=str(path)))
+    assert (h["steps"], h["minutes"]) == (14700, 260.0)

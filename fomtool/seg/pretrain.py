@@ -451,6 +451,12 @@ def source_history(r: Recipe) -> dict[str, Any] | None:
         return None
     meta = json.loads((Path(r.init_from) / "fomtool.json").read_text())
     prior = meta.get("history") or {"steps": meta.get("step", 0), "minutes": meta.get("minutes", 0)}
+    training = Path(r.init_from) / "training.json"
+    if "history" not in meta and "step" not in meta and training.exists():
+        # a run's best/ (not exported): its own steps plus what it was warm-started from
+        t = json.loads(training.read_text())
+        before = t.get("prior") or {"steps": 0, "minutes": 0.0}
+        prior = {"steps": before["steps"] + t["step"], "minutes": before["minutes"] + t["minutes"]}
     return {"from": r.init_from, "steps": prior["steps"], "minutes": prior["minutes"],
             "sha256": checkpoint_sha256(Path(r.init_from))}  # fmt: skip
 
