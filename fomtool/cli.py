@@ -1162,8 +1162,10 @@ def rollout_report_cmd(
     for line in table["problems"]:
         progress.stderr.print(f"warning: {line}", markup=False, highlight=False)
     if not quiet:
+        # the tables are laid out for 100 columns: narrower (a pipe, a log) would fold them
+        wide = Console(width=max(stdout.width, 100))
         for t in render(table):
-            stdout.print(t)
+            wide.print(t)
 
 
 def main() -> None:
