@@ -50,6 +50,9 @@ WorkspaceOpt = Annotated[
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the summary as one JSON object.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or tables.")]
+ThreadsOpt = Annotated[
+    int, typer.Option("--threads", min=0, help="CPU threads for torch [default: its own].")
+]
 
 
 def command(group: typer.Typer, name: str, **kwargs: Any) -> Callable:
@@ -1000,9 +1003,7 @@ def train_cmd(
     log_every: Annotated[int, typer.Option("--log-every", min=1)] = 10,
     seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
     device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
-    threads: Annotated[
-        int, typer.Option("--threads", min=0, help="CPU threads for torch [default: its own].")
-    ] = 0,
+    threads: ThreadsOpt = 0,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -1092,9 +1093,7 @@ def _rollout(
         bool, typer.Option("--paced", help="Simulation: hold the loop to the wall clock.")
     ] = False,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:N.")] = "cpu",
-    threads: Annotated[
-        int, typer.Option("--threads", min=0, help="CPU threads for torch [default: its own].")
-    ] = 0,
+    threads: ThreadsOpt = 0,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
