@@ -208,13 +208,14 @@ def test_instance_batches_come_from_one_world_and_label_every_visible_instance()
     r = pretrain.Recipe(scenes_per_world=per_world, instance_scenes=3, image_size=14)
     seg = pretrain.build_segmenter(r)
     for seed in range(5):
-        pixels, masks, scene_of, labels = pretrain.instance_batch(
+        pixels, masks, scene_of, labels, artwork = pretrain.instance_batch(
             data, seg, np.random.default_rng(seed), r
         )
         assert pixels.shape[0] == 3 and masks.shape == (6, size, size)
         assert scene_of == [0, 0, 1, 1, 2, 2]
         assert len({lab.split("_")[0] for lab in labels}) == 1  # one world
         assert all(int(m.sum()) in (16, 64) for m in masks)
+        assert artwork == [None] * 6
 
 
 def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_neck_only():
@@ -378,6 +379,55 @@ def test_instance_contrast_on_cached_maps_reads_only_the_levels_asked_for(tmp_pa
     seg.model.zero_grad()
     logs = pretrain.train_step(seg, batch, r, inst_batch)
     assert logs["instance"] > 0
+
+
+def test_the_artwork_head_classifies_the_pooled_levels_it_is_given_and_trains_the_fusion():
+    """The artwork head's loss is the cross-entropy of each instance's artwork family (or
+    none) from the pooled instance_levels only, is added at artwork_weight, and reaches the
+    fusion of the level it reads (not the others)."""
+    import numpy as np
+
+    per_world, size = 4, 56
+    ids = np.zeros((per_world, size, size), np.uint8)
+    ids[:, 4:24, 4:20], ids[:, 30:50, 30:46] = 1, 2
+    inst = [[{"fo_id": "red_can_1", "category": "can", "colour": "red", "phrase": "red can",
+              "pattern": "dotted"},
+             {"fo_id": "red_can_2", "category": "can", "colour": "red", "phrase": "red can",
+              "pattern": None}]] * per_world  # fmt: skip
+    images = np.random.default_rng(0).integers(0, 255, (per_world, size, size, 3), dtype=np.uint8)
+    data = pretrain.SceneSet(images, ids, inst)
+    r = pretrain.Recipe(init_from=None, image_size=28, scenes_per_world=per_world,
+                        instance_scenes=2, batch_scenes=1, prompts_per_scene=1,
+                        instance_levels=(2,), artwork_weight=0.5)  # fmt: skip
+    seg = pretrain.build_segmenter(r)
+    for conv in seg.tower.fuse:
+        torch.nn.init.normal_(conv.weight, std=0.05)
+    head = pretrain.artwork_head(r)
+    assert head.in_features == r.model["dim"] and head.out_features == len(pretrain.ARTWORK) + 1
+    rng = np.random.default_rng(0)
+    inst_batch = pretrain.instance_batch(data, seg, rng, r)
+    assert inst_batch[4] == ["dotted", None] * 2
+    z = torch.randn(4, r.model["dim"])
+    expected = torch.nn.functional.cross_entropy(
+        head(z), torch.tensor([pretrain.ARTWORK.index("dotted"), len(pretrain.ARTWORK)] * 2)
+    )
+    got = pretrain.artwork_loss(z, inst_batch[4], head)
+    assert float(got.detach()) == pytest.approx(float(expected.detach()))
+    seg.model.train().requires_grad_(True)
+    for m in seg.tower.frozen():
+        m.requires_grad_(False)
+    batch = pretrain.make_batch(data, seg, rng, r)
+    r0 = pretrain.Recipe(**{**r.__dict__, "artwork_weight": 0.0})
+    seg.model.zero_grad()
+    torch.manual_seed(0)  # the same dropout in both steps
+    plain = pretrain.train_step(seg, batch, r0, inst_batch)
+    seg.model.zero_grad()
+    torch.manual_seed(0)
+    logs = pretrain.train_step(seg, batch, r, inst_batch, head)
+    assert "artwork" not in plain and logs["artwork"] > 0
+    assert logs["total"] == pytest.approx(plain["total"] + 0.5 * logs["artwork"], rel=1e-4)
+    assert head.weight.grad is not None and head.weight.grad.abs().sum() > 0
+    assert seg.tower.fuse[2].weight.grad.abs().sum() > 0
 
 
 def test_source_history_of_a_runs_best_counts_its_own_warm_start(tmp_path):

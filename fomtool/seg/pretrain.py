@@ -88,6 +88,11 @@ class Recipe:
     # which pooled levels the contrast reads (0 x4, 1 x2, 2 x1): SAM3's fusion encoder and
     # DETR decoder, so presence and the query scores, read only x1
     instance_levels: tuple[int, ...] = (0, 1, 2)
+    # Artwork head: a linear classifier of each instance's artwork family (ARTWORK, or none) on
+    # the same pooled features, trained beside the model and not part of it. Families recur
+    # across worlds (an object's identity, what the contrast asks for, does not), so it asks
+    # those levels for artwork in a form that carries over to objects never seen.
+    artwork_weight: float = 0.0
     # optimisation
     minutes: float = 60.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
@@ -509,12 +514,12 @@ def instance_batch(
     data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe
 ) -> tuple[torch.Tensor, torch.Tensor, list[int], list[str]]:
     """Up to `instance_scenes` augmented scenes of one random world (pixels, or with cached
-    maps those maps, unflipped), and every instance's mask, scene and object id: the same
-    object recurs across scenes, its mates beside it."""
+    maps those maps, unflipped), and every instance's mask, scene, object id and artwork (None:
+    none): the same object recurs across scenes, its mates beside it."""
     worlds = len(data) // r.scenes_per_world
     first = int(rng.integers(worlds)) * r.scenes_per_world
     picked = rng.permutation(r.scenes_per_world)[: r.instance_scenes]
-    images, masks, scene_of, labels = [], [], [], []
+    images, masks, scene_of, labels, artwork = [], [], [], [], []
     for j, i in enumerate(first + picked):
         if data.maps is None:
             im, ids = augment(data.images[i], data.ids[i], rng)
@@ -527,6 +532,7 @@ def instance_batch(
                 masks.append(m)
                 scene_of.append(j)
                 labels.append(o["fo_id"])
+                artwork.append(o.get("pattern"))
     stacked = torch.from_numpy(np.stack(masks)) if masks else torch.zeros(0, *ids.shape, dtype=bool)
     if data.maps is not None:
         scenes = list(first + picked)
@@ -534,8 +540,8 @@ def instance_batch(
             torch.from_numpy(np.stack([level[i] for i in scenes]).astype(np.float32)).to(seg.device)
             for level in data.maps
         )
-        return maps, stacked, scene_of, labels
-    return seg.preprocess(images), stacked, scene_of, labels
+        return maps, stacked, scene_of, labels, artwork
+    return seg.preprocess(images), stacked, scene_of, labels, artwork
 
 
 def instance_loss(z: torch.Tensor, labels: list[str], temperature: float) -> torch.Tensor:
@@ -558,6 +564,17 @@ def instance_loss(z: torch.Tensor, labels: list[str], temperature: float) -> tor
     return per_anchor[anchors].mean()
 
 
+def artwork_loss(z: torch.Tensor, artwork: list[str | None], head: torch.nn.Module) -> torch.Tensor:
+    """Cross-entropy of the artwork head over the pooled instance features (class
+    len(ARTWORK): no artwork)."""
+    y = torch.tensor([ARTWORK.index(a) if a else len(ARTWORK) for a in artwork], device=z.device)
+    return F.cross_entropy(head(z.float()), y)
+
+
+def artwork_head(r: Recipe) -> torch.nn.Module:
+    return torch.nn.Linear(r.model["dim"] * len(r.instance_levels), len(ARTWORK) + 1)
+
+
 def vision_of(seg: Segmenter, inputs: torch.Tensor | tuple) -> Any:
     """The FPN features of a batch: from pixels, or from cached backbone maps (a tuple)."""
     if isinstance(inputs, tuple):
@@ -570,8 +587,9 @@ def vision_of(seg: Segmenter, inputs: torch.Tensor | tuple) -> Any:
 
 
 def train_step(
-    seg: Segmenter, batch: tuple, r: Recipe, instances: tuple | None = None
-) -> dict[str, float]:
+    seg: Segmenter, batch: tuple, r: Recipe, instances: tuple | None = None,
+    head: torch.nn.Module | None = None,
+) -> dict[str, float]:  # fmt: skip
     pixels, scene_of, phrases, targets = batch
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.bf16 and seg.device.type == "cpu"):
         vis = vision_of(seg, pixels).select(scene_of)
@@ -579,7 +597,7 @@ def train_step(
         out = seg.forward(vis, tokens, valid)
         contrast = instances is not None and len(instances[3]) >= 2
         if contrast:
-            inst_pixels, masks, inst_scene, labels = instances
+            inst_pixels, masks, inst_scene, labels, artwork = instances
             pooled = vision_of(seg, inst_pixels).mask_pooled(masks, inst_scene)
             d = pooled.shape[1] // 3
             z = torch.cat([pooled[:, k * d : (k + 1) * d] for k in r.instance_levels], 1)
@@ -590,6 +608,9 @@ def train_step(
     if contrast:
         terms["instance"] = instance_loss(z, labels, r.instance_temperature)
         loss = loss + r.instance_weight * terms["instance"]
+    if contrast and head is not None:
+        terms["artwork"] = artwork_loss(z, artwork, head)
+        loss = loss + r.artwork_weight * terms["artwork"]
     loss.backward()
     logs = {k: float(v.detach()) for k, v in terms.items() if v.ndim == 0}
     logs["total"] = float(loss.detach())
@@ -637,6 +658,14 @@ def train(
         lr=r.lr,
     )
     state = {"step": 0, "elapsed": 0.0, "best_score": -1.0, "best_step": -1, "evals": []}
+    # the artwork head trains beside the model with its own optimiser (a run may add it later)
+    head = head_opt = None
+    if r.artwork_weight > 0:
+        head = artwork_head(r).to(seg.device)
+        head_opt = torch.optim.AdamW(head.parameters(), lr=r.lr, weight_decay=0.0)
+        if ck is not None and "artwork_head" in ck:
+            head.load_state_dict(ck["artwork_head"]["model"])
+            head_opt.load_state_dict(ck["artwork_head"]["opt"])
     if ck is not None:
         opt.load_state_dict(ck["opt"])
         state = ck["state"]
@@ -655,14 +684,19 @@ def train(
     stop = min(budget, (stop_after or r.minutes) * 60)
     while state["elapsed"] < stop:
         progress = state["elapsed"] / budget
-        for g in opt.param_groups:
-            g["lr"] = lr_at(state["step"], progress, r)
+        for o in (opt, head_opt) if head_opt else (opt,):
+            for g in o.param_groups:
+                g["lr"] = lr_at(state["step"], progress, r)
         seg.model.train()
-        inst = instance_batch(data, seg, rng, r) if r.instance_weight > 0 else None
-        logs = train_step(seg, make_batch(data, seg, rng, r), r, inst)
+        wants = r.instance_weight > 0 or r.artwork_weight > 0
+        inst = instance_batch(data, seg, rng, r) if wants else None
+        logs = train_step(seg, make_batch(data, seg, rng, r), r, inst, head)
         torch.nn.utils.clip_grad_norm_(seg.model.parameters(), r.clip)
         opt.step()
         opt.zero_grad(set_to_none=True)
+        if head_opt:
+            head_opt.step()
+            head_opt.zero_grad(set_to_none=True)
         state["step"] += 1
         state["elapsed"] = e0 + time.time() - t0
         for k, v in logs.items():
@@ -699,15 +733,16 @@ def train(
             t0, e0 = time.time(), state["elapsed"]
         paused = state["elapsed"] >= stop
         if done or paused or time.time() - t_ckpt > r.ckpt_every_min * 60:
-            save_last(seg, opt, state, last)
+            extra = {"artwork_head": {"model": head.state_dict(), "opt": head_opt.state_dict()}}
+            save_last(seg, opt, state, last, extra if head else None)
             t_ckpt = time.time()
     return state
 
 
 PHASE_KEYS = (
     "absent_frac", "colour_near_miss", "category_only_frac", "pattern_frac", "pattern_near_miss",
-    "instance_weight", "instance_scenes", "instance_temperature", "instance_levels", "weights",
-    "lr",
+    "instance_weight", "instance_scenes", "instance_temperature", "instance_levels",
+    "artwork_weight", "weights", "lr",
 )  # fmt: skip
 
 
@@ -729,9 +764,12 @@ def record_phase(state: dict, r: Recipe, run: Path) -> None:
     atomic_write_json(run / "recipe.json", _jsonable(r))
 
 
-def save_last(seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path) -> None:
+def save_last(
+    seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path, extra: dict | None = None
+) -> None:
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": seg.model.state_dict(), "opt": opt.state_dict(), "state": state}, tmp)
+    ck = {"model": seg.model.state_dict(), "opt": opt.state_dict(), "state": state}
+    torch.save({**ck, **(extra or {})}, tmp)
     os.replace(tmp, path)
 
 
@@ -1116,10 +1154,10 @@ def recipe_from_args(a: argparse.Namespace) -> Recipe:
     if a.generation == 2 and getattr(a, "cnn_only", False):
         base = Recipe(**CNN_ONLY)
     given = {
-        k: getattr(a, k)
+        k: getattr(a, k, None)
         for k in ("minutes", "absent_frac", "colour_near_miss", "pattern_frac",
-                  "pattern_near_miss", "instance_weight")  # fmt: skip
-        if getattr(a, k) is not None
+                  "pattern_near_miss", "instance_weight", "artwork_weight")  # fmt: skip
+        if getattr(a, k, None) is not None
     }
     if getattr(a, "instance_levels", None):
         given["instance_levels"] = tuple(int(k) for k in a.instance_levels.split(","))
@@ -1154,11 +1192,12 @@ def main(argv: list[str] | None = None) -> None:
         ("pattern_frac", "share of colour + category prompts also naming the instance's artwork"),
         ("pattern_near_miss", "share of absent prompts: a present concept with other artwork"),
         ("instance_weight", "weight of the instance-contrast term on pooled features (0: off)"),
+        ("artwork_weight", "weight of the artwork head's loss on pooled features (0: off)"),
     ):  # fmt: skip
         flag = "--" + name.replace("_", "-")
         ap.add_argument(flag, type=float, default=None, help=f"{text} [default: the recipe's]")
     ap.add_argument("--instance-levels", default=None,
-                    help="pooled levels the instance contrast reads, e.g. 2 (x1) [0,1,2]")
+                    help="pooled levels the instance terms read, e.g. 2 (x1) [0,1,2]")
     ap.add_argument(
         "--class-loss", choices=("bce", "focal"), default="bce",
         help="query-score loss: the official weighted BCE, or focal (the first runs)",
