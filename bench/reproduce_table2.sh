@@ -29,7 +29,8 @@
 # where it has one:
 #   WS=syn30-ws   TASKS="Collect_Can Push_Box Lid_Cup"   DEMOS=120   DEMO_SEED=0
 #   METHODS="dp act dp-scene act-scene dp-s2"   STEPS= (empty: the cpu preset's, 2000)
-#   ORACLE=1 (also train and roll out dp/act with --masks oracle: the upper-bound rows)
+#   ORACLE=1 (also train and roll out dp/act with --masks oracle: the upper-bound rows;
+#   ORACLE=only: dp/act with oracle masks only, no segmenter in the loop; 0: none)
 #   EPISODES=10   SETTINGS="demo distractors similar"   REUSE=1 (the reuse rows of dp/act)
 #   SEED=0 (rollout scenes)   TIME_LIMIT= (empty: per task, 40/40/45 s)   HOLD= (empty: 3)
 #   THREADS= DEVICE= (empty: each stage's default; THREADS=1 is often fastest on a busy CPU)
@@ -85,6 +86,7 @@ PYTHON=${PYTHON:-python3}
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 
 case "$PHASE" in all|prep|learn|report) ;; *) echo "PHASE=$PHASE: use all, prep, learn or report" >&2; exit 2;; esac
+case "$ORACLE" in 0|1|only) ;; *) echo "ORACLE=$ORACLE: use 0, 1 or only" >&2; exit 2;; esac
 case "$POOL" in world|needed) ;; *) echo "POOL=$POOL: use world or needed" >&2; exit 2;; esac
 
 TIMES="$WS/reproduce_table2_times.tsv"
@@ -284,16 +286,18 @@ rollout_one() {  # rollout_one TASK POLICY MASKS(segmenter|oracle) SETTING
 if [ "$PHASE" = all ] || [ "$PHASE" = learn ]; then
 for t in $TASKS; do
   for m in $METHODS; do
-    train_one "$t" "$m" fom
-    if [ "$ORACLE" = 1 ] && { [ "$m" = dp ] || [ "$m" = act ]; }; then
-      train_one "$t" "$m" oracle
-    fi
+    fsae=0; { [ "$m" = dp ] || [ "$m" = act ]; } && fsae=1
+    [ "$ORACLE" = only ] && [ $fsae = 1 ] || train_one "$t" "$m" fom
+    if [ "$ORACLE" != 0 ] && [ $fsae = 1 ]; then train_one "$t" "$m" oracle; fi
   done
 done
 for t in $TASKS; do
   for m in $METHODS; do
     mask_sets=(segmenter)
-    if [ "$ORACLE" = 1 ] && { [ "$m" = dp ] || [ "$m" = act ]; }; then mask_sets+=(oracle); fi
+    if [ "$ORACLE" != 0 ] && { [ "$m" = dp ] || [ "$m" = act ]; }; then
+      mask_sets+=(oracle)
+      [ "$ORACLE" = only ] && mask_sets=(oracle)
+    fi
     for k in "${mask_sets[@]}"; do
       for s in $SETTINGS; do rollout_one "$t" "$m" "$k" "$s"; done
       if [ "$REUSE" = 1 ] && { [ "$m" = dp ] || [ "$m" = act ]; }; then
