@@ -122,6 +122,10 @@ def test_detection_hold_keeps_a_lost_fo_for_a_few_ticks_then_relocalises():
 # Rollouts in simulation
 
 
+def ep_outcome(folder):
+    return R.read_episode(folder / "episode_000000.mcap").meta["outcome"]
+
+
 def test_dp_rollout_runs_an_episode_and_records_it(ws, seg, cli):
     summary, rows = rollout(ws, seg, policy="dp", episodes=1, time_limit_s=1.0)
     folder = Workspace.open(ws).rollout_dir(TASK, "dp", "demo")
@@ -134,6 +138,9 @@ def test_dp_rollout_runs_an_episode_and_records_it(ws, seg, cli):
     row = on_disk["episodes"][0]
     assert row["index"] == 0 and row["ticks"] == 10 and row["reason"] == "timeout"
     assert row["success"] is False and row["seconds"] == pytest.approx(1.0)
+    # what the arm moved, from the simulator's outcome (the report's failure table reads it)
+    assert row["target_moved_m"] == ep_outcome(folder)["moved_m"][ACTIVE]
+    assert row["confusers_moved"] == []
 
     ep = R.read_episode(folder / "episode_000000.mcap")
     assert ep.complete and len(ep) == 10 and ep.meta["active"] == ACTIVE

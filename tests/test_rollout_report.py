@@ -100,13 +100,15 @@ def test_reuse_table(ws):
 def test_render_fits_100_columns(ws):
     console = Console(width=100, record=True)
     tables = render(table2(load_summaries(ws)))
-    assert len(tables) == 2
+    assert len(tables) == 3
     for t in tables:
         console.print(t)
     text = console.export_text()
     assert max(len(line.rstrip()) for line in text.splitlines()) <= 100
     assert "…" not in text  # nothing cut off
     main, reuse = text.split("Reuse:")
+    reuse, ended = reuse.split("How the episodes ended")
+    assert "Ours-DP (oracle)" in ended and "reuse" in ended and "distr." in ended
     assert "72/90" in main and "54/90" in main and "9/10*" in main and "—" in main
     assert "oracle" in main and "upper bound" in main
     assert "6/10" in reuse and "5/8" in reuse and "white_can_2 -> white_can_1" in reuse
@@ -149,3 +151,23 @@ def test_duplicates_and_bad_summaries(ws):
         table2([{"task": "Collect_Can", "policy": "dp", "setting": "demo", "successes": 1,
                  "n": 1}])  # fmt: skip
     assert table2([])["rows"][0]["total"] is None  # an empty workspace: all missing
+
+
+def test_how_episodes_ended_counts_reasons_and_what_the_arm_moved(tmp_path):
+    s = summary("Collect_Can", "act-scene", "similar", 1, n=4)
+    s["episodes"][1]["reason"] = "wrong_object"
+    for e, moved, confusers in zip(s["episodes"], (0.2, 0.0, 0.004, 0.05),
+                                   ([], ["white_can_1"], [], []), strict=True):  # fmt: skip
+        e["target_moved_m"], e["confusers_moved"] = moved, confusers
+    write(tmp_path, s)
+    write(tmp_path, summary("Collect_Can", "dp", "demo", 2, n=3))  # no motion recorded
+    ended = table2(load_summaries(tmp_path))["ended"]
+    assert [(r["method"], r["setting"]) for r in ended] == [("Ours-DP", "demo"), ("ACT", "similar")]
+    dp, act = ended
+    assert dp["reasons"] == {"success": 2, "timeout": 1} and dp["touched_target"] is None
+    assert act["reasons"] == {"success": 1, "wrong_object": 1, "timeout": 2}
+    assert (act["touched_target"], act["moved_confuser"], act["judged"]) == (2, 1, 4)
+    console = Console(width=100, record=True)
+    console.print(render(table2(load_summaries(tmp_path)))[2])
+    text = console.export_text()
+    assert "2/4" in text and "1/4" in text and "—" in text

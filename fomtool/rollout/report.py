@@ -10,6 +10,10 @@ S2-style DP (dp-s2), always shown; then the oracle-mask rows (the upper bound) a
 label found, only when they have a summary. Columns: task x setting (demo, distractors,
 similar), cells "k/n"; a method's total sums its cells ("out of 90" with 10 episodes in each
 of the 9). A cell with no summary is "—" (null in JSON), never a number.
+
+A third table says how each cell's episodes ended (the outcome reasons) and, in simulation,
+how many touched the target (moved it more than `MOVED_M`) or moved a confuser: a policy that
+never reaches its object fails otherwise than one that grasps and drops it.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from rich import box
 from rich.table import Table
 
 from fomtool.errors import FomtoolError
+from fomtool.rollout.scenario import MOVED_M
 from fomtool.sim.tasks import TASKS
 
 log = logging.getLogger(__name__)
@@ -42,6 +47,7 @@ ORACLE_NOTE = "(oracle masks, upper bound)"
 MISSING = "—"
 TASK_SHORT = {"Collect_Can": "Can", "Push_Box": "Box", "Lid_Cup": "Lid"}
 SETTING_SHORT = {"demo": "demo", "distractors": "distr.", "similar": "sim."}
+REASONS = ("success", "wrong_object", "timeout", "target_held", "target_not_in_goal")
 
 
 def label(summary: dict[str, Any]) -> str:
@@ -159,7 +165,28 @@ def table2(summaries: list[dict[str, Any]]) -> dict[str, Any]:
         reuse_rows.append({"method": name, "policy": policy, "cells": cells,
                            "total": _total(list(cells.values()))})  # fmt: skip
     reuse = {"columns": list(TASKS), "rows": reuse_rows}
-    return {"columns": columns, "rows": rows, "reuse": reuse, "problems": problems}
+    names = dict((p, n) for n, p in _row_labels({p for p, _, _ in by_key}, ()))
+    order = {p: i for i, p in enumerate(names)}
+    ended = [
+        {"method": names[p], "task": t, "setting": st, **how_episodes_ended(s["episodes"])}
+        for (p, t, st), s in sorted(by_key.items(), key=lambda kv: (
+            order[kv[0][0]], list(TASKS).index(kv[0][1]), (*MAIN_SETTINGS, REUSE).index(kv[0][2])))
+    ]  # fmt: skip
+    return {"columns": columns, "rows": rows, "reuse": reuse, "ended": ended,
+            "problems": problems}  # fmt: skip
+
+
+def how_episodes_ended(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """{"n", "reasons": {reason: count}, "touched_target", "moved_confuser"}; the last two
+    count the episodes that recorded what moved (simulation), None where none did."""
+    reasons: dict[str, int] = {}
+    for e in episodes:
+        reasons[e["reason"]] = reasons.get(e["reason"], 0) + 1
+    judged = [e for e in episodes if e.get("target_moved_m") is not None]
+    touched = sum(e["target_moved_m"] > MOVED_M for e in judged) if judged else None
+    moved = sum(bool(e.get("confusers_moved")) for e in judged) if judged else None
+    return {"n": len(episodes), "reasons": reasons, "touched_target": touched,
+            "moved_confuser": moved, "judged": len(judged)}  # fmt: skip
 
 
 def to_json(table: dict[str, Any]) -> str:
@@ -171,8 +198,13 @@ def _text(c: dict[str, Any] | None) -> str:
     return MISSING if c is None else c["text"]
 
 
+def _of_judged(k: int | None, judged: int) -> str:
+    return MISSING if k is None else f"{k}/{judged}"
+
+
 def render(table: dict[str, Any]) -> list[Table]:
-    """Table II and the reuse table as rich Tables that fit 100 columns."""
+    """Table II, the reuse table and how the episodes ended, as rich Tables that fit 100
+    columns."""
     main = Table(title="Table II: successes per task and setting", box=box.SIMPLE_HEAD,
                  padding=(0, 1), show_edge=False, caption_justify="left")  # fmt: skip
     main.add_column("Method", max_width=22, overflow="fold")
@@ -203,4 +235,23 @@ def render(table: dict[str, Any]) -> list[Table]:
                 targets.setdefault(t, set()).add(f"{c['demo_fo']} -> {c['target']}")
     if targets:
         reuse.caption = "\n".join(f"{t}: {', '.join(sorted(v))}" for t, v in targets.items())
-    return [main, reuse]
+    if not table.get("ended"):
+        return [main, reuse]
+    ended = Table(title="How the episodes ended", box=box.SIMPLE_HEAD, padding=(0, 1),
+                  show_edge=False, caption_justify="left")  # fmt: skip
+    for name in ("Method", "Cell", "n", "success", "wrong\nFO", "timeout", "held",
+                 "not in\ngoal", "touched\ntarget", "moved a\nconfuser"):  # fmt: skip
+        ended.add_column(name, justify="left" if name in ("Method", "Cell") else "right",
+                         min_width=16 if name == "Method" else None, overflow="fold")  # fmt: skip
+    for r in table["ended"]:
+        ended.add_row(r["method"].replace(ORACLE_NOTE, "(oracle)"),
+                      f"{TASK_SHORT.get(r['task'], r['task'])} "
+                      f"{SETTING_SHORT.get(r['setting'], r['setting'])}", str(r["n"]),
+                      *(str(r["reasons"].get(k, 0)) for k in REASONS),
+                      _of_judged(r["touched_target"], r["judged"]),
+                      _of_judged(r["moved_confuser"], r["judged"]))  # fmt: skip
+    other = sorted({k for r in table["ended"] for k in r["reasons"]} - set(REASONS))
+    ended.caption = (f"touched: moved more than {MOVED_M * 100:.0f} cm from where it was placed "
+                     "(simulation; k/episodes that recorded it)"
+                     + (f"; other endings not shown: {', '.join(other)}" if other else ""))
+    return [main, reuse, ended]

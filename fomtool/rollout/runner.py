@@ -876,6 +876,9 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
     if result["success"] is None:
         row["success"] = False
         row["reason"] = result["reason"]
+    if "moved_m" in result:  # simulation: what the arm moved, for the report's failure table
+        row["target_moved_m"] = result["moved_m"].get(result["target"])
+        row["confusers_moved"] = list(result["confusers_moved"])
     return res, row
 
 
