@@ -1147,7 +1147,8 @@ def rollout_report_cmd(
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Table II (task x setting, successes out of n, totals) and the reuse table from every
+    """Table II (task x setting, successes out of n, totals), the reuse table and how the
+    episodes ended (reasons; touched the target, moved a confuser) from every
     rollouts/<task>/<policy>/<setting>/summary.json; a cell not run shows as a dash."""
     from fomtool.rollout.report import load_summaries, render, table2, to_json
 
