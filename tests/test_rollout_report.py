@@ -108,7 +108,7 @@ def test_render_fits_100_columns(ws):
     assert "…" not in text  # nothing cut off
     main, reuse = text.split("Reuse:")
     reuse, ended = reuse.split("How the episodes ended")
-    assert "Ours-DP (oracle)" in ended and "reuse" in ended and "distr." in ended
+    assert "Ours-DP oracle" in ended and "reuse" in ended and "distr." in ended
     assert "72/90" in main and "54/90" in main and "9/10*" in main and "—" in main
     assert "oracle" in main and "upper bound" in main
     assert "6/10" in reuse and "5/8" in reuse and "white_can_2 -> white_can_1" in reuse

@@ -244,7 +244,7 @@ def render(table: dict[str, Any]) -> list[Table]:
         ended.add_column(name, justify="left" if name in ("Method", "Cell") else "right",
                          min_width=16 if name == "Method" else None, overflow="fold")  # fmt: skip
     for r in table["ended"]:
-        ended.add_row(r["method"].replace(ORACLE_NOTE, "(oracle)"),
+        ended.add_row(r["method"].replace(" " + ORACLE_NOTE, " oracle"),
                       f"{TASK_SHORT.get(r['task'], r['task'])} "
                       f"{SETTING_SHORT.get(r['setting'], r['setting'])}", str(r["n"]),
                       *(str(r["reasons"].get(k, 0)) for k in REASONS),
