@@ -28,20 +28,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def artwork_presence(seg: Segmenter, data: pretrain.SceneSet, scenes: int) -> np.ndarray:
     """(n, 3) presence of the worn artwork's phrase, another artwork's, the plain phrase."""
     seg.model.eval()
-    rng = np.random.default_rng(0)
     rows = []
-    for i in range(min(scenes, len(data))):
-        inst = data.instances[i]
-        worn = [o for o in inst if o.get("pattern")]
-        if not worn:
-            continue
-        o = worn[int(rng.integers(len(worn)))]
-        cc = f"{o['colour']} {o['category']}"
-        others = [w for w in pretrain.ARTWORK if not pretrain.matching(inst, f"{w} {cc}")]
-        if not others:
-            continue
-        phrases = [f"{o['pattern']} {cc}", f"{rng.choice(others)} {cc}", cc]
-        tokens, valid = seg.concept_tokens(phrases)
+    for i, worn, other, plain in pretrain.artwork_prompts(data, scenes):
+        tokens, valid = seg.concept_tokens([worn, other, plain])
         vis = seg.vision(seg.preprocess([data.images[i]])).select([0, 0, 0])
         rows.append(seg.forward(vis, tokens, valid).presence.tolist())
     return np.asarray(rows)

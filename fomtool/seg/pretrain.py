@@ -25,6 +25,7 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -867,14 +868,13 @@ def evaluate(
 QUALITY_BAR = {"best_query_recall": 0.8, "recall": 0.6, "precision": 0.6, "presence_auc": 0.9}
 
 
-@torch.no_grad()
-def artwork_auc(seg: Segmenter, data: SceneSet, limit: int | None = None) -> float:
-    """Presence AUC of "<its artwork> <colour> <category>" for an instance of each scene that
-    wears artwork, against the same colour + category with artwork no instance wears: does
-    the model see label artwork at all? (0.5: not at all.)"""
-    seg.model.eval()
+def artwork_prompts(
+    data: SceneSet, limit: int | None = None
+) -> Iterator[tuple[int, str, str, str]]:
+    """(scene, "<its artwork> <colour> <category>", the same with artwork no instance there
+    wears, the plain "<colour> <category>") for one instance of each scene that wears artwork;
+    deterministic."""
     rng = np.random.default_rng(0)
-    pos, neg = [], []
     for i in range(len(data) if limit is None else min(limit, len(data))):
         inst = data.instances[i]
         worn = [o for o in inst if o.get("pattern")]
@@ -885,7 +885,18 @@ def artwork_auc(seg: Segmenter, data: SceneSet, limit: int | None = None) -> flo
         others = [w for w in ARTWORK if not matching(inst, f"{w} {cc}")]
         if not others:
             continue
-        tokens, valid = seg.concept_tokens([f"{o['pattern']} {cc}", f"{rng.choice(others)} {cc}"])
+        yield i, f"{o['pattern']} {cc}", f"{rng.choice(others)} {cc}", cc
+
+
+@torch.no_grad()
+def artwork_auc(seg: Segmenter, data: SceneSet, limit: int | None = None) -> float:
+    """Presence AUC of "<its artwork> <colour> <category>" for an instance of each scene that
+    wears artwork, against the same colour + category with artwork no instance wears: does
+    the model see label artwork at all? (0.5: not at all.)"""
+    seg.model.eval()
+    pos, neg = [], []
+    for i, worn, other, _ in artwork_prompts(data, limit):
+        tokens, valid = seg.concept_tokens([worn, other])
         vis = seg.vision(seg.preprocess([data.images[i]])).select([0, 0])
         p = seg.forward(vis, tokens, valid).presence.tolist()
         pos.append(p[0])
