@@ -24,7 +24,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from fomtool import __version__, progress
+from fomtool import __version__, distributed, progress
 from fomtool.errors import FomtoolError, Terminated, error_line
 from fomtool.workspace import Workspace
 
@@ -1169,7 +1169,14 @@ def rollout_report_cmd(
 
 
 def main() -> None:
-    app(prog_name="fomtool")
+    if distributed.rank_world()[1] <= 1:
+        app(prog_name="fomtool")
+        return
+    try:  # a torchrun rank: no interpreter teardown (see fomtool/distributed.py)
+        app(prog_name="fomtool")
+    except SystemExit as e:
+        distributed.exit_rank(e.code)
+    distributed.exit_rank(0)
 
 
 if __name__ == "__main__":

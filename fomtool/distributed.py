@@ -7,14 +7,22 @@ process group that it opens and, on every exit path, closes with a barrier and
 `all_gather`, which carries each rank's status with it: a rank that fails sends its error
 line in the next exchange instead of its data, so the others raise `PeerFailed` there
 instead of waiting in a gather whose partner is gone. Only rank 0 prints (see cli.command).
+
+Even after a clean `destroy_process_group()` a rank could still abort in the interpreter's
+teardown (about one CLI run in seven on a loaded 2-core machine): C++ threads of torch and
+the libraries it loads meet static destructors (pytorch/pytorch#179291). A rank has nothing
+left to do once its stage returned, so the CLI ends it with `exit_rank`, which skips that
+teardown.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import sys
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 from fomtool.errors import FomtoolError, error_line
 
@@ -31,6 +39,24 @@ def rank_world() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
     rank = int(os.environ.get("RANK", "0") or 0)
     return rank, world
+
+
+def exit_rank(code: object) -> NoReturn:
+    """End this torchrun rank now with `code` (a SystemExit code), its output flushed.
+
+    `os._exit` skips atexit handlers and C++ static destructors, where gloo's shutdown race
+    lives; every stage writes its files atomically and closes them before it returns."""
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:  # SystemExit("message"): Python prints it and exits 1
+        print(code, file=sys.stderr)
+        status = 1
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)
 
 
 def init(world: int) -> bool:

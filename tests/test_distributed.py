@@ -85,3 +85,37 @@ def test_torchrun_ranks_agree_on_one_ranks_bad_input(tmp_path):
     assert "terminate called" not in r.stderr
     assert not r.stdout.strip().startswith("{")
     assert not ws.report_dir("eval-seg", "tiny").exists()
+
+
+RANK_EXIT = textwrap.dedent(
+    """
+    import atexit, sys
+    from fomtool import cli
+    atexit.register(lambda: print("teardown ran", flush=True))
+    sys.argv = ["fomtool", *sys.argv[1:]]
+    print("printed before", end=" ")  # buffered: lost unless the exit flushes
+    cli.main()
+    """
+)
+
+
+@pytest.mark.parametrize("args,code", [(["--version"], 0), (["no-such-stage"], 2)])
+def test_a_torchrun_rank_ends_without_teardown_and_keeps_its_output(tmp_path, args, code):
+    """Under torchrun the CLI ends a rank with os._exit (gloo's teardown race): the exit status
+    and everything printed survive, the interpreter's teardown does not run."""
+    script = tmp_path / "rank.py"
+    script.write_text(RANK_EXIT)
+    env = {**ENV, "WORLD_SIZE": "2", "RANK": "0"}
+    env.pop("PYTHONUNBUFFERED", None)  # buffered output, as a rank's usually is
+    r = subprocess.run([sys.executable, str(script), *args], env=env, capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode == code, r.stderr
+    assert "teardown ran" not in r.stdout
+    assert "printed before" in r.stdout
+    if code == 0:
+        assert "fomtool 0.1" in r.stdout
+    else:
+        assert "no-such-stage" in r.stderr
+    one = subprocess.run([sys.executable, str(script), *args], env={**ENV, "WORLD_SIZE": "1"},
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert one.returncode == code and "teardown ran" in one.stdout  # one process: as usual
