@@ -168,3 +168,21 @@ def test_random_scene_masks_and_determinism(syn30):
         for m1, m2 in itertools.combinations(masks, 2):
             assert not (m1 & m2).any()  # visible masks never overlap
     assert n > 8 and "fo" in kinds
+
+
+def test_the_simulated_lab_renders_headless_without_mujoco_gl(tmp_path):
+    """Without a display and without MUJOCO_GL (a plain shell on a server) the lab picks EGL:
+    MuJoCo's own default (GLFW) fails at the first render."""
+    import os
+    import subprocess
+    import sys
+
+    drop = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    code = ("import os, fomtool.sim, mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+            "r = mujoco.Renderer(m, 8, 8); r.update_scene(mujoco.MjData(m)); "
+            "print(r.render().shape, os.environ['MUJOCO_GL'])")  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=60)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-1500:]
+    assert r.stdout.split() == ["(8,", "8,", "3)", "egl"]
