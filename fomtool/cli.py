@@ -1110,8 +1110,9 @@ def _rollout(
     (SIGINT) or SIGTERM stops the arm, finishes the episode's recording and exits 130 or
     143. Writes rollouts/<task>/<policy>/<setting>/ (<policy>-oracle with --masks oracle):
     episode_NNNNNN.mcap (the demonstration schema plus /policy/chunk,
-    /fo/detections/<camera>, /robot/commands; `fomtool demos info` reads them) and
-    summary.json, rewritten after every episode (--resume continues it).
+    /fo/detections/<camera>, /robot/commands; `fomtool demos info` reads them),
+    episode_NNNNNN.png (eight frames of the static view, to look at) and summary.json,
+    rewritten after every episode (--resume continues it).
     """
     if ctx.invoked_subcommand is not None:
         if policy or task:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
 
+from fomtool.data.images import read_image
 from fomtool.errors import FomtoolError
 from fomtool.policies.inference import DetectionHold
 from fomtool.policies.train import TrainOptions, train
@@ -170,6 +171,11 @@ def test_dp_rollout_runs_an_episode_and_records_it(ws, seg, cli):
     assert {d["role"] for d in dets[0]["fos"]} == {"active", "passive"}
     assert {d["fo"] for d in dets[0]["fos"]} == {ACTIVE, PASSIVE}
     assert all(d["state"] in ("fresh", "held", "lost") for t in dets for d in t["fos"])
+
+    # the episode at a glance: 8 frames of the static view, captioned
+    strip = read_image(folder / "episode_000000.png")
+    assert strip.shape == (200 + 18, 8 * 200, 3) and strip[:200].std() > 10
+    np.testing.assert_array_equal(strip, ep.strip())
 
     r = cli("demos", "info", str(folder), "-w", ws, "--json")
     assert r.exit_code == 0, r.stderr

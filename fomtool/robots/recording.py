@@ -48,7 +48,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from fomtool import __version__
-from fomtool.data.images import decode_image, encode_image
+from fomtool.data.images import contact_sheet, decode_image, encode_image
 from fomtool.errors import FomtoolError
 
 RATE_HZ = 10.0
@@ -593,6 +593,17 @@ class Episode:
 
     def __iter__(self) -> Iterator[Sample]:
         return (self[i] for i in range(len(self)))
+
+    def strip(self, camera: str | None = None, frames: int = 8, tile: int = 200) -> np.ndarray:
+        """An episode at a glance: `frames` evenly spaced frames of `camera` (default: the
+        static one, else the first), each captioned with its time and the gripper opening."""
+        camera = camera or ("static" if "static" in self.cameras else self.cameras[0])
+        if not len(self):
+            raise FomtoolError(f"{self.name} has no aligned samples to show")
+        idx = np.unique(np.linspace(0, len(self) - 1, frames).round().astype(int))
+        tiles = [self.image(camera, int(i)) for i in idx]
+        labels = [f"{self.times[i]:.1f} s, grip {self.gripper[i] * 1000:.0f} mm" for i in idx]
+        return contact_sheet(tiles, labels, tile=tile, cols=len(tiles))
 
     def can_frames(self) -> Iterator[tuple[float, int, bytes]]:
         """(log time s, arbitration id, payload) of every raw CAN frame, in file order."""

@@ -44,7 +44,7 @@ import can
 import numpy as np
 
 from fomtool import __version__
-from fomtool.data.images import encode_image
+from fomtool.data.images import encode_image, write_image
 from fomtool.errors import FomtoolError
 from fomtool.progress import bar, stderr
 from fomtool.robots.piper.driver import PiperDriver, PiperState
@@ -67,6 +67,7 @@ from fomtool.robots.recording import (
     EpisodeWriter,
     episode_paths,
     ns,
+    read_episode,
 )
 from fomtool.rollout.interpolate import COMMAND_HZ, COMMAND_PERIOD_S, COMMANDS_PER_TICK, interpolate
 from fomtool.workspace import Workspace, atomic_write_json, check_writable, now_iso, read_json
@@ -769,6 +770,8 @@ def run_rollouts(
                 summary["episodes"].append(row)
                 _totals(summary)
                 atomic_write_json(folder / "summary.json", summary)
+                write_image(folder / f"episode_{i:06d}.png",  # for a person to look at
+                            read_episode(folder / row["file"]).strip())  # fmt: skip
                 b.advance(1, ok=f"{summary['successes']}/{summary['n']}")
     finally:
         arm.close()
