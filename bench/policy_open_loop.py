@@ -1,0 +1,109 @@
+"""A trained policy stepped through its own recorded demonstrations (open loop): how far its
+action is from the demonstrator's, on training and on held-out episodes, against the
+trivial policy that holds the arm where it is (action = the follower's current joints).
+
+A policy that cannot beat holding still on held-out demonstrations has not learnt where to
+go; one that beats it in open loop and still fails in rollouts fails by compounding error.
+Both are "policy error" in the sense of the rollout issue, as opposed to the segmenter or
+the runner. The inputs are built exactly as a rollout builds them (`Policy.step`, the same
+temporal ensembling; the simulator's recorded masks for a `--masks oracle` run).
+
+    .venv/bin/python bench/policy_open_loop.py -w WS policies/Collect_Can/act/RUN \\
+        [--train 3] [--val 3] [--episodes NAME,NAME] [--threads 1] [--json]
+
+`--episodes` replaces the run's own split with episode files of the workspace's demos (to
+compare runs trained on different demonstrations on episodes none of them saw).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from fomtool.memory import bank  # noqa: E402
+from fomtool.policies.dataset import VIEWS  # noqa: E402
+from fomtool.policies.inference import Policy  # noqa: E402
+from fomtool.robots.recording import read_episode  # noqa: E402
+from fomtool.workspace import Workspace  # noqa: E402
+
+
+def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[str, float]:
+    """Mean |action - demonstrator's| of the policy and of holding still, over one episode."""
+    ep = read_episode(path)
+    active, passive = ep.meta["active"], ep.meta["passive"]
+    if policy.vision != "scene":
+        if oracle:
+            policy.fo_ids = (active, passive)
+        else:
+            policy.set_fos(bank.load(ws, active, policy.seg), bank.load(ws, passive, policy.seg))
+    policy.reset()
+    err, hold = [], []
+    for i, s in enumerate(ep):
+        truth = {v: ep.masks(v, i) for v in VIEWS} if oracle else None
+        a = policy.step({v: ep.image(v, i) for v in VIEWS}, s.end_pose, s.gripper_m, truth)
+        want = np.r_[s.action_joints_rad, s.action_gripper_m]
+        err.append(np.abs(a - want))
+        hold.append(np.abs(np.r_[s.joints_rad, s.gripper_m] - want))
+    e, h = np.mean(err, 0), np.mean(hold, 0)
+    return {"episode": path.name, "ticks": len(ep), "policy_joints_rad": float(e[:6].mean()),
+            "policy_gripper_m": float(e[6]), "hold_joints_rad": float(h[:6].mean()),
+            "hold_gripper_m": float(h[6])}  # fmt: skip
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="a trained run folder (relative to the workspace or absolute)")
+    ap.add_argument("-w", "--workspace", default=".")
+    ap.add_argument("--train", type=int, default=3, help="training episodes (the first N)")
+    ap.add_argument("--val", type=int, default=3, help="held-out episodes (the first N)")
+    ap.add_argument("--episodes", default="", help="episode files (comma-separated) instead")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    ws = Workspace.open(args.workspace)
+    policy = Policy.load(ws, args.run)
+    meta = policy.meta
+    oracle = (meta.get("options") or {}).get("masks") == "oracle"
+    demos = ws.demos_dir(meta["task"])
+    rows = []
+    splits = [("train", meta["train_episodes"][: args.train]),
+              ("val", meta["val_episodes"][: args.val])]  # fmt: skip
+    if args.episodes:
+        splits = [("given", args.episodes.split(","))]
+    for split, names in splits:
+        for name in names:
+            row = {"split": split, **episode_errors(policy, ws, demos / name, oracle)}
+            rows.append(row)
+            if not args.json:
+                print(f"{split:5s} {name}  policy {row['policy_joints_rad']:.4f} rad "
+                      f"{row['policy_gripper_m'] * 1000:.1f} mm   hold still "
+                      f"{row['hold_joints_rad']:.4f} rad {row['hold_gripper_m'] * 1000:.1f} mm",
+                      flush=True)  # fmt: skip
+    means = {}
+    for split in ("train", "val", "given"):
+        part = [r for r in rows if r["split"] == split]
+        if part:
+            means[split] = {k: round(float(np.mean([r[k] for r in part])), 5)
+                            for k in ("policy_joints_rad", "policy_gripper_m",
+                                      "hold_joints_rad", "hold_gripper_m")}  # fmt: skip
+    out = {"run": str(args.run), "policy": meta["policy"], "oracle": oracle,
+           "steps": meta["config"]["steps"], "episodes": rows, "mean": means}  # fmt: skip
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for split, m in means.items():
+            print(f"mean {split}: policy {m['policy_joints_rad']:.4f} rad, hold still "
+                  f"{m['hold_joints_rad']:.4f} rad ({m['policy_joints_rad'] / m['hold_joints_rad']:.2f}x)")  # noqa: E501
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
