@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
 
 import mujoco
 import numpy as np
@@ -170,13 +173,9 @@ def test_random_scene_masks_and_determinism(syn30):
     assert n > 8 and "fo" in kinds
 
 
-def test_the_simulated_lab_renders_headless_without_mujoco_gl(tmp_path):
+def test_the_simulated_lab_renders_headless_without_mujoco_gl():
     """Without a display and without MUJOCO_GL (a plain shell on a server) the lab picks EGL:
     MuJoCo's own default (GLFW) fails at the first render."""
-    import os
-    import subprocess
-    import sys
-
     drop = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")
     env = {k: v for k, v in os.environ.items() if k not in drop}
     code = ("import os, fomtool.sim, mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
