@@ -656,9 +656,19 @@ def register_cmd(
     totals, rows = register(ws, None if all_fos else fo, cfg, resume=resume)
 
     if int(os.environ.get("RANK", "0") or 0) == 0:
-        if not json_out:  # a count in the table; the ids are in --json
+        collapsed = totals["accept_every_absent"]
+        if not json_out:  # counts in the table; the ids are in --json
             totals["without_cutouts"] = len(totals["without_cutouts"])
+            totals["accept_every_absent"] = len(collapsed)
         finish("register", totals, json_out, quiet, rows=rows)
+        if collapsed and not quiet:
+            progress.stderr.print(
+                f"warning: {len(collapsed)} memor{'y' if len(collapsed) == 1 else 'ies'} accepted "
+                f"every held-out absent scene ({', '.join(collapsed)}): presence says "
+                "'present' whatever it sees, so such a memory does not reject "
+                "look-alikes; see docs/reproduction-syn30.md",
+                markup=False, highlight=False, soft_wrap=True,
+            )  # fmt: skip
 
 
 memory_app = typer.Typer(

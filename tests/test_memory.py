@@ -323,6 +323,32 @@ def test_torchrun_gloo_two_ranks_split_the_fos(ws):
     assert two[1]["overall"] == one[1]["overall"]
 
 
+def test_register_names_memories_that_accept_every_absent_scene(cli, ws, seg, monkeypatch):
+    real = reg.validate
+
+    def red_can_a_always_present(seg_, module, pool, fo_id, split, cfg):
+        v = real(seg_, module, pool, fo_id, split, cfg)
+        return {**v, "fpr": 1.0} if fo_id == "red_can_a" else {**v, "fpr": 0.5}
+
+    monkeypatch.setattr(reg, "validate", red_can_a_always_present)
+    monkeypatch.setattr(Segmenter, "from_settings", classmethod(lambda cls, s: seg))
+    cfg = RegisterConfig.for_method("fom", **{**FAST, "epochs": 1})
+    totals, rows = register(ws, ["red_can_a", "blue_cup"], cfg, segmenter=seg)
+    assert totals["accept_every_absent"] == ["red_can_a"]
+    assert {r["fo_id"]: r["val_fpr"] for r in rows} == {"red_can_a": 1.0, "blue_cup": 0.5}
+    args = ("--epochs", "1", "--present", "8", "--absent", "4", "--val-present", "4",
+            "--val-absent", "2", "-w", ws.root)  # fmt: skip
+    r = cli("register", "--fo", "red_can_a", "--fo", "blue_cup", *args)
+    assert r.exit_code == 0
+    (line,) = [x for x in r.stderr.splitlines() if x.startswith("warning:")]
+    assert "1 memory accepted every held-out absent scene (red_can_a)" in line
+    r = cli("register", "--fo", "red_can_a", "--fo", "blue_cup", "--json", *args)
+    assert json.loads(r.stdout)["accept_every_absent"] == ["red_can_a"]
+    assert "warning: 1 memory" in r.stderr  # stdout stays one JSON object
+    r = cli("register", "--fo", "red_can_a", "--fo", "blue_cup", "-q", *args)
+    assert r.exit_code == 0 and "warning" not in r.stderr
+
+
 def test_register_all_skips_fos_without_cutouts(ws, seg):
     shutil.rmtree(ws.cutouts_dir("blue_cup"))
     cfg = RegisterConfig.for_method("fom", **{**FAST, "epochs": 1})

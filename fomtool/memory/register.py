@@ -492,6 +492,8 @@ def train_fo(
         "best_epoch": state.best_epoch,
         "val_score": round(state.best_score, 4),
         "val_untrained": round(first["val_score"], 4),
+        "val_recall": _round(best.get("val_recall")),
+        "val_fpr": _round(best.get("val_fpr")),
         "loss_first": _round(metrics["train_loss_first_epoch"]),
         "loss_last": _round(metrics["train_loss_last_epoch"]),
         "resumed_from": resumed_from,
@@ -625,6 +627,9 @@ def register(
     }
     if distributed:
         totals, rows = _gather(totals, rows, world)
+    # A kept memory that accepted every held-out absent scene has a presence that says
+    # "present" whatever it sees: it cannot reject look-alikes, however well it segments.
+    totals["accept_every_absent"] = [r["fo_id"] for r in rows if r.get("val_fpr") == 1.0]
     return totals, rows
 
 
