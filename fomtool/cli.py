@@ -990,8 +990,9 @@ def train_cmd(
     ] = "run1",
     masks: Annotated[
         str,
-        typer.Option("--masks", help="FSAE masks: fom (FOM-SAM3) or oracle (simulator truth)."),
-    ] = "fom",
+        typer.Option("--masks", help="FSAE masks: segmenter (FOM-SAM3; also spelt fom) or "
+                     "oracle (simulator truth), as rollout's --masks."),
+    ] = "segmenter",
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue the run exactly from its last.pt.")
     ] = False,
@@ -1037,6 +1038,7 @@ def train_cmd(
         if value is not None:
             overrides[key] = value
     ws = Workspace.open(workspace)
+    masks = "fom" if masks == "segmenter" else masks  # the run records FOM-SAM3 masks as "fom"
     opts = TrainOptions(policy=policy, task=task, preset=preset, run=run, masks=masks,
                         resume=resume, seed=seed, val_episodes=val_episodes,
                         checkpoint_every=checkpoint_every, log_every=log_every, device=device,

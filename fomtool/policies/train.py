@@ -410,7 +410,7 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         raise FomtoolError(f"unknown policy {opts.policy!r}: use one of {', '.join(POLICIES)}")
     family, vision = POLICIES[opts.policy]
     if opts.masks not in MASK_SOURCES:
-        raise FomtoolError(f"unknown --masks {opts.masks!r}: use one of {', '.join(MASK_SOURCES)}")
+        raise FomtoolError(f"unknown --masks {opts.masks!r}: use segmenter (fom) or oracle")
     if opts.masks == "oracle" and vision != "fsae":
         raise FomtoolError(f"--masks oracle builds FSAE: it applies to dp and act, not "
                            f"{opts.policy}")  # fmt: skip

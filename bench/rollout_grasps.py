@@ -1,0 +1,113 @@
+"""Where the gripper closed in each rollout episode, against the demonstrations: the grasp
+that decides a Collect_Can or Lid_Cup episode, from the recordings alone.
+
+Per episode: how often the gripper closed (past `--closing` m: the simulated PiPER opens
+to 70 mm, a can stops its fingers at 53 mm), and for the first closing the time, the
+horizontal distance from the flange to the target's placement then, and how far the fingers
+closed in the next second: stopped by an object (`grasped`, at least `--held` m open) or not
+(`missed`, closed on nothing); `never` when it never closed; `any_grasped` when any closing
+held something. The demonstrations of the same task give the reference (the scripted
+demonstrator closes once and always grasps). A policy that closes at the demonstrator's
+time a few centimetres off misses by positioning error; one that misses and never opens
+again stalls in a state no demonstration shows (a closed, empty gripper).
+
+    .venv/bin/python bench/rollout_grasps.py -w WS rollouts/Collect_Can/act-oracle/similar \\
+        [more folders] [--demos 20] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+
+from fomtool.robots.recording import read_episode  # noqa: E402
+from fomtool.workspace import Workspace  # noqa: E402
+
+
+def grasp_events(gripper: np.ndarray, distance: np.ndarray, rate_hz: float, closing: float,
+                 held: float) -> dict[str, object]:  # fmt: skip
+    """The closings of one gripper trace (m per tick) with the flange's horizontal distance
+    to the target (m per tick)."""
+    closed = gripper < closing
+    starts = np.flatnonzero(closed & ~np.r_[False, closed[:-1]])  # each time it closes
+    row: dict[str, object] = {"closest_m": round(float(distance.min()), 4),
+                              "closings": len(starts)}  # fmt: skip
+    if not len(starts):
+        return {**row, "grasp": "never", "any_grasped": False}
+    second = max(1, round(rate_hz))
+    widths = [float(gripper[k: k + second].min()) for k in starts]
+    k = int(starts[0])
+    return {**row, "grasp": "grasped" if widths[0] >= held else "missed",
+            "any_grasped": any(w >= held for w in widths), "t_s": round(k / rate_hz, 2),
+            "distance_m": round(float(distance[k]), 4), "width_m": round(widths[0], 4)}  # fmt: skip
+
+
+def grasp(path: Path, closing: float, held: float) -> dict[str, object]:
+    """The grasp of one recording (a demonstration or a rollout episode: both name the
+    object they handle `active` and record where everything was placed)."""
+    ep = read_episode(path)
+    tx, ty = ep.meta["placements"][ep.meta["active"]][:2]
+    g = np.array([s.gripper_m for s in ep])
+    xy = np.array([s.end_pose[:2] for s in ep])
+    dist = np.hypot(xy[:, 0] - tx, xy[:, 1] - ty)
+    rate = float(ep.meta.get("rate_hz", 10.0))
+    return {"episode": path.name, **grasp_events(g, dist, rate, closing, held)}
+
+
+def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
+    kinds = [r["grasp"] for r in rows]
+    closed = [r for r in rows if r["grasp"] != "never"]
+    out: dict[str, object] = {k: kinds.count(k) for k in ("grasped", "missed", "never")}
+    out["n"] = len(rows)
+    out["any_grasped"] = sum(bool(r.get("any_grasped")) for r in rows)
+    out["closings"] = sum(int(r["closings"]) for r in rows)
+    if closed:
+        d = [float(r["distance_m"]) for r in closed]
+        out["distance_m"] = [round(float(np.min(d)), 3), round(float(np.median(d)), 3),
+                             round(float(np.max(d)), 3)]  # fmt: skip
+        out["t_s_median"] = round(float(np.median([float(r["t_s"]) for r in closed])), 1)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="+", help="rollout folders (relative to the workspace)")
+    ap.add_argument("-w", "--workspace", default=".")
+    ap.add_argument("--demos", type=int, default=20, help="demonstrations for the reference")
+    ap.add_argument("--closing", type=float, default=0.06, help="m: the gripper is closing")
+    ap.add_argument("--held", type=float, default=0.045, help="m: closed on an object")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    ws = Workspace.open(args.workspace)
+    results = {}
+    task = None
+    for name in args.folders:
+        folder = ws.root / name
+        summary = json.loads((folder / "summary.json").read_text())
+        task = summary["task"]
+        rows = []
+        for r in summary["episodes"]:
+            rows.append({**grasp(folder / r["file"], args.closing, args.held),
+                         "success": r["success"]})  # fmt: skip
+        results[name] = {"summary": summarise(rows), "episodes": rows}
+    demo_rows = []
+    for path in sorted(ws.demos_dir(task).glob("episode_*.mcap"))[: args.demos]:
+        demo_rows.append(grasp(path, args.closing, args.held))
+    results["demonstrations"] = {"summary": summarise(demo_rows), "episodes": demo_rows}
+    if args.json:
+        print(json.dumps(results))
+    else:
+        for name, r in results.items():
+            print(f"{name}: {json.dumps(r['summary'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
