@@ -1,0 +1,74 @@
+"""The rollout diagnostics in bench/: rollout_grasps.py (the closings of a gripper trace) and
+segmenter_on_scenes.py (which object a detection lands on)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+
+def _bench(name: str):
+    spec = importlib.util.spec_from_file_location(
+        name, Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+rollout_grasps = _bench("rollout_grasps")
+
+OPEN, CAN, EMPTY = 0.070, 0.053, 0.010  # m: open, stopped by a can, closed on nothing
+
+
+def _events(trace: list[float]) -> dict:
+    g = np.array(trace)
+    distance = np.linspace(0.3, 0.0, len(g))
+    return rollout_grasps.grasp_events(g, distance, 10.0, closing=0.06, held=0.045)
+
+
+def test_a_closing_stopped_by_an_object_is_a_grasp_at_its_tick_and_distance():
+    r = _events([OPEN] * 20 + [0.062, 0.058, CAN] + [CAN] * 17)
+    assert r["grasp"] == "grasped" and r["any_grasped"] and r["closings"] == 1
+    assert r["t_s"] == 2.1 and r["width_m"] == CAN
+    assert r["distance_m"] == round(0.3 - 0.3 * 21 / 39, 4)
+
+
+def test_a_closing_on_nothing_is_a_miss_and_a_later_grasp_counts_as_any():
+    r = _events([OPEN] * 10 + [0.03, EMPTY] + [EMPTY] * 8 + [OPEN] * 10 + [CAN] * 12)
+    assert r["grasp"] == "missed" and r["width_m"] == EMPTY
+    assert r["closings"] == 2 and r["any_grasped"]
+
+
+def test_a_gripper_that_never_closes_and_the_summary_counts():
+    never = _events([OPEN] * 30)
+    assert never["grasp"] == "never" and never["closings"] == 0 and not never["any_grasped"]
+    missed = _events([OPEN] * 10 + [EMPTY] * 20)
+    s = rollout_grasps.summarise([never, missed])
+    assert (s["grasped"], s["missed"], s["never"], s["n"], s["any_grasped"]) == (0, 1, 1, 2, 0)
+    assert s["distance_m"] == [round(missed["distance_m"], 3)] * 3
+
+
+def test_a_detection_is_named_by_the_object_it_covers_most():
+    classify = _bench("segmenter_on_scenes").classify
+    ids = ["target", "mate", "cup"]
+    objmap = np.full((10, 10), -1)
+    objmap[0:4, 0:4] = 0  # the target
+    objmap[0:4, 5:9] = 1  # its look-alike
+    objmap[6:9, 0:3] = 2  # another object
+    on = np.zeros((10, 10), bool)
+    on[0:4, 0:4] = True
+    assert classify(on, objmap, ids, "target", {"mate"}) == ("target", 1.0)
+    wrong = np.zeros((10, 10), bool)
+    wrong[0:4, 3:9] = True  # one column of the target, all of the mate
+    kind, iou = classify(wrong, objmap, ids, "target", {"mate"})
+    assert kind == "lookalike" and iou == 4 / (16 + 20)
+    other = np.zeros((10, 10), bool)
+    other[6:9, 0:3] = True
+    assert classify(other, objmap, ids, "target", {"mate"}) == ("other", 0.0)
+    background = np.zeros((10, 10), bool)
+    background[9, 9] = True
+    assert classify(background, objmap, ids, "target", {"mate"}) == ("other", 0.0)
+    assert classify(None, objmap, ids, "target", {"mate"}) == ("none", 0.0)
