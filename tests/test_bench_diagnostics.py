@@ -7,6 +7,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import torch
 
 
 def _bench(name: str):
@@ -72,3 +73,20 @@ def test_a_detection_is_named_by_the_object_it_covers_most():
     background[9, 9] = True
     assert classify(background, objmap, ids, "target", {"mate"}) == ("other", 0.0)
     assert classify(None, objmap, ids, "target", {"mate"}) == ("none", 0.0)
+
+
+def test_mask_agreement_counts_recall_false_finds_and_box_overlap():
+    m = _bench("fsae_mask_agreement")
+    a = torch.tensor([[0.5, 0.5, 0.2, 0.2]])
+    assert abs(float(m.box_iou(a, a)) - 1.0) < 1e-6
+    shifted = torch.tensor([[0.6, 0.5, 0.2, 0.2]])  # half the width over: 1/3
+    assert abs(float(m.box_iou(a, shifted)) - 1 / 3) < 1e-6
+    assert float(m.box_iou(a, torch.tensor([[0.9, 0.9, 0.1, 0.1]]))) == 0.0
+    # 4 frames, one FO-view column varied, the others copies
+    found = torch.tensor([1, 1, 0, 1])[:, None].repeat(1, 4)
+    visible = torch.tensor([1, 1, 1, 0])[:, None].repeat(1, 4)
+    iou = torch.tensor([0.9, 0.3, 0.0, 0.0])[:, None].repeat(1, 4)
+    r = m.agreement(found, visible, iou)["active@static"]
+    assert r["visible"] == 0.75 and r["found"] == 0.75
+    assert r["recall"] == round(2 / 3, 4) and r["false_finds"] == 1.0
+    assert r["box_iou"] == 0.6 and r["box_iou_0.5"] == 0.5
