@@ -33,7 +33,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from policy_open_loop import load_run  # noqa: E402
 
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.policies.inference import Policy  # noqa: E402
@@ -42,7 +42,6 @@ from fomtool.rollout.runner import run_fos  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
 from fomtool.sim.lab import SimLab  # noqa: E402
 from fomtool.sim.tasks import get_task  # noqa: E402
-from fomtool.workspace import Workspace  # noqa: E402
 
 
 def render(lab: SimLab, scenario, fos: tuple[str, str]) -> tuple[dict, dict]:
@@ -81,11 +80,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    ws = Workspace.open(args.workspace)
-    policy = Policy.load(ws, args.run)
+    ws, policy, oracle = load_run(args.workspace, args.run, args.threads)
     meta = policy.meta
-    oracle = (meta.get("options") or {}).get("masks") == "oracle"
     if policy.vision != "scene" and not oracle:
         print("error: a --masks oracle run or a scene-level run (the masks are held fixed from "
               "the simulator)", file=sys.stderr)  # fmt: skip

@@ -57,6 +57,15 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
             "hold_gripper_m": float(h[6])}  # fmt: skip
 
 
+def load_run(workspace: str, run: str, threads: int) -> tuple[Workspace, Policy, bool]:
+    """(workspace, the trained policy, whether it was trained on oracle masks), torch on
+    `threads` threads: how the policy benches in bench/ open a run."""
+    torch.set_num_threads(threads)
+    ws = Workspace.open(workspace)
+    policy = Policy.load(ws, run)
+    return ws, policy, (policy.meta.get("options") or {}).get("masks") == "oracle"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", help="a trained run folder (relative to the workspace or absolute)")
@@ -67,11 +76,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    ws = Workspace.open(args.workspace)
-    policy = Policy.load(ws, args.run)
+    ws, policy, oracle = load_run(args.workspace, args.run, args.threads)
     meta = policy.meta
-    oracle = (meta.get("options") or {}).get("masks") == "oracle"
     demos = ws.demos_dir(meta["task"])
     rows = []
     splits = [("train", meta["train_episodes"][: args.train]),
