@@ -79,6 +79,7 @@ def main() -> int:
     seg = Segmenter.from_settings(ws.settings["segmenter"])
     lab = SimLab.open(ws)
     results: dict[str, dict] = {}
+    memories: dict[str, bank.Memory] = {}
     try:
         for setting in args.settings.split(","):
             counts = {(m, v): dict.fromkeys((*KINDS, "visible"), 0)
@@ -87,13 +88,16 @@ def main() -> int:
             for e in range(args.episodes):
                 sc = scenario_for(task, lab.spec, active, passive, setting, e, args.seed)
                 mates = {m.id for m in lab.spec.mates(sc.target)}
-                memory = bank.load(ws, sc.target, seg)
+                if sc.target not in memories:
+                    memories[sc.target] = bank.load(ws, sc.target, seg)
+                memory = memories[sc.target]
                 tokens, valid = memory.batch(seg.device)
                 place(sc, lab.arm)
                 for v in VIEWS:
                     frame, objmap = lab.cameras[v].read_segmented()
                     ids = lab.cameras[v].renderer.ids
                     size = objmap.shape
+                    visible = sc.target in ids and bool((objmap == ids.index(sc.target)).any())
                     vis = seg.vision(seg.preprocess([frame.image]))
                     with torch.no_grad():
                         fom = seg.detect(seg.forward(vis, tokens, valid), args.threshold,
@@ -104,8 +108,7 @@ def main() -> int:
                         kind, iou = classify(None if det is None else det.mask, objmap, ids,
                                              sc.target, mates)  # fmt: skip
                         counts[(m, v)][kind] += 1
-                        counts[(m, v)]["visible"] += int(sc.target in ids and bool(
-                            (objmap == ids.index(sc.target)).any()))
+                        counts[(m, v)]["visible"] += int(visible)
                         ious[(m, v)].append(iou)
             results[setting] = {f"{m}@{v}": {**counts[(m, v)],
                                              "target_iou": round(float(np.mean(ious[(m, v)])), 3)}

@@ -1038,7 +1038,6 @@ def train_cmd(
         if value is not None:
             overrides[key] = value
     ws = Workspace.open(workspace)
-    masks = "fom" if masks == "segmenter" else masks  # the run records FOM-SAM3 masks as "fom"
     opts = TrainOptions(policy=policy, task=task, preset=preset, run=run, masks=masks,
                         resume=resume, seed=seed, val_episodes=val_episodes,
                         checkpoint_every=checkpoint_every, log_every=log_every, device=device,

@@ -409,6 +409,8 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
     if opts.policy not in POLICIES:
         raise FomtoolError(f"unknown policy {opts.policy!r}: use one of {', '.join(POLICIES)}")
     family, vision = POLICIES[opts.policy]
+    if opts.masks == "segmenter":  # rollout's name for it; a run records FOM-SAM3 masks as "fom"
+        opts.masks = "fom"
     if opts.masks not in MASK_SOURCES:
         raise FomtoolError(f"unknown --masks {opts.masks!r}: use segmenter (fom) or oracle")
     if opts.masks == "oracle" and vision != "fsae":
