@@ -1025,7 +1025,9 @@ def train_cmd(
     and what the policy needs is cached under cache/policies/<task>/, keyed by the segmenter,
     image size and memory checksums: a second run reuses it. Writes
     policies/<task>/<policy>/<run>/ (last.pt, checkpoints/, train_log.jsonl, loss_curve.png,
-    policy.json). Never overwrites a run: give --resume or a new --run. Multi-GPU:
+    policy.json). Never overwrites a run: give --resume or a new --run. A new run leaves out
+    the demonstrations cut short (stopped by a signal, or the demonstrator failed), each with a
+    warning, and names them under left_out. Multi-GPU:
     torchrun --nproc_per_node N -m fomtool.cli train ...
     """
     from fomtool.policies.train import POLICIES, TrainOptions, parse_settings, train

@@ -251,3 +251,61 @@ def test_bad_inputs_give_one_line(ws, cli, tmp_path):
     (other / "memory" / f"{PASSIVE}.safetensors").unlink()
     err = one_line_error(cli(*base, "--policy", "dp", "-w", other))
     assert f"{PASSIVE!r}" in err and "register" in err and "--masks oracle" in err
+
+
+def _rewrite_end(path: Path, **end: str) -> None:
+    """Rewrite an episode file with its end metadata changed (as if it had ended otherwise)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = list(reader.iter_messages())
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    metadata["episode_end"].update(end)
+    out = path.with_suffix(".tmp")
+    with open(out, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data)
+                   for sid, s in summary.schemas.items()}  # fmt: skip
+        channels = {cid: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id])
+                    for cid, c in summary.channels.items()}  # fmt: skip
+        w.add_metadata("episode", metadata["episode"])
+        for _, ch, m in messages:
+            w.add_message(channels[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.add_metadata("episode_end", metadata["episode_end"])
+        w.finish()
+    out.replace(path)
+
+
+def test_a_demonstration_cut_short_is_left_out_of_a_new_run(ws, seg, tmp_path, cli):
+    other = tmp_path / "ws_cut"
+    shutil.copytree(ws, other, ignore=shutil.ignore_patterns("policies"))
+    demos = other / "demos" / TASK
+    _rewrite_end(demos / "episode_000001.mcap", end_reason="signal SIGTERM")
+    from fomtool.robots.recording import read_episode
+
+    ep = read_episode(demos / "episode_000001.mcap")
+    assert ep.complete and ep.meta["end_reason"] == "signal SIGTERM"  # still a readable file
+    from fomtool.robots.recording import read_episode_meta
+
+    assert read_episode_meta(demos / "episode_000001.mcap")["end_reason"] == "signal SIGTERM"
+    cut = tmp_path / "cut.mcap"  # no intact summary: nothing to read without the messages
+    cut.write_bytes((demos / "episode_000001.mcap").read_bytes()[:-100])
+    assert read_episode_meta(cut) is None and read_episode_meta(tmp_path / "none.mcap") is None
+    out = lib_train(other, seg, "dp", "cut", overrides={"steps": 1, "batch_size": 4})
+    assert out["left_out"] == {"episode_000001.mcap": "signal SIGTERM"}
+    meta = json.loads((Path(out["run_dir"]) / "policy.json").read_text())
+    assert meta["episodes"] == ["episode_000000.mcap", "episode_000002.mcap"]
+    assert meta["left_out"] == out["left_out"]
+    # a time-capped demonstration (these 1.5 s ones) is a demonstration: kept
+    assert out["train_episodes"] + out["val_episodes"] == 2
+    # every demonstration cut short: one line, nothing trained
+    for name in ("episode_000000.mcap", "episode_000002.mcap"):
+        _rewrite_end(demos / name, end_reason="demonstrator failed (no grasp)")
+    err = one_line_error(cli("train", "--policy", "dp", "--task", TASK, "--run", "none", "-w",
+                             other, "--steps", "1", *TINY["dp"]))  # fmt: skip
+    assert "cut short" in err and "3 demonstrations" in err
+    assert not (other / "policies" / TASK / "dp" / "none").exists()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -218,6 +219,25 @@ def test_reuse_swaps_in_the_similar_fos_memory(ws, seg, cli):
     err = one_line_error(cli("rollout", "--policy", "dp-scene", "--task", TASK, "--setting",
                              "reuse", "-w", ws))  # fmt: skip
     assert "cannot be told which FO" in err
+
+
+@pytest.mark.parametrize("policy", ["dp-s2", "act-scene"])
+def test_baseline_rollout_in_the_similar_setting(ws, seg, policy, tmp_path):
+    """The baselines of Table II drive the arm too: dp-s2 prompts the segmenter with the FOs'
+    category phrases every plan, act-scene sees only the two whole images."""
+    fam = "dp" if policy.startswith("dp") else "act"
+    ws = shutil.copytree(ws, tmp_path / "ws", ignore=shutil.ignore_patterns("rollouts"))
+    train(Workspace.open(ws), TrainOptions(policy, TASK, overrides=TINY[fam]), segmenter=seg)
+    summary, _ = rollout(ws, seg, policy=policy, setting="similar", episodes=1, time_limit_s=0.5)
+    assert summary["masks"] is None and summary["n"] == 1 and summary["target"] == ACTIVE
+    folder = Workspace.open(ws).rollout_dir(TASK, policy, "similar")
+    ep = R.read_episode(folder / "episode_000000.mcap")
+    assert ep.complete and len(ep) == 5 and ep.meta["scenario"]["confusers"] == [MATE]
+    chunks = _by_tick(ep, CHUNK_TOPIC)
+    assert chunks[0]["replanned"] and np.isfinite(chunks[0]["actions"]).all()
+    assert len(chunks[0]["actions"]) == (16 if fam == "dp" else 30)
+    # no FO detections: dp-s2's mask channel is the union of its category phrases' masks
+    assert all(not t["fos"] for t in _by_tick(ep, DETECTIONS_TOPIC.format("static")))
 
 
 def test_an_earlier_rollout_is_continued_only_with_resume(ws, seg, cli):

@@ -40,7 +40,7 @@ from torch import Tensor
 from fomtool.errors import FomtoolError
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.progress import bar
-from fomtool.robots.recording import Episode, episode_paths, read_episode
+from fomtool.robots.recording import Episode, episode_paths, read_episode, read_episode_meta
 from fomtool.workspace import Workspace, atomic_write_bytes
 
 VIEWS = ("static", "wrist")
@@ -75,6 +75,19 @@ def task_episodes(ws: Workspace, task: str) -> list[Path]:
                 "move it out of the folder before training"
             )
     return paths
+
+
+def cut_short(paths: list[Path]) -> dict[str, str]:
+    """The demonstrations a new run leaves out, by file name, with why: one stopped by a signal
+    (Ctrl-C, SIGTERM) or one whose demonstrator failed shows a task cut off or done wrong, not
+    the task. An episode that reached its time cap, or one the operator ended with a key, is
+    kept: it is the demonstration as its demonstrator meant it."""
+    out = {}
+    for p in paths:
+        end = str((read_episode_meta(p) or {}).get("end_reason") or "")
+        if end.startswith(("signal ", "demonstrator failed")):
+            out[p.name] = end
+    return out
 
 
 def pose_gripper(end_pose: np.ndarray, gripper: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import math
 import os
 import re
@@ -42,6 +43,7 @@ from fomtool.policies.dataset import (
     CacheBuilder,
     CacheSpec,
     Windows,
+    cut_short,
     split_episodes,
     task_episodes,
 )
@@ -49,6 +51,8 @@ from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.progress import bar
 from fomtool.progress import set_enabled as set_progress
 from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json, atomic_write_text
+
+log = logging.getLogger(__name__)
 
 # policy name -> (model family, vision)
 POLICIES: dict[str, tuple[str, str]] = {
@@ -422,12 +426,23 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         torch.set_num_threads(opts.threads)
     paths = task_episodes(ws, opts.task)
     ck = load_checkpoint(folder / "last.pt") if opts.resume else None
+    left_out: dict[str, str] = {}
+    if ck is None:  # a resumed run keeps the demonstrations it started with
+        left_out = cut_short(paths)
+        if len(left_out) == len(paths):
+            raise FomtoolError(f"all {len(paths)} demonstrations of {opts.task} were cut short "
+                               f"(stopped by a signal, or the demonstrator failed): record "
+                               f"others with `fomtool record-demo`")  # fmt: skip
+        for name, why in left_out.items():
+            log.warning("train: %s left out: it ended by %s", name, why)
+        paths = [p for p in paths if p.name not in left_out]
     if ck is not None:
         changed = sorted(set(opts.overrides) - {"steps"})
         if changed:
             raise FomtoolError(f"--resume continues the run with its own settings; only --steps "
                                f"may change (not {', '.join(changed)})")  # fmt: skip
         config = config_from_dict(family, ck["config"])
+        left_out = ck.get("left_out", {})
         if "steps" in opts.overrides:
             config.steps = int(opts.overrides["steps"])
         saved = ck["options"]
@@ -506,7 +521,8 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         "task": opts.task, "run": opts.run, "config": config.to_dict(),
         "options": {"seed": opts.seed, "masks": opts.masks, "preset": opts.preset,
                     "val_episodes": opts.val_episodes},
-        "episodes": [p.name for p in paths], "train_episodes": [paths[i].name for i in train_idx],
+        "episodes": [p.name for p in paths], "left_out": left_out,
+        "train_episodes": [paths[i].name for i in train_idx],
         "val_episodes": [paths[i].name for i in val_idx],
         "cache_key": builder.key(list(builder.memory_sha)), "segmenter": seg_info,
         "memories": dict(builder.memory_sha), "cameras": ["static", "wrist"],
@@ -583,7 +599,7 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         "task": opts.task, "policy": opts.policy, "run": opts.run, "preset": opts.preset,
         "masks": opts.masks if vision == "fsae" else None, "step": step, "steps": config.steps,
         "complete": step >= config.steps, "train_episodes": len(train_idx),
-        "val_episodes": len(val_idx), "train_samples": len(train_data),
+        "val_episodes": len(val_idx), "left_out": left_out, "train_samples": len(train_data),
         "first_loss": first_loss, "last_loss": last_loss, "val_loss": val,
         "steps_per_s": round(done_here / wall, 3) if wall > 0 else None,
         "samples_per_s": round(samples / wall, 2) if wall > 0 else None,

@@ -687,6 +687,31 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
     )
 
 
+def read_episode_meta(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The start and end metadata of a finished episode file, read through its MCAP summary
+    without its messages (milliseconds, where `read_episode` decodes every tick); None where
+    the file has no intact summary (read it with `read_episode` to learn more)."""
+    try:
+        with open(path, "rb") as f:
+            summary, problem = check_end(f)
+            if summary is None or problem is not None:
+                return None
+            records, damaged = [], []
+            for mi in summary.metadata_indexes:
+                try:
+                    records += _chunk_records(f, mi.offset, mi.length)
+                except _READ_ERRORS as e:
+                    damaged.append(describe_read_error(e))
+    except OSError:
+        return None
+    if damaged:
+        return None
+    metadata = _collect(records).metadata
+    if "episode" not in metadata:
+        return None
+    return {**_meta_values(metadata["episode"]), **_meta_values(metadata.get("episode_end", {}))}
+
+
 def episode_paths(folder: str | os.PathLike[str]) -> list[Path]:
     """The episode files of a demos folder (complete and partial), in episode order."""
     folder = Path(folder)
