@@ -120,6 +120,19 @@ def test_detection_hold_keeps_a_lost_fo_for_a_few_ticks_then_relocalises():
     assert DetectionHold(ticks=0).update("static", "can", None) is None
 
 
+def test_a_text_prompt_records_every_detection_of_the_phrase():
+    """dp-s2's record: all of a category phrase's detections (the look-alike too), none held."""
+    hold = DetectionHold(ticks=3)
+    hold.prompt("static", "can", [_det(2), _det(12)])
+    hold.prompt("wrist", "can", [])
+    seen = hold.prompted[("static", "can")]
+    assert [d.state for d in seen] == ["text", "text"] and seen[1].box_xyxy == (0.6, 0.25, 0.8, 0.5)
+    assert all(d.outline and d.score == 0.9 and d.age == 0 for d in seen)
+    lost = hold.prompted[("wrist", "can")]
+    assert [(d.state, d.box_xyxy) for d in lost] == [("lost", None)]
+    assert hold.counts["text"] == 1 and hold.counts["lost"] == 1 and not hold.seen
+
+
 # ---------------------------------------------------------------------------------------------
 # Rollouts in simulation
 
@@ -236,8 +249,22 @@ def test_baseline_rollout_in_the_similar_setting(ws, seg, policy, tmp_path):
     chunks = _by_tick(ep, CHUNK_TOPIC)
     assert chunks[0]["replanned"] and np.isfinite(chunks[0]["actions"]).all()
     assert len(chunks[0]["actions"]) == (16 if fam == "dp" else 30)
-    # no FO detections: dp-s2's mask channel is the union of its category phrases' masks
-    assert all(not t["fos"] for t in _by_tick(ep, DETECTIONS_TOPIC.format("static")))
+    ticks = _by_tick(ep, DETECTIONS_TOPIC.format("static"))
+    if policy == "act-scene":  # whole images: no FO is ever looked for
+        assert all(not t["fos"] for t in ticks) and ep.meta["detections"] == {}
+        return
+    # dp-s2 prompts both FOs' category phrases when it plans (tick 0 of a 16-step chunk) and
+    # records each phrase's detections, or one "lost" entry; nothing between plans
+    first = ticks[0]["fos"]
+    assert {(d["fo"], d["role"]) for d in first} == {(ACTIVE, "active"), (PASSIVE, "passive")}
+    assert all(d["state"] in ("text", "lost") for d in first)
+    for d in first:
+        assert (d["box_xyxy"] is None) == (d["state"] == "lost")
+        if d["state"] == "text":
+            assert 0 <= d["box_xyxy"][0] < d["box_xyxy"][2] <= 1 and d["outline"]
+    assert all(not t["fos"] for t in ticks[1:])
+    counts = ep.meta["detections"]
+    assert counts["text"] + counts["lost"] == 4 and counts["fresh"] == counts["held"] == 0
 
 
 def test_an_earlier_rollout_is_continued_only_with_resume(ws, seg, cli):

@@ -374,14 +374,19 @@ def encode_fsae(
 
 @torch.no_grad()
 def s2_masks(seg: Any, images: dict[str, list[np.ndarray]], phrases: list[str],
-             threshold: float, size: int) -> Tensor:  # fmt: skip
-    """(n, 2, size, size) uint8: per view, the union of every detection of the phrases."""
+             threshold: float, size: int,
+             found: dict[tuple[str, int], list[Any]] | None = None) -> Tensor:  # fmt: skip
+    """(n, 2, size, size) uint8: per view, the union of every detection of the phrases.
+    `found`, when given, receives the last frame's detections per (view, phrase index): what
+    a rollout records of the text prompt."""
     out = []
     for view in VIEWS:
         res = seg.detections(seg.segment(images[view], phrases), threshold)
         for j in range(len(images[view])):
             union = np.zeros((seg.image_size, seg.image_size), bool)
-            for dets in res[j * len(phrases):(j + 1) * len(phrases)]:
+            for i, dets in enumerate(res[j * len(phrases):(j + 1) * len(phrases)]):
+                if found is not None and j == len(images[view]) - 1:
+                    found[(view, i)] = list(dets)
                 for dt in dets:
                     union |= dt.mask
             out.append(_resize(union.astype(np.uint8) * 255, size))

@@ -50,7 +50,7 @@ class HeldDetection:
 
     box_xyxy: tuple[float, float, float, float] | None  # normalised to the frame, [0, 1]
     score: float | None
-    state: str  # fresh | held | lost | oracle
+    state: str  # fresh | held | lost | oracle | text
     age: int  # steps since the segmenter last found it (0 = this step)
     outline: list[list[float]]  # the mask's largest contour, normalised (x, y)
 
@@ -74,7 +74,10 @@ class DetectionHold:
     """Keeps each (view, FO)'s last detection for `ticks` steps after the segmenter loses it
     (a hand passing in front, motion blur), so one missed frame does not flip the policy's
     FSAE input to "absent"; after that the FO counts as lost and the next detection anywhere
-    in the frame re-localises it. `seen` holds what each FO-view got at the last step."""
+    in the frame re-localises it. `seen` holds what each FO-view got at the last step.
+
+    dp-s2 prompts its FOs' category phrases instead (no memory, nothing held): `prompted`
+    holds every detection of the phrase per FO-view, at the steps it plans only."""
 
     def __init__(self, ticks: int = 3):
         if ticks < 0:
@@ -85,7 +88,9 @@ class DetectionHold:
     def reset(self) -> None:
         self._last: dict[tuple[str, str], tuple[Any, int]] = {}
         self.seen: dict[tuple[str, str], HeldDetection] = {}
-        self.counts = {"fresh": 0, "held": 0, "lost": 0, "relocalised": 0, "oracle": 0}
+        self.prompted: dict[tuple[str, str], list[HeldDetection]] = {}
+        self.counts = {"fresh": 0, "held": 0, "lost": 0, "relocalised": 0, "oracle": 0,
+                       "text": 0}  # fmt: skip
 
     def update(self, view: str, fo: str, det: Any) -> Any:
         """This step's detection (a `Segmenter.detect` result or None) -> the one to use."""
@@ -120,12 +125,27 @@ class DetectionHold:
                                               "oracle", 0, mask_outline(mask))  # fmt: skip
         self.counts["oracle"] += 1
 
+    def prompt(self, view: str, fo: str, dets: list[Any]) -> None:
+        """Record a text prompt's detections of one FO's category phrase (dp-s2): all of
+        them, look-alikes included, as the policy's mask channel unites them; none found is
+        one "lost" entry."""
+        if not dets:
+            self.prompted[(view, fo)] = [HeldDetection(None, None, "lost", -1, [])]
+            self.counts["lost"] += 1
+            return
+        self.prompted[(view, fo)] = [_held(dt, "text", 0) for dt in dets]
+        self.counts["text"] += 1
+
     def _see(self, key: tuple[str, str], det: Any, state: str, age: int) -> None:
-        h, w = det.mask.shape
-        box = tuple(round(float(v), 4) for v in np.divide(det.box_xyxy, (w, h, w, h)))
-        self.seen[key] = HeldDetection(box, round(float(det.score), 4), state, age,  # type: ignore[arg-type]
-                                       mask_outline(det.mask))  # fmt: skip
+        self.seen[key] = _held(det, state, age)
         self.counts[state] += 1
+
+
+def _held(det: Any, state: str, age: int) -> HeldDetection:
+    h, w = det.mask.shape
+    box = tuple(round(float(v), 4) for v in np.divide(det.box_xyxy, (w, h, w, h)))
+    return HeldDetection(box, round(float(det.score), 4), state, age,  # type: ignore[arg-type]
+                         mask_outline(det.mask))  # fmt: skip
 
 
 class Policy:
@@ -224,9 +244,13 @@ class Policy:
                     raise FomtoolError("set the FOs first (Policy.set_fos): dp-s2 prompts their "
                                        "category phrases")  # fmt: skip
                 t0 = time.perf_counter()
+                found: dict[tuple[str, int], list[Any]] = {}
                 obs["s2mask"] = s2_masks(self.seg, frames, self.phrases, self.threshold,
-                                         self.config.scene_size)  # fmt: skip
+                                         self.config.scene_size, found)  # fmt: skip
                 self.timings["segment_s"] = time.perf_counter() - t0
+                if self.hold is not None:
+                    for (view, i), dets in found.items():
+                        self.hold.prompt(view, self.fo_ids[i], dets)
         return {k: v.to(self.device) for k, v in obs.items()}
 
     @torch.no_grad()
@@ -249,6 +273,8 @@ class Policy:
                 self.observation(images, end_pose, gripper_m, truth)  # keeps the hold current
             else:
                 self._prev = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
+                if self.hold is not None:
+                    self.hold.prompted = {}  # dp-s2 prompts only when it plans
             return self._queue.popleft()
         obs = self.observation(images, end_pose, gripper_m, truth)
         t0 = time.perf_counter()

@@ -101,7 +101,8 @@ _DETECTION = {
                      "description": "normalised to the frame, [0, 1]"},
         "score": {"type": ["number", "null"]},
         "state": {"type": "string", "description": "fresh, held (last detection kept), lost, "
-                  "oracle (the simulator's mask)"},
+                  "oracle (the simulator's mask), text (dp-s2: one of the "
+                  "detections of the FO's category phrase)"},
         "age": {"type": "integer", "description": "ticks since last found (-1 lost)"},
         "outline": {"type": "array", "items": _VEC, "description": "mask contour, normalised"},
     },
@@ -498,12 +499,14 @@ def _action_json(tick: int, a: np.ndarray) -> dict[str, Any]:
 def _detections_json(policy: Any, tick: int, camera: str,
                      labels: dict[str, tuple[str, str]]) -> dict[str, Any]:  # fmt: skip
     fos = []
+    hold = policy.hold
     for key, (role, fo) in labels.items():
-        d = policy.hold.seen.get((camera, key)) if policy.hold is not None else None
-        if d is None:
+        if hold is None:
             continue
-        fos.append({"fo": fo, "role": role, "box_xyxy": d.box_xyxy, "score": d.score,
-                    "state": d.state, "age": d.age, "outline": d.outline})  # fmt: skip
+        seen = hold.prompted.get((camera, key)) or [hold.seen.get((camera, key))]
+        fos += [{"fo": fo, "role": role, "box_xyxy": d.box_xyxy, "score": d.score,
+                 "state": d.state, "age": d.age, "outline": d.outline}
+                for d in seen if d is not None]  # fmt: skip
     return {"tick": tick, "camera": camera, "fos": fos}
 
 
