@@ -42,6 +42,9 @@
 #   PHASE=all (or "prep": workspace, memories, demonstrations; "learn": training, rollouts
 #   and the report on what "prep" made; "report": the tables and times only)
 #   FOMTOOL=.venv/bin/fomtool   PYTHON=python3 (reads world.json and the stages' JSON)
+#   KEEP= (a folder, e.g. in a git checkout: every finished cell's summary.json is copied to
+#   KEEP/rollouts/<task>/<policy>/<setting>/ as it completes, with the step times, so the
+#   results outlive the workspace; `fomtool rollout report -w KEEP` prints Table II from them)
 #
 # Resumable: a step whose output is complete is skipped; demonstrations are topped up to
 # DEMOS (an interrupted recording's .partial file is removed and recorded again), a run with
@@ -83,6 +86,7 @@ POOL=${POOL:-world}
 PHASE=${PHASE:-all}
 FOMTOOL=${FOMTOOL:-.venv/bin/fomtool}
 PYTHON=${PYTHON:-python3}
+KEEP=${KEEP:-}
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 
 case "$PHASE" in all|prep|learn|report) ;; *) echo "PHASE=$PHASE: use all, prep, learn or report" >&2; exit 2;; esac
@@ -104,6 +108,11 @@ json() {  # json FILE EXPR: EXPR of the JSON object d in FILE (empty when FILE i
   "$PYTHON" -c 'import json, sys; d = json.load(open(sys.argv[1])); print(eval(sys.argv[2]))' "$1" "$2"
 }
 has() { [[ " $1 " == *" $2 "* ]]; }  # has LIST WORD
+keep() {  # keep FILE: a copy under KEEP, at the same path relative to WS (no KEEP: nothing)
+  [ -n "$KEEP" ] && [ -f "$1" ] || return 0
+  local rel=${1#"$WS"/}
+  mkdir -p "$KEEP/$(dirname "$rel")" && cp -- "$1" "$KEEP/$rel.tmp" && mv -- "$KEEP/$rel.tmp" "$KEEP/$rel"
+}
 
 # The task's categories (fomtool/sim/tasks.py): active, passive, the passive's kind
 categories() {
@@ -274,6 +283,7 @@ rollout_one() {  # rollout_one TASK POLICY MASKS(segmenter|oracle) SETTING
       "move that folder away to roll out $run"
   fi
   if [ "$(json "$summary" 'd.get("complete") and d["n"] >= '"$EPISODES")" = True ]; then
+    keep "$summary"
     return 0
   fi
   [ -n "$TIME_LIMIT" ] && limit=(--time-limit "$TIME_LIMIT")
@@ -281,6 +291,8 @@ rollout_one() {  # rollout_one TASK POLICY MASKS(segmenter|oracle) SETTING
   step "rollout-$1-$label-$4" "$FOMTOOL" rollout -w "$WS" --policy "$2" --task "$1" \
     --run "$run" --robot sim --setting "$4" "${masks[@]}" --episodes "$EPISODES" \
     --seed "$SEED" "${limit[@]}" "${hold[@]}" "${threads[@]}" "${device[@]}" --resume -q
+  keep "$summary"
+  keep "$TIMES"
 }
 
 if [ "$PHASE" = all ] || [ "$PHASE" = learn ]; then
@@ -314,6 +326,9 @@ mkdir -p "$WS/reports/rollout"
 export COLUMNS=${COLUMNS:-160}  # into a file rich would wrap the tables at 80 columns
 step report "$FOMTOOL" rollout report -w "$WS" > "$WS/reports/rollout/table2.txt"
 "$FOMTOOL" rollout report -w "$WS" --json > "$WS/reports/rollout/table2.json"
+keep "$WS/reports/rollout/table2.txt"
+keep "$WS/reports/rollout/table2.json"
+keep "$TIMES"
 cat "$WS/reports/rollout/table2.txt"
 echo
 column -t -s $'\t' "$TIMES"
