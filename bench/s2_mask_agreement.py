@@ -12,7 +12,7 @@ Per view this prints, over the frames where the FO shows:
 - `empty`: frames with an empty channel.
 
     .venv/bin/python bench/s2_mask_agreement.py -w WS policies/Collect_Can/dp-s2/RUN \\
-        [--episodes 20] [--json]
+        [--episodes 20] [--json]      (or cache/policies/Collect_Can/s2-<key> for the run)
 """
 
 from __future__ import annotations
@@ -59,16 +59,18 @@ def agreement(rows: list[dict[str, float]]) -> dict[str, float | None]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="a dp-s2 run (its cache is read)")
+    ap.add_argument("run", help="a dp-s2 run (its cache is read), or its cache folder")
     ap.add_argument("-w", "--workspace", default=".")
     ap.add_argument("--episodes", type=int, default=0, help="the first N cached episodes (0: all)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ws = Workspace.open(args.workspace)
     run = ws.root / args.run
-    meta = json.loads((run / "policy.json").read_text())
-    folder = cache_folder(ws, run)
-    recordings = {p.name.split(".")[0]: p for p in task_episodes(ws, meta["task"])}
+    if (run / "key.json").is_file():  # the cache folder itself: cache/policies/<task>/s2-*
+        folder, task = run, run.parent.name
+    else:
+        folder, task = cache_folder(ws, run), json.loads((run / "policy.json").read_text())["task"]
+    recordings = {p.name.split(".")[0]: p for p in task_episodes(ws, task)}
     files = sorted(folder.glob("*.safetensors"))
     if args.episodes:
         files = files[: args.episodes]
