@@ -1,0 +1,65 @@
+"""Fill a policy's training cache (cache/policies/<task>/) from the last demonstration
+backwards, beside the `fomtool train` that fills it from the first: the same CacheBuilder, key
+and files, so the two meet in the middle and train reads the rest as hits. On a 2-core machine
+this halves the segmenter pass before a long run (the second-generation builtin's vision pass
+is 172 ms a frame: an hour for 120 demonstrations).
+
+    .venv/bin/python bench/fill_policy_cache.py -w WS --task Push_Box --policy dp --masks oracle
+    [--forward]
+
+It needs the FO memories that train needs (`--masks segmenter`, the default for dp and act).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+
+from fomtool.errors import FomtoolError  # noqa: E402
+from fomtool.policies.dataset import CacheBuilder, cut_short, task_episodes  # noqa: E402
+from fomtool.policies.train import POLICIES, cache_spec, make_config  # noqa: E402
+from fomtool.workspace import Workspace  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("-w", "--workspace", default=".")
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--policy", required=True, choices=sorted(POLICIES))
+    ap.add_argument("--masks", default="segmenter", choices=("segmenter", "oracle"))
+    ap.add_argument("--preset", default="cpu", choices=("cpu", "paper"))
+    ap.add_argument("--forward", action="store_true", help="first to last instead")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    try:
+        ws = Workspace.open(args.workspace)
+        family, vision = POLICIES[args.policy]
+        config = make_config(family, vision, args.preset, {})
+        masks = "fom" if args.masks == "segmenter" else "oracle"
+        seg = None
+        if vision != "scene":
+            from fomtool.seg.sam3 import Segmenter
+
+            seg = Segmenter.from_settings(ws.settings["segmenter"])
+        builder = CacheBuilder(ws, args.task, cache_spec(vision, masks, config), seg)
+        paths = task_episodes(ws, args.task)
+        left_out = cut_short(paths)  # as a new train run: those are never cached
+        paths = [p for p in paths if p.name not in left_out]
+        builder.build(paths if args.forward else list(reversed(paths)))
+    except FomtoolError as e:
+        print(f"fill_policy_cache: error: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: builder.stats[k] for k in ("episodes", "hits", "built", "seconds",
+                                                   "folder")}))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
