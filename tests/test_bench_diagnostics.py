@@ -3,23 +3,11 @@ segmenter_on_scenes.py (which object a detection lands on)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
+from bench_scripts import load
 
-
-def _bench(name: str):
-    spec = importlib.util.spec_from_file_location(
-        name, Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-rollout_grasps = _bench("rollout_grasps")
+rollout_grasps = load("rollout_grasps")
 
 OPEN, CAN, EMPTY = 0.070, 0.053, 0.010  # m: open, stopped by a can, closed on nothing
 
@@ -53,7 +41,7 @@ def test_a_gripper_that_never_closes_and_the_summary_counts():
 
 
 def test_a_detection_is_named_by_the_object_it_covers_most():
-    classify = _bench("segmenter_on_scenes").classify
+    classify = load("segmenter_on_scenes").classify
     ids = ["target", "mate", "cup"]
     objmap = np.full((10, 10), -1)
     objmap[0:4, 0:4] = 0  # the target
@@ -76,7 +64,7 @@ def test_a_detection_is_named_by_the_object_it_covers_most():
 
 
 def test_mask_agreement_counts_recall_false_finds_and_box_overlap():
-    m = _bench("fsae_mask_agreement")
+    m = load("fsae_mask_agreement")
     a = torch.tensor([[0.5, 0.5, 0.2, 0.2]])
     assert abs(float(m.box_iou(a, a)) - 1.0) < 1e-6
     shifted = torch.tensor([[0.6, 0.5, 0.2, 0.2]])  # half the width over: 1/3

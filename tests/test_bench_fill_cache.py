@@ -3,12 +3,12 @@ one `train` reads (same key and files), so a run started after it builds nothing
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
+from bench_scripts import load
 from policy_fixtures import TASK, make_policy_ws
 
 from fomtool.policies.train import TrainOptions, train
@@ -17,18 +17,9 @@ from fomtool.workspace import Workspace
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _bench(name: str):
-    spec = importlib.util.spec_from_file_location(
-        name, Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_backwards_fill_is_the_cache_train_reads(tmp_path, monkeypatch, capsys):
     root = make_policy_ws(tmp_path / "ws")
-    fill = _bench("fill_policy_cache")
+    fill = load("fill_policy_cache")
     argv = ["fill_policy_cache.py", "-w", str(root), "--task", TASK, "--policy", "dp",
             "--masks", "oracle"]  # fmt: skip
     monkeypatch.setattr(sys, "argv", argv)

@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import torch
+from bench_scripts import load
 
-_spec = importlib.util.spec_from_file_location(
-    "probe_lookalikes", Path(__file__).resolve().parents[1] / "bench" / "probe_lookalikes.py"
-)
-probe_lookalikes = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(probe_lookalikes)
+probe_lookalikes = load("probe_lookalikes")
 
 GROUPS = ["a", "a", "b", "b", "b", None]  # two groups and an FO without look-alikes
 
