@@ -100,7 +100,8 @@ def main() -> int:
                      "median_seconds": float(np.median([x["seconds"] for x in r]))}  # fmt: skip
     if args.json:
         print(json.dumps({"task": task.name, "demo_fo": args.active, "seed": args.seed,
-                          "totals": totals, "episodes": rows}))  # fmt: skip
+                          "wall_s": round(time.perf_counter() - t0, 1), "totals": totals,
+                          "episodes": rows}))  # fmt: skip
         return 0
     for s, t in totals.items():
         print(f"{task.name} {s}: the demonstrator succeeded {t['success']}/{t['n']}, moved a "

@@ -30,7 +30,7 @@ def test_the_demonstrator_pushes_the_box_in_rollouts_similar_scene(tmp_path, mon
     assert row["target"] == "blue_box_1" and sorted(row["moved_m"]) == sorted(scene.confusers)
     assert row["success"] and row["reason"] == "success" and row["failure"] is None
     assert set(row["confusers_moved"]) <= set(scene.confusers)
-    assert out["totals"]["similar"]["success"] == 1
+    assert out["totals"]["similar"]["success"] == 1 and out["wall_s"] > 0
     # bad input: one line on stderr, exit 1
     monkeypatch.setattr(sys, "argv", [*argv[:6], "pink_cup_1", *argv[7:]])
     assert bench.main() == 1
