@@ -29,6 +29,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fomtool.errors import FomtoolError  # noqa: E402
+from fomtool.robots.record import POST_ROLL_S  # noqa: E402
 from fomtool.rollout.runner import TIME_LIMIT_S  # noqa: E402
 from fomtool.rollout.scenario import SETTINGS, outcome, place, scenario_for  # noqa: E402
 from fomtool.sim.arm import Arm  # noqa: E402
@@ -37,8 +38,6 @@ from fomtool.sim.piper import SimPiper  # noqa: E402
 from fomtool.sim.tasks import Style, TaskScene, get_task  # noqa: E402
 from fomtool.sim.world import load_world  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
-
-SETTLE_S = 0.5  # after the script ends, as the recorder does before its check
 
 
 def episode(spec, model, task, scenario, style_seed: int, limit_s: float) -> dict:
@@ -55,7 +54,7 @@ def episode(spec, model, task, scenario, style_seed: int, limit_s: float) -> dic
         while not leader.done and not leader.failure and t < limit_s:
             t = round(t + 0.1, 6)
             sim.advance_to(t)
-        sim.advance_to(t + SETTLE_S)
+        sim.advance_to(t + POST_ROLL_S)  # settle as record-demo does before its check
         timed_out = not leader.done and not leader.failure
         got = outcome(task, scene, scenario, timed_out)
     return {"setting": scenario.setting, "episode": scenario.episode, "target": scenario.target,
@@ -87,6 +86,7 @@ def main() -> int:
         return 1
     rows, t0 = [], time.perf_counter()
     for sc in scenes:
+        # one motion style per episode index, whatever the setting: only the scene changes
         row = episode(spec, model, task, sc, style_seed=1000 * args.seed + sc.episode,
                       limit_s=TIME_LIMIT_S[task.name])  # fmt: skip
         rows.append(row)
