@@ -2,7 +2,8 @@
 that decides a Collect_Can or Lid_Cup episode, from the recordings alone.
 
 Per episode: how often the gripper closed (past `--closing` m: the simulated PiPER opens
-to 70 mm, a can stops its fingers at 53 mm), and for the first closing the time, the
+to 70 mm, a can stops its fingers at 50-58 mm, a lid at 60-64 mm, so the thresholds are the
+task's unless given), and for the first closing the time, the
 horizontal distance from the flange to the target's placement then, and how far the fingers
 closed in the next second: stopped by an object (`grasped`, at least `--held` m open) or not
 (`missed`, closed on nothing); `never` when it never closed; `any_grasped` when any closing
@@ -29,6 +30,18 @@ import numpy as np  # noqa: E402
 
 from fomtool.robots.recording import read_episode  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
+
+# (closing, held) in m per task: closing sits between the open gripper (70 mm) and the
+# widest object of the task, held below the narrowest (SYN-30's sizes in sim/world.py)
+THRESHOLDS_M = {"Collect_Can": (0.060, 0.045), "Lid_Cup": (0.066, 0.055)}
+
+
+def thresholds(task: str, closing: float | None, held: float | None) -> tuple[float, float]:
+    """The (closing, held) thresholds: those given, the rest the task's."""
+    if task not in THRESHOLDS_M and None in (closing, held):
+        raise ValueError(f"{task} has no grasp thresholds: give --closing and --held")
+    default = THRESHOLDS_M.get(task, (closing, held))
+    return (default[0] if closing is None else closing, default[1] if held is None else held)
 
 
 def grasp_events(gripper: np.ndarray, distance: np.ndarray, rate_hz: float, closing: float,
@@ -81,8 +94,8 @@ def main() -> int:
     ap.add_argument("folders", nargs="+", help="rollout folders (relative to the workspace)")
     ap.add_argument("-w", "--workspace", default=".")
     ap.add_argument("--demos", type=int, default=20, help="demonstrations for the reference")
-    ap.add_argument("--closing", type=float, default=0.06, help="m: the gripper is closing")
-    ap.add_argument("--held", type=float, default=0.045, help="m: closed on an object")
+    ap.add_argument("--closing", type=float, help="m: the gripper is closing [the task's]")
+    ap.add_argument("--held", type=float, help="m: closed on an object [the task's]")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ws = Workspace.open(args.workspace)
@@ -91,15 +104,24 @@ def main() -> int:
     for name in args.folders:
         folder = ws.root / name
         summary = json.loads((folder / "summary.json").read_text())
+        if task not in (None, summary["task"]):
+            print(f"rollout_grasps: error: {name} is {summary['task']}, not {task}",
+                  file=sys.stderr)  # fmt: skip
+            return 1
         task = summary["task"]
+        try:
+            closing, held = thresholds(task, args.closing, args.held)
+        except ValueError as e:
+            print(f"rollout_grasps: error: {e}", file=sys.stderr)
+            return 1
         rows = []
         for r in summary["episodes"]:
-            rows.append({**grasp(folder / r["file"], args.closing, args.held),
+            rows.append({**grasp(folder / r["file"], closing, held),
                          "success": r["success"]})  # fmt: skip
         results[name] = {"summary": summarise(rows), "episodes": rows}
     demo_rows = []
     for path in sorted(ws.demos_dir(task).glob("episode_*.mcap"))[: args.demos]:
-        demo_rows.append(grasp(path, args.closing, args.held))
+        demo_rows.append(grasp(path, closing, held))
     results["demonstrations"] = {"summary": summarise(demo_rows), "episodes": demo_rows}
     if args.json:
         print(json.dumps(results))

@@ -4,6 +4,7 @@ segmenter_on_scenes.py (which object a detection lands on)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from bench_scripts import load
 
@@ -38,6 +39,22 @@ def test_a_gripper_that_never_closes_and_the_summary_counts():
     s = rollout_grasps.summarise([never, missed])
     assert (s["grasped"], s["missed"], s["never"], s["n"], s["any_grasped"]) == (0, 1, 1, 2, 0)
     assert s["distance_m"] == [round(missed["distance_m"], 3)] * 3
+
+
+def test_the_thresholds_are_the_tasks_so_a_lid_grasp_is_not_read_as_never():
+    lid = 0.061  # a SYN-30 lid stops the fingers at 60-64 mm, above a can's closing threshold
+    trace = np.array([OPEN] * 20 + [0.064, lid] + [lid] * 18)
+    distance = np.linspace(0.3, 0.0, len(trace))
+    closing, held = rollout_grasps.thresholds("Lid_Cup", None, None)
+    r = rollout_grasps.grasp_events(trace, distance, 10.0, closing, held)
+    assert r["grasp"] == "grasped" and r["closings"] == 1 and r["t_s"] == 2.0
+    can = rollout_grasps.grasp_events(trace, distance, 10.0,
+                                      *rollout_grasps.thresholds("Collect_Can", None, None))
+    assert can["grasp"] == "never"
+    assert rollout_grasps.thresholds("Lid_Cup", 0.05, None) == (0.05, held)
+    with pytest.raises(ValueError, match="Push_Box"):
+        rollout_grasps.thresholds("Push_Box", 0.05, None)
+    assert rollout_grasps.thresholds("Push_Box", 0.05, 0.04) == (0.05, 0.04)
 
 
 def test_a_detection_is_named_by_the_object_it_covers_most():
