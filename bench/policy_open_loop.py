@@ -9,10 +9,13 @@ the runner. The inputs are built exactly as a rollout builds them (`Policy.step`
 temporal ensembling; the simulator's recorded masks for a `--masks oracle` run).
 
     .venv/bin/python bench/policy_open_loop.py -w WS policies/Collect_Can/act/RUN \\
-        [--train 3] [--val 3] [--episodes NAME,NAME] [--threads 1] [--json]
+        [--train 3] [--val 3] [--episodes NAME,NAME] [--action-steps K] [--threads 1] [--json]
 
 `--episodes` replaces the run's own split with episode files of the workspace's demos (to
 compare runs trained on different demonstrations on episodes none of them saw).
+`--action-steps K` (Diffusion Policy only) executes K of each predicted chunk instead of the
+run's 16 before it replans: K=1 replans at every tick, which separates what the model gets
+wrong at the tick it plans from how far a chunk drifts from the demonstrator while it runs.
 """
 
 from __future__ import annotations
@@ -44,17 +47,27 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
         else:
             policy.set_fos(bank.load(ws, active, policy.seg), bank.load(ws, passive, policy.seg))
     policy.reset()
-    err, hold = [], []
+    err, hold, plans = [], [], 0
     for i, s in enumerate(ep):
         truth = {v: ep.masks(v, i) for v in VIEWS} if oracle else None
         a = policy.step({v: ep.image(v, i) for v in VIEWS}, s.end_pose, s.gripper_m, truth)
+        plans += policy.replanned
         want = np.r_[s.action_joints_rad, s.action_gripper_m]
         err.append(np.abs(a - want))
         hold.append(np.abs(np.r_[s.joints_rad, s.gripper_m] - want))
     e, h = np.mean(err, 0), np.mean(hold, 0)
     return {"episode": path.name, "ticks": len(ep), "policy_joints_rad": float(e[:6].mean()),
             "policy_gripper_m": float(e[6]), "hold_joints_rad": float(h[:6].mean()),
-            "hold_gripper_m": float(h[6])}  # fmt: skip
+            "hold_gripper_m": float(h[6]), "plans": plans}  # fmt: skip
+
+
+def set_action_steps(policy: Policy, k: int) -> None:
+    """Make a Diffusion Policy run execute `k` actions of each chunk before it replans."""
+    if policy.family != "diffusion":
+        raise ValueError("--action-steps is for Diffusion Policy runs")
+    if not 1 <= k <= policy.model.config.horizon:
+        raise ValueError(f"--action-steps must be 1 to {policy.model.config.horizon}")
+    policy.model.config.n_action_steps = k
 
 
 def load_run(workspace: str, run: str, threads: int) -> tuple[Workspace, Policy, bool]:
@@ -73,11 +86,19 @@ def main() -> int:
     ap.add_argument("--train", type=int, default=3, help="training episodes (the first N)")
     ap.add_argument("--val", type=int, default=3, help="held-out episodes (the first N)")
     ap.add_argument("--episodes", default="", help="episode files (comma-separated) instead")
+    ap.add_argument("--action-steps", type=int, default=0,
+                    help="DP: actions executed per chunk (default: the run's)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ws, policy, oracle = load_run(args.workspace, args.run, args.threads)
     meta = policy.meta
+    if args.action_steps:
+        try:
+            set_action_steps(policy, args.action_steps)
+        except ValueError as e:
+            print(f"policy_open_loop: {e}", file=sys.stderr)
+            return 2
     demos = ws.demos_dir(meta["task"])
     rows = []
     splits = [("train", meta["train_episodes"][: args.train]),
@@ -102,6 +123,8 @@ def main() -> int:
                                       "hold_joints_rad", "hold_gripper_m")}  # fmt: skip
     out = {"run": str(args.run), "policy": meta["policy"], "oracle": oracle,
            "steps": meta["config"]["steps"], "episodes": rows, "mean": means}  # fmt: skip
+    if policy.family == "diffusion":
+        out["action_steps"] = policy.model.config.n_action_steps
     if args.json:
         print(json.dumps(out))
     else:

@@ -6,6 +6,7 @@ reuse, resume, an episode stopped by SIGINT, and bad inputs."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -343,3 +344,23 @@ def test_sigint_stops_the_arm_and_leaves_a_readable_episode(ws):
     assert not partial.exists() and "homed" not in ep.meta
     on_disk = json.loads((folder / "summary.json").read_text())
     assert on_disk["stopped_by"] == "signal SIGINT" and on_disk["episodes"] == []
+
+
+def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
+    from bench_scripts import load
+
+    open_loop = load("policy_open_loop")
+    runs = {p: next((ws / "policies" / TASK / p).glob("*/policy.json")).parent
+            for p in ("dp", "act")}  # fmt: skip
+    w, policy, oracle = open_loop.load_run(str(ws), str(runs["dp"]), 1)
+    episode = sorted(w.demos_dir(TASK).glob("*.mcap"))[0]
+    chunked = open_loop.episode_errors(policy, w, episode, oracle)
+    assert chunked["plans"] == math.ceil(chunked["ticks"] / policy.model.config.n_action_steps)
+    open_loop.set_action_steps(policy, 1)
+    every_tick = open_loop.episode_errors(policy, w, episode, oracle)
+    assert every_tick["plans"] == every_tick["ticks"] > chunked["plans"]
+    with pytest.raises(ValueError, match="1 to 24"):
+        open_loop.set_action_steps(policy, 25)
+    _, act, _ = open_loop.load_run(str(ws), str(runs["act"]), 1)
+    with pytest.raises(ValueError, match="Diffusion Policy"):
+        open_loop.set_action_steps(act, 1)
