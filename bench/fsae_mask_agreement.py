@@ -14,6 +14,10 @@ A policy trained on segmenter masks learns from exactly these detections.
 
     .venv/bin/python bench/fsae_mask_agreement.py -w WS policies/Collect_Can/dp/RUN \\
         policies/Collect_Can/dp/RUN-oracle [--json]
+    .venv/bin/python bench/fsae_mask_agreement.py -w WS policies/Lid_Cup/act/RUN --recorded
+
+`--recorded` takes the truth from the demonstrations' own `/sim/masks` (what an oracle cache
+would be built from) instead of an oracle run's cache: no oracle cache needed.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
-from fomtool.policies.dataset import CacheBuilder, CacheSpec  # noqa: E402
+from fomtool.policies.dataset import VIEWS, CacheBuilder, CacheSpec  # noqa: E402
+from fomtool.policies.fsae import mask_box  # noqa: E402
+from fomtool.robots.recording import read_episode  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 FO_VIEWS = ("active@static", "passive@static", "active@wrist", "passive@wrist")
@@ -55,6 +61,24 @@ def cache_folder(ws: Workspace, run: Path) -> Path:
     return CacheBuilder(ws, meta["task"], CacheSpec(kind=key["kind"])).folder(key)
 
 
+def recorded_truth(path: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """(frames, 4) visible flags and [cx, cy, w, h] boxes from a demonstration's recorded masks,
+    in the cache's FO-view order."""
+    ep = read_episode(path)
+    fos = (ep.meta["active"], ep.meta["passive"])
+    present = torch.zeros(len(ep), len(VIEWS) * len(fos))
+    boxes = torch.zeros(len(ep), len(VIEWS) * len(fos), 4)
+    for i in range(len(ep)):
+        for a, view in enumerate(VIEWS):
+            masks = ep.masks(view, i)
+            for b, fo in enumerate(fos):
+                box = mask_box(torch.from_numpy(masks[fo])) if fo in masks else None
+                if box is not None:
+                    present[i, a * len(fos) + b] = 1
+                    boxes[i, a * len(fos) + b] = box
+    return present, boxes
+
+
 def agreement(found: torch.Tensor, visible: torch.Tensor, iou: torch.Tensor
               ) -> dict[str, dict[str, float | None]]:  # fmt: skip
     """Per FO-view figures from (frames, 4) found / visible flags and box IoUs."""
@@ -76,25 +100,42 @@ def agreement(found: torch.Tensor, visible: torch.Tensor, iou: torch.Tensor
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("segmenter_run", help="a run trained with segmenter masks")
-    ap.add_argument("oracle_run", help="a --masks oracle run on the same demonstrations")
+    ap.add_argument("oracle_run", nargs="?", help="a --masks oracle run on the same demos")
+    ap.add_argument("--recorded", action="store_true",
+                    help="truth from the demos' recorded masks, not an oracle run")  # fmt: skip
     ap.add_argument("-w", "--workspace", default=".")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if (args.oracle_run is None) != args.recorded:
+        print("error: give an oracle run or --recorded (one of them)", file=sys.stderr)
+        return 2
     ws = Workspace.open(args.workspace)
-    seg_dir, ora_dir = (cache_folder(ws, ws.root / r) for r in (args.segmenter_run,
-                                                               args.oracle_run))  # fmt: skip
+    seg_dir = cache_folder(ws, ws.root / args.segmenter_run)
+    ora_dir = None if args.recorded else cache_folder(ws, ws.root / args.oracle_run)
+    task = json.loads((ws.root / args.segmenter_run / "policy.json").read_text())["task"]
     found, visible, ious, episodes = [], [], [], 0
     for f in sorted(seg_dir.glob("*.safetensors")):
-        g = ora_dir / f.name  # named by episode and file checksum: the same recording
-        if not g.is_file():
+        # named by episode and file checksum: the same recording
+        name = f.name.rsplit("-", 1)[0] + ".mcap"
+        if ora_dir is not None and not (ora_dir / f.name).is_file():
             continue
-        with safe_open(f, "pt") as a, safe_open(g, "pt") as b:
+        if ora_dir is None:
+            truth, truth_boxes = recorded_truth(ws.demos_dir(task) / name)
+        else:
+            with safe_open(ora_dir / f.name, "pt") as b:
+                truth, truth_boxes = b.get_tensor("present"), b.get_tensor("boxes")
+        with safe_open(f, "pt") as a:
+            if len(a.get_tensor("present")) != len(truth):
+                print(f"error: {f.name} caches {len(a.get_tensor('present'))} frames, its "
+                      f"truth has {len(truth)}", file=sys.stderr)  # fmt: skip
+                return 2
             found.append(a.get_tensor("present"))
-            visible.append(b.get_tensor("present"))
-            ious.append(box_iou(a.get_tensor("boxes"), b.get_tensor("boxes")))
+            ious.append(box_iou(a.get_tensor("boxes"), truth_boxes))
+        visible.append(truth)
         episodes += 1
     if not episodes:
-        print(f"error: no episode cached in both {seg_dir} and {ora_dir}", file=sys.stderr)
+        print(f"error: no episode cached in both {seg_dir} and {ora_dir or 'the demos'}",
+              file=sys.stderr)  # fmt: skip
         return 2
     result = {"episodes": episodes, "frames": int(sum(len(x) for x in found)),
               "fo_views": agreement(torch.cat(found), torch.cat(visible), torch.cat(ious))}

@@ -1,5 +1,6 @@
-"""The rollout diagnostics in bench/: rollout_grasps.py (the closings of a gripper trace) and
-segmenter_on_scenes.py (which object a detection lands on)."""
+"""The rollout diagnostics in bench/: rollout_grasps.py (the closings of a gripper trace),
+segmenter_on_scenes.py (which object a detection lands on), fsae_mask_agreement.py (the
+truth it reads from the recordings) and segmenter_in_rollouts.py (recorded outlines)."""
 
 from __future__ import annotations
 
@@ -95,3 +96,38 @@ def test_mask_agreement_counts_recall_false_finds_and_box_overlap():
     assert r["visible"] == 0.75 and r["found"] == 0.75
     assert r["recall"] == round(2 / 3, 4) and r["false_finds"] == 1.0
     assert r["box_iou"] == 0.6 and r["box_iou_0.5"] == 0.5
+
+
+def test_the_truth_read_from_the_recordings_is_what_an_oracle_cache_holds(
+        tmp_path, monkeypatch, capsys, one_torch_thread):  # fmt: skip
+    import json
+    import sys
+    from pathlib import Path
+
+    from policy_fixtures import TASK, make_policy_ws
+    from safetensors import safe_open
+
+    root = make_policy_ws(tmp_path / "ws")
+    monkeypatch.setattr(sys, "argv", ["fill_policy_cache.py", "-w", str(root), "--task", TASK,
+                                      "--policy", "dp", "--masks", "oracle"])  # fmt: skip
+    assert load("fill_policy_cache").main() == 0
+    folder = Path(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["folder"])
+    m = load("fsae_mask_agreement")
+    files = sorted(folder.glob("*.safetensors"))
+    assert len(files) == 3
+    for f in files:
+        present, boxes = m.recorded_truth(root / "demos" / TASK / (f.name.rsplit("-", 1)[0]
+                                                                   + ".mcap"))  # fmt: skip
+        with safe_open(f, "pt") as c:
+            assert torch.equal(present, c.get_tensor("present").float())
+            assert torch.allclose(boxes, c.get_tensor("boxes"), atol=1e-6)
+        assert present[:, 0].all()  # the can stands in the static view throughout
+
+
+def test_a_recorded_outline_fills_back_to_its_mask():
+    m = load("segmenter_in_rollouts")
+    square = [[0.2, 0.2], [0.6, 0.2], [0.6, 0.6], [0.2, 0.6]]
+    mask = m.outline_mask(square, (10, 20))
+    ys, xs = np.nonzero(mask)
+    assert (ys.min(), ys.max(), xs.min(), xs.max()) == (2, 6, 4, 12)
+    assert m.outline_mask([[0.1, 0.1], [0.2, 0.2]], (10, 10)) is None  # no area: no detection
