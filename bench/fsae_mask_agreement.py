@@ -16,6 +16,7 @@ A policy trained on segmenter masks learns from exactly these detections.
         policies/Collect_Can/dp/RUN-oracle [--json]
     .venv/bin/python bench/fsae_mask_agreement.py -w WS policies/Lid_Cup/act/RUN --recorded
 
+`--until T` counts only each episode's first T frames (20: the first 2 s, the approach).
 `--recorded` takes the truth from the demonstrations' own `/sim/masks` (what an oracle cache
 would be built from) instead of an oracle run's cache: no oracle cache needed.
 """
@@ -103,9 +104,14 @@ def main() -> int:
     ap.add_argument("oracle_run", nargs="?", help="a --masks oracle run on the same demos")
     ap.add_argument("--recorded", action="store_true",
                     help="truth from the demos' recorded masks, not an oracle run")  # fmt: skip
+    ap.add_argument("--until", type=int, default=None,
+                    help="only each episode's frames before this one (20 = the first 2 s)")
     ap.add_argument("-w", "--workspace", default=".")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.until is not None and args.until < 1:
+        print("error: --until must be 1 or more", file=sys.stderr)
+        return 2
     if (args.oracle_run is None) != args.recorded:
         print("error: give an oracle run or --recorded (one of them)", file=sys.stderr)
         return 2
@@ -129,9 +135,9 @@ def main() -> int:
                 print(f"error: {f.name} caches {len(a.get_tensor('present'))} frames, its "
                       f"truth has {len(truth)}", file=sys.stderr)  # fmt: skip
                 return 2
-            found.append(a.get_tensor("present"))
-            ious.append(box_iou(a.get_tensor("boxes"), truth_boxes))
-        visible.append(truth)
+            found.append(a.get_tensor("present")[: args.until])
+            ious.append(box_iou(a.get_tensor("boxes"), truth_boxes)[: args.until])
+        visible.append(truth[: args.until])
         episodes += 1
     if not episodes:
         print(f"error: no episode cached in both {seg_dir} and {ora_dir or 'the demos'}",

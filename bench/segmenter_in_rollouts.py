@@ -20,7 +20,8 @@ A policy whose wrist view has no lid in it is off course (policy error); one who
 view has the lid and no detection of it is blind (segmenter error).
 
     MUJOCO_GL=egl .venv/bin/python bench/segmenter_in_rollouts.py -w WS \\
-        rollouts/Lid_Cup/act/demo [rollouts/Lid_Cup/act/similar ...] [--every 5] [--json]
+        rollouts/Lid_Cup/act/demo [rollouts/Lid_Cup/act/similar ...] [--every 5] [--until T]
+        [--json]
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ def read_ticks(path: Path) -> dict[int, dict]:
     return ticks
 
 
-def score_folder(ws: Workspace, lab: SimLab, folder: Path, every: int) -> dict:
+def score_folder(ws: Workspace, lab: SimLab, folder: Path, every: int,
+                 until: int | None = None) -> dict:  # fmt: skip
     summary = json.loads((folder / "summary.json").read_text())
     task = get_task(summary["task"])
     reuse = summary["target"] if summary["setting"] == "reuse" else None
@@ -91,7 +93,7 @@ def score_folder(ws: Workspace, lab: SimLab, folder: Path, every: int) -> dict:
         shifted += bool(ep.get("confusers_moved"))
         roles = {"active": sc.target, "passive": sc.passive}
         for tick, rec in sorted(read_ticks(folder / ep["file"]).items()):
-            if tick % every or "state" not in rec:
+            if tick % every or "state" not in rec or (until is not None and tick >= until):
                 continue
             lab.arm.reset(rec["state"]["joints_rad"], rec["state"]["gripper_m"])
             mujoco.mj_forward(lab.arm.model, lab.arm.data)
@@ -117,7 +119,7 @@ def score_folder(ws: Workspace, lab: SimLab, folder: Path, every: int) -> dict:
                     c["on_other"] += kind == "other"
     return {"folder": str(folder), "setting": summary["setting"], "policy": summary["policy"],
             "masks": summary.get("masks"), "episodes": len(summary["episodes"]),
-            "every": every, "target_moved_max_m": round(max(moved, default=0.0), 4),
+            "every": every, "until": until, "target_moved_max_m": round(max(moved, default=0.0), 4),
             "episodes_moving_a_confuser": shifted,
             "fo_views": {f"{r}@{v}": c for (r, v), c in counts.items()}}  # fmt: skip
 
@@ -127,8 +129,17 @@ def main() -> int:
     ap.add_argument("folders", nargs="+", type=Path, help="rollouts/<task>/<policy>/<setting>")
     ap.add_argument("-w", "--workspace", default=".")
     ap.add_argument("--every", type=int, default=5, help="score every Nth tick")
+    ap.add_argument(
+        "--until",
+        type=int,
+        default=None,
+        help="only the ticks before this one (the approach: 20 = the first 2 s)",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.until is not None and args.until < 1:
+        print("error: --until must be 1 or more", file=sys.stderr)
+        return 2
     if args.every < 1:
         print("error: --every must be 1 or more", file=sys.stderr)
         return 2
@@ -138,7 +149,7 @@ def main() -> int:
     try:
         for folder in args.folders:
             folder = folder if folder.is_absolute() else ws.root / folder
-            r = score_folder(ws, lab, folder, args.every)
+            r = score_folder(ws, lab, folder, args.every, args.until)
             results.append(r)
             if not args.json:
                 print(
