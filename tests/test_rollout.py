@@ -364,3 +364,29 @@ def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
     _, act, _ = open_loop.load_run(str(ws), str(runs["act"]), 1)
     with pytest.raises(ValueError, match="Diffusion Policy"):
         open_loop.set_action_steps(act, 1)
+
+
+def test_the_rollout_segmenter_bench_finds_oracle_detections_on_target(ws, seg):
+    from bench_scripts import load
+
+    from fomtool.sim.lab import SimLab
+
+    bench = load("segmenter_in_rollouts")
+    # resume: the CLI test above may have run this cell already (the same one episode)
+    rollout(ws, seg, policy="act", setting="similar", masks="oracle", episodes=1,
+            time_limit_s=0.5, resume=True)  # fmt: skip
+    w = Workspace.open(ws)
+    lab = SimLab.open(w)
+    try:
+        r = bench.score_folder(w, lab, w.rollout_dir(TASK, "act-oracle", "similar"), 1)
+        approach = bench.score_folder(w, lab, w.rollout_dir(TASK, "act-oracle", "similar"), 1,
+                                      until=2)  # fmt: skip
+    finally:
+        lab.close()
+    # the recorded detections are the simulator's own masks: every visible tick on target
+    can = r["fo_views"]["active@static"]
+    assert can["ticks"] == 5 and can["visible"] == 5
+    assert can["recall"] == 5 and can["missed"] == can["false_finds"] == can["on_lookalike"] == 0
+    for c in r["fo_views"].values():
+        assert c["recall"] + c["missed"] <= c["visible"] and c["false_finds"] == 0
+    assert approach["fo_views"]["active@static"]["ticks"] == 2
