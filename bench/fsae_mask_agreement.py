@@ -122,21 +122,22 @@ def main() -> int:
     found, visible, ious, episodes = [], [], [], 0
     for f in sorted(seg_dir.glob("*.safetensors")):
         # named by episode and file checksum: the same recording
-        name = f.name.rsplit("-", 1)[0] + ".mcap"
         if ora_dir is not None and not (ora_dir / f.name).is_file():
             continue
         if ora_dir is None:
-            truth, truth_boxes = recorded_truth(ws.demos_dir(task) / name)
+            truth, truth_boxes = recorded_truth(ws.demos_dir(task) / (f.name.rsplit("-", 1)[0]
+                                                                      + ".mcap"))  # fmt: skip
         else:
             with safe_open(ora_dir / f.name, "pt") as b:
                 truth, truth_boxes = b.get_tensor("present"), b.get_tensor("boxes")
         with safe_open(f, "pt") as a:
-            if len(a.get_tensor("present")) != len(truth):
-                print(f"error: {f.name} caches {len(a.get_tensor('present'))} frames, its "
-                      f"truth has {len(truth)}", file=sys.stderr)  # fmt: skip
-                return 2
-            found.append(a.get_tensor("present")[: args.until])
-            ious.append(box_iou(a.get_tensor("boxes"), truth_boxes)[: args.until])
+            present, boxes = a.get_tensor("present"), a.get_tensor("boxes")
+        if len(present) != len(truth):
+            print(f"error: {f.name} caches {len(present)} frames, its truth has {len(truth)}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        found.append(present[: args.until])
+        ious.append(box_iou(boxes, truth_boxes)[: args.until])
         visible.append(truth[: args.until])
         episodes += 1
     if not episodes:

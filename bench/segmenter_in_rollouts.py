@@ -39,9 +39,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from mcap.reader import make_reader  # noqa: E402
 
 from fomtool.policies.dataset import VIEWS  # noqa: E402
+from fomtool.robots.recording import STATE_TOPIC, read_mcap  # noqa: E402
+from fomtool.rollout.runner import DETECTIONS_TOPIC  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
 from fomtool.sim.lab import SimLab  # noqa: E402
 from fomtool.sim.tasks import get_task  # noqa: E402
@@ -66,19 +67,17 @@ def outline_mask(outline: list[list[float]], shape: tuple[int, int]) -> np.ndarr
 
 
 def read_ticks(path: Path) -> dict[int, dict]:
-    """tick -> {"state": /robot/state, "static"/"wrist": the /fo/detections message}."""
+    """tick -> {"state": /robot/state, "static"/"wrist": the /fo/detections message}, from as
+    much of the recording as is intact (`read_mcap`)."""
     ticks: dict[int, dict] = collections.defaultdict(dict)
-    topics = ["/robot/state", *(f"/fo/detections/{v}" for v in VIEWS)]
-    with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=topics):
-            d = json.loads(message.data)
-            key = "state" if channel.topic == "/robot/state" else channel.topic.rsplit("/", 1)[1]
-            ticks[int(d["tick"])][key] = d
+    raw = read_mcap(path)
+    for key, topic in (("state", STATE_TOPIC), *((v, DETECTIONS_TOPIC.format(v)) for v in VIEWS)):
+        for m in raw.messages.get(topic, []):
+            ticks[m.sequence][key] = json.loads(m.data)
     return ticks
 
 
-def score_folder(ws: Workspace, lab: SimLab, folder: Path, every: int,
-                 until: int | None = None) -> dict:  # fmt: skip
+def score_folder(lab: SimLab, folder: Path, every: int, until: int | None = None) -> dict:
     summary = json.loads((folder / "summary.json").read_text())
     task = get_task(summary["task"])
     reuse = summary["target"] if summary["setting"] == "reuse" else None
@@ -149,7 +148,7 @@ def main() -> int:
     try:
         for folder in args.folders:
             folder = folder if folder.is_absolute() else ws.root / folder
-            r = score_folder(ws, lab, folder, args.every, args.until)
+            r = score_folder(lab, folder, args.every, args.until)
             results.append(r)
             if not args.json:
                 print(

@@ -378,8 +378,8 @@ def test_the_rollout_segmenter_bench_finds_oracle_detections_on_target(ws, seg):
     w = Workspace.open(ws)
     lab = SimLab.open(w)
     try:
-        r = bench.score_folder(w, lab, w.rollout_dir(TASK, "act-oracle", "similar"), 1)
-        approach = bench.score_folder(w, lab, w.rollout_dir(TASK, "act-oracle", "similar"), 1,
+        r = bench.score_folder(lab, w.rollout_dir(TASK, "act-oracle", "similar"), 1)
+        approach = bench.score_folder(lab, w.rollout_dir(TASK, "act-oracle", "similar"), 1,
                                       until=2)  # fmt: skip
     finally:
         lab.close()
