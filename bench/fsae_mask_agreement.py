@@ -125,8 +125,8 @@ def main() -> int:
         if ora_dir is not None and not (ora_dir / f.name).is_file():
             continue
         if ora_dir is None:
-            truth, truth_boxes = recorded_truth(ws.demos_dir(task) / (f.name.rsplit("-", 1)[0]
-                                                                      + ".mcap"))  # fmt: skip
+            recording = ws.demos_dir(task) / (f.name.rsplit("-", 1)[0] + ".mcap")
+            truth, truth_boxes = recorded_truth(recording)
         else:
             with safe_open(ora_dir / f.name, "pt") as b:
                 truth, truth_boxes = b.get_tensor("present"), b.get_tensor("boxes")
