@@ -35,6 +35,8 @@ def _os_error(e: OSError) -> str:
         errno.EACCES: " (is the workspace read-only?)",
         errno.EROFS: " (a read-only file system)",
         errno.EPERM: " (is the workspace read-only?)",
+        errno.ENOSPC: " (the disk is full)",
+        errno.EDQUOT: " (the disk quota is used up)",
     }.get(e.errno or 0, "")
     return f"{path}: {cause}{hint}"
 

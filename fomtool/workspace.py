@@ -130,12 +130,12 @@ def _alive(pid: int) -> bool:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    path = Path(path)
+    path = check_links(Path(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale(path.parent, path.name)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_temp_prefix(path.name), suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        with naming(path), os.fdopen(fd, "wb") as f:
             os.fchmod(f.fileno(), 0o666 & ~umask())  # mkstemp's 0600 would ignore the umask
             f.write(data)
             f.flush()
@@ -146,6 +146,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+@contextlib.contextmanager
+def naming(path: Path) -> Iterator[None]:
+    """An OSError of a write names no file (a full disk says only "No space left on device"):
+    give it `path`, so its one line says which file it was."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is not None or e.errno is None:
+            raise
+        raise OSError(e.errno, e.strerror or os.strerror(e.errno), str(path)) from None
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
@@ -169,7 +181,7 @@ def read_json(path: Path, what: str = "file") -> Any:
 def check_writable(path: Path, what: str = "output folder") -> Path:
     """Fail now, not after the work, when `path` (or the folder that would hold it) is
     read-only: a probe file is created and removed (os.access is blind to root, mounts)."""
-    path = Path(path)
+    path = check_links(Path(path))
     existing = next((p for p in (path, *path.parents) if p.exists()), Path("."))
     folder = existing.parent if existing == path and not path.is_dir() else existing
     if not folder.is_dir():
@@ -189,23 +201,71 @@ def atomic_dir(path: Path) -> Iterator[Path]:
 
     An interrupted or failed stage leaves the previous directory untouched.
     """
-    path = Path(path)
+    path = check_links(Path(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale(path.parent, path.name)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temp_prefix(path.name), suffix=".tmp"))
     try:
         tmp.chmod(0o777 & ~umask())  # mkdtemp's 0700 would ignore the umask
         yield tmp
+        old = path.with_name(f".{path.name}.old")
+        _remove_entry(old)  # a swap an earlier run could not finish
+        if os.path.lexists(path):
+            os.replace(path, old)
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.replace(old, path)  # the previous output back in its place
+            raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    old = path.with_name(f".{path.name}.old")
-    if old.exists():
-        shutil.rmtree(old)
-    if path.exists():
-        os.replace(path, old)
-    os.replace(tmp, path)
-    shutil.rmtree(old, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        _remove_entry(old)
+
+
+def _remove_entry(path: Path) -> None:
+    """Remove a file, a folder or a symbolic link itself (never what a link points at:
+    rmtree refuses links, and following one would delete outside the workspace)."""
+    if path.is_symlink() or path.is_file():
+        path.unlink()
+    elif path.is_dir():
+        shutil.rmtree(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Symbolic links: no stage writes, replaces or deletes through a link inside a workspace that
+# points outside it (a shared folder, someone's home). The writers above get only a path, so
+# every Workspace records its root here and `check_links` finds the workspace a path is in.
+
+_ROOTS: set[str] = set()
+
+
+def check_links(path: Path) -> Path:
+    """`path`, once no component of it below its workspace's root is a symbolic link that
+    leads outside that workspace; else one FomtoolError naming the link."""
+    full = os.path.abspath(path)
+    roots = [r for r in _ROOTS if full == r or full.startswith(r.rstrip(os.sep) + os.sep)]
+    if not roots:
+        return path
+    root = max(roots, key=len)  # a workspace inside another: the inner one
+    real_root = os.path.realpath(root)
+    here = root
+    for part in Path(os.path.relpath(full, root)).parts:
+        if part == os.curdir:
+            continue
+        here = os.path.join(here, part)
+        if os.path.islink(here):
+            target = os.path.realpath(here)
+            if os.path.commonpath([target, real_root]) != real_root:
+                raise FomtoolError(
+                    f"{here} is a symbolic link to {target}, outside the workspace {root}: "
+                    "fomtool writes nothing through it; replace the link by a folder or a file"
+                )
+        elif not os.path.exists(here):
+            break  # nothing further down exists yet: no link either
+    return path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,6 +364,7 @@ class Workspace:
     def __init__(self, root: Path, settings: dict[str, dict[str, Any]]):
         self.root = Path(root)
         self.settings = settings
+        _ROOTS.add(os.path.abspath(self.root))
 
     @classmethod
     def open(cls, path: str | os.PathLike[str] = ".") -> Workspace:

@@ -13,7 +13,7 @@ import pytest
 import torch
 from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
 
-from fomtool.policies.train import TrainOptions, read_log, train
+from fomtool.policies.train import TrainOptions, load_checkpoint, read_log, train
 from fomtool.workspace import Workspace
 
 # narrow networks: the tests check behaviour, not capacity
@@ -175,8 +175,8 @@ def test_resume_reproduces_the_uninterrupted_loss_curve(ws, seg):
     assert [r["step"] for r in b] == list(range(1, 9))
     assert [r["loss"] for r in a] == [r["loss"] for r in b]
     assert [r.get("val_loss") for r in a] == [r.get("val_loss") for r in b]
-    ck_a = torch.load(Path(whole["run_dir"]) / "last.pt", weights_only=False)
-    ck_b = torch.load(Path(rest["run_dir"]) / "last.pt", weights_only=False)
+    ck_a = load_checkpoint(Path(whole["run_dir"]) / "last.pt")
+    ck_b = load_checkpoint(Path(rest["run_dir"]) / "last.pt")
     for k, v in ck_a["ema"]["module"].items():
         torch.testing.assert_close(v, ck_b["ema"]["module"][k])
 
@@ -185,7 +185,7 @@ def test_resume_reproduces_the_uninterrupted_loss_curve(ws, seg):
 def test_baselines_train(ws, seg, policy):
     out = lib_train(ws, seg, policy, f"base_{policy}", overrides={"steps": 2, "batch_size": 4})
     assert out["complete"] and np.isfinite(out["last_loss"]) and out["masks"] is None
-    ck = torch.load(Path(out["run_dir"]) / "last.pt", weights_only=False)
+    ck = load_checkpoint(Path(out["run_dir"]) / "last.pt")
     assert ck["vision"] == ("s2" if policy == "dp-s2" else "scene")
     if policy == "dp-s2":
         key = ck["cache_key"]

@@ -21,7 +21,6 @@ split across ranks; each rank writes its own FOs' banks.
 from __future__ import annotations
 
 import copy
-import io
 import math
 import time
 import zlib
@@ -34,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from fomtool.checkpoint import load_state, save_state
 from fomtool.data.compose import MAX_SCENES, P_MATE_ABSENT, SceneComposer
 from fomtool.distributed import all_gather, collective, rank_world
 from fomtool.errors import FomtoolError
@@ -43,10 +43,11 @@ from fomtool.memory.tokens import METHOD_DEFAULTS, PromptModule, build, check_me
 from fomtool.progress import bar
 from fomtool.seg.losses import OFFICIAL, Target, sam3_loss
 from fomtool.seg.sam3 import Segmenter, VisionFeatures
-from fomtool.workspace import Workspace, atomic_write_bytes, check_writable
+from fomtool.workspace import Workspace, check_writable
 
 VISION_BATCH = 8  # images per vision pass while building the pool
-STATE_FILE = "state.pt"
+STATE_FILE = "state.pt"  # safetensors (fomtool.checkpoint), the name kept from version 1
+STATE_KIND, STATE_VERSION = "fomtool-register-state", 2
 TRAIN_TAG, VAL_TAG = 0, 1
 
 
@@ -362,31 +363,32 @@ def validate(
 def _save_state(
     path, module, opt, sched, state: TrainState, cfg: RegisterConfig, fo_id: str
 ) -> None:
-    buf = io.BytesIO()
-    torch.save(
-        {
-            "fo_id": fo_id,
-            "config": cfg.training_keys(),
-            "module": module.state_dict(),
-            "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(),
-            "state": asdict(state),
-        },
-        buf,
-    )
-    atomic_write_bytes(path, buf.getvalue())
+    saved = {
+        "fo_id": fo_id,
+        "config": cfg.training_keys(),
+        "module": module.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "state": asdict(state),
+    }
+    save_state(path, saved, STATE_KIND, STATE_VERSION)
+
+
+def _old_state(old: Any) -> dict[str, Any] | None:
+    """Version 1 (torch.save, read by the restricted unpickler) holds the same dict."""
+    keys = {"fo_id", "config", "module", "optimizer", "scheduler", "state"}
+    return old if isinstance(old, dict) and keys <= set(old) else None
 
 
 def _load_state(path, fo_id: str, cfg: RegisterConfig) -> dict[str, Any] | None:
     if not path.is_file():
         return None
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise FomtoolError(
-            f"the saved training state {path} is unreadable ({type(e).__name__}); "
-            "rerun without --resume to start over"
-        ) from None
+    saved = load_state(path, STATE_KIND, STATE_VERSION, "fomtool registration state", _old_state)
+    if not isinstance(saved, dict) or not {"module", "optimizer", "scheduler", "state"} <= set(
+        saved
+    ):
+        raise FomtoolError(f"{path} is a damaged fomtool registration state (keys missing); "
+                           "rerun without --resume to start over")  # fmt: skip
     if saved.get("fo_id") != fo_id or saved.get("config") != cfg.training_keys():
         diff = sorted(
             k for k, v in cfg.training_keys().items() if saved.get("config", {}).get(k) != v

@@ -22,7 +22,6 @@ the previous one (the first tick repeats itself). Action (7): the leader's six j
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import time
 from dataclasses import dataclass
@@ -41,7 +40,7 @@ from fomtool.errors import FomtoolError
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.progress import bar
 from fomtool.robots.recording import Episode, episode_paths, read_episode, read_episode_meta
-from fomtool.workspace import Workspace, atomic_write_bytes
+from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json
 
 VIEWS = ("static", "wrist")
 ROLES = ("active", "passive")
@@ -226,7 +225,7 @@ class CacheBuilder:
                 tensors = self._episode(ep, b)
                 meta = {"key": json.dumps(key), "episode": path.name}
                 atomic_write_bytes(target, st_save(tensors, metadata=meta))
-                (folder / "key.json").write_text(json.dumps(key, indent=2) + "\n")
+                atomic_write_json(folder / "key.json", key)  # in place, a link would be followed
                 self.stats["built"] += 1
                 out.append(tensors)
         self.stats["seconds"] = round(time.perf_counter() - t0, 3)
@@ -461,9 +460,3 @@ def split_episodes(n: int, val_episodes: int | None) -> tuple[list[int], list[in
             f"--val-episodes {val_episodes}: need at least one training episode of {n}"
         )
     return list(range(n - val_episodes)), list(range(n - val_episodes, n))
-
-
-def tensor_bytes(tensors: dict[str, Tensor]) -> bytes:
-    buf = io.BytesIO()
-    torch.save(tensors, buf)
-    return buf.getvalue()

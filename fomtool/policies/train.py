@@ -3,6 +3,7 @@
     policies/<task>/<policy>/<run>/
         last.pt                     everything to resume exactly, and to deploy
         checkpoints/step_NNNNNNN.pt every --checkpoint-every steps
+    (both safetensors files, kind fomtool-policy: `fomtool.checkpoint`, no pickle)
         train_log.jsonl             one line per logged step (loss, lr, samples/s, val_loss)
         loss_curve.png              train and validation loss
         policy.json                 configuration, data, segmenter and memory checksums, summary
@@ -17,7 +18,6 @@ Multi-GPU with `torchrun --nproc_per_node N -m fomtool.cli train ...` (DDP; gloo
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import logging
 import math
@@ -35,6 +35,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from fomtool.checkpoint import load_state, read_state_header, save_state
 from fomtool.data.images import encode_image
 from fomtool.errors import FomtoolError
 from fomtool.policies.act.configuration_act import ACTConfig
@@ -63,7 +64,8 @@ POLICIES: dict[str, tuple[str, str]] = {
     "dp-s2": ("diffusion", "s2"),
 }
 PRESETS = ("paper", "cpu")
-FORMAT = "fomtool-policy-1"
+KIND, VERSION = "fomtool-policy", 2
+OLD_FORMAT = "fomtool-policy-1"  # version 1: a torch.save pickle with this "format" key
 RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -270,21 +272,31 @@ def validation_loss(model: nn.Module, data: Windows, batch: int, device: torch.d
 # Files
 
 
-def save_torch(path: Path, obj: Any) -> None:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
+def save_checkpoint(path: Path, ck: dict[str, Any]) -> None:
+    save_state(path, ck, KIND, VERSION)
+
+
+def _old_checkpoint(old: Any) -> dict[str, Any] | None:
+    """Version 1 (torch.save, read by the restricted unpickler) holds the same dict."""
+    if not isinstance(old, dict) or old.get("format") != OLD_FORMAT:
+        return None
+    return {k: v for k, v in old.items() if k != "format"}
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise FomtoolError(f"no checkpoint {path}") from None
-    except Exception as e:  # noqa: BLE001 - any unreadable file is one message
-        raise FomtoolError(f"{path} is not a readable policy checkpoint ({e})") from None
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise FomtoolError(f"{path} is not a fomtool policy checkpoint")
+    """A policy checkpoint (last.pt, checkpoints/step_N.pt): safetensors, kind and version
+    checked first; an older fomtool's pickle is converted once."""
+    ck = load_state(path, KIND, VERSION, "fomtool policy checkpoint", _old_checkpoint)
+    if not isinstance(ck, dict) or not {"policy", "family", "task", "config", "model"} <= set(ck):
+        raise FomtoolError(f"{path} is a damaged fomtool policy checkpoint (keys missing)")
+    return ck
+
+
+def checkpoint_header(path: Path) -> dict[str, Any]:
+    """A checkpoint's settings (task, policy, config, ...) without its tensors: fast."""
+    ck = read_state_header(path, KIND, VERSION, "fomtool policy checkpoint", _old_checkpoint)
+    if not isinstance(ck, dict) or not {"policy", "task"} <= set(ck):
+        raise FomtoolError(f"{path} is a damaged fomtool policy checkpoint (keys missing)")
     return ck
 
 
@@ -517,7 +529,7 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
                                           if device.type == "cuda" else None)  # fmt: skip
 
     meta = {
-        "format": FORMAT, "policy": opts.policy, "family": family, "vision": vision,
+        "policy": opts.policy, "family": family, "vision": vision,
         "task": opts.task, "run": opts.run, "config": config.to_dict(),
         "options": {"seed": opts.seed, "masks": opts.masks, "preset": opts.preset,
                     "val_episodes": opts.val_episodes},
@@ -588,11 +600,11 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
                     with open(log_path, "a") as f:
                         f.write(json.dumps(row) + "\n")
                 if step % every == 0:
-                    save_torch(folder / "checkpoints" / f"step_{step:07d}.pt", checkpoint())
-                    save_torch(folder / "last.pt", checkpoint())
+                    save_checkpoint(folder / "checkpoints" / f"step_{step:07d}.pt", checkpoint())
+                    save_checkpoint(folder / "last.pt", checkpoint())
     except KeyboardInterrupt:
         if d.main:
-            save_torch(folder / "last.pt", checkpoint())
+            save_checkpoint(folder / "last.pt", checkpoint())
         raise
     wall = time.perf_counter() - t0
     summary: dict[str, Any] = {
@@ -611,10 +623,9 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         summary["cache"]["frames_per_s"] = round(
             builder.stats["frames"] / builder.stats["compute_s"], 2)
     if d.main:
-        save_torch(folder / "last.pt", checkpoint())
+        save_checkpoint(folder / "last.pt", checkpoint())
         rows = read_log(log_path)
         atomic_write_bytes(folder / "loss_curve.png",
                            loss_curve_png(rows, f"{opts.task} {opts.policy} {opts.run}"))
-        atomic_write_json(folder / "policy.json", {**{k: v for k, v in meta.items()
-                                                      if k != "format"}, "summary": summary})
+        atomic_write_json(folder / "policy.json", {**meta, "summary": summary})
     return summary
