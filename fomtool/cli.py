@@ -91,6 +91,14 @@ def _guarded(fn: Callable) -> Callable:
     return wrapper
 
 
+def _signal_exit(status: int) -> None:
+    """A stage that a signal stopped after its clean finish (record-demo, rollout: the episode
+    is closed, the summary written): the line every stage prints, and 130 / 143."""
+    if status:
+        _fail("interrupted" if status == 130 else "terminated")
+        raise typer.Exit(status)
+
+
 def _fail(line: str) -> None:
     if int(os.environ.get("RANK", "0") or 0) == 0:
         print(f"fomtool: {line}", file=sys.stderr)
@@ -175,17 +183,22 @@ def main_options(
 @command(app, "init")
 def init_cmd(
     workspace: Annotated[
-        Path, typer.Argument(help="Directory to create (default: -w or '.').")
-    ] = None,  # type: ignore[assignment]
+        str | None, typer.Argument(help="Directory to create (default: -w or '.').")
+    ] = None,
     ws_opt: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Create a workspace: the directory and a fomtool.toml holding every default setting."""
     env = os.environ.get("FOMTOOL_WORKSPACE")
+    # a string, not a Path: Path("") is Path("."), so `init ''` (an unset shell variable,
+    # `init "$WS"`) would quietly set up the current folder
+    if workspace is not None and not workspace.strip():
+        raise FomtoolError("init '': the folder name is empty; give one, or none for the "
+                           "current folder (or -w)")  # fmt: skip
     if workspace is not None and ws_opt not in (Path("."), Path(env or ".")):
         raise FomtoolError(f"give the workspace once: `init {workspace}` or `init -w {ws_opt}`")
-    ws = Workspace.create(workspace or ws_opt)
+    ws = Workspace.create(Path(workspace) if workspace is not None else ws_opt)
     finish(
         "init",
         {"workspace": str(ws.root), "settings": str(ws.root / "fomtool.toml")},
@@ -889,8 +902,7 @@ def record_demo_cmd(
     summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
                                  episodes, seed, distractors, max_seconds)  # fmt: skip
     finish("record-demo", summary, json_out, quiet, rows=rows)
-    if status := exit_status(summary):  # stopped by SIGINT/SIGTERM, after a clean finish
-        raise typer.Exit(status)
+    _signal_exit(exit_status(summary))
 
 
 demos_app = typer.Typer(
@@ -1148,8 +1160,7 @@ def _rollout(
                                          "command_lag_ms") if k in summary}  # fmt: skip
     finish("rollout", summary if json_out else table, json_out, quiet,
            rows=None if json_out else rows)  # fmt: skip
-    if status := exit_status(summary):  # stopped by SIGINT/SIGTERM, after a clean finish
-        raise typer.Exit(status)
+    _signal_exit(exit_status(summary))
 
 
 rollout_app.callback()(_guarded(_rollout))

@@ -63,9 +63,15 @@ DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
     },
 }
 
+MAX_IMAGE_SIZE = 1008
 # What a setting's value must satisfy beyond its type, said as the error says it.
 SETTING_RULES: dict[str, tuple[str, Any]] = {
-    "segmenter.image_size": (">= 0 (0: the checkpoint's own size)", lambda v: v >= 0),
+    # the heads' grid is image_size / 14, at least 2 cells; above 1008 (SAM3's own training
+    # size) the vision pass asks for tens of GB
+    "segmenter.image_size": (
+        f"0 (the checkpoint's own size) or a multiple of 14 from 28 to {MAX_IMAGE_SIZE}",
+        lambda v: v == 0 or (v % 14 == 0 and 28 <= v <= MAX_IMAGE_SIZE),
+    ),
     "capture.camera": ("not empty", lambda v: v.strip() != ""),
     "capture.width": (">= 1", lambda v: v >= 1),
     "capture.height": (">= 1", lambda v: v >= 1),

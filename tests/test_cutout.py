@@ -119,7 +119,7 @@ def test_quality_flags():
     edge = np.roll(disc, 80, axis=0)
     assert "touches_border" in C.quality(edge)["flags"]
     tiny = np.zeros((200, 200), bool)
-    tiny[100:105, 100:105] = True
+    tiny[100:115, 100:115] = True  # 15 px a side: an object, but 0.6 % of the frame
     assert C.quality(tiny)["flags"] == ["too_small"]
     assert "too_large" in C.quality(np.pad(np.ones((190, 190), bool), 5))["flags"]
     comb = np.zeros((200, 200), bool)
@@ -127,6 +127,13 @@ def test_quality_flags():
     comb[40:44, 40:160] = True
     assert "ragged" in C.quality(comb)["flags"]
     assert C.quality(np.zeros((50, 50), bool))["flags"] == ["empty"]
+    # a few pixels across is no object, whatever share of a tiny capture it fills
+    dot = np.zeros((3, 3), bool)
+    dot[1, 1] = True
+    q = C.quality(dot)
+    assert q["flags"][0] == "degenerate" and not q["ok"] and q["box_px"] == [1, 1]
+    assert C.quality(np.ones((7, 30), bool))["flags"][0] == "degenerate"
+    assert "degenerate" not in C.quality(np.pad(np.ones((8, 8), bool), 20))["flags"]
 
 
 def _fo_with_captures(ws, fo_id, specs, size=(240, 320)):
@@ -161,6 +168,7 @@ def test_cutout_stage_files_and_load_cutouts(cli, ws):
         "capture",
         "method",
         "area_share",
+        "box_px",
         "touches_border",
         "compactness",
         "agreement",

@@ -106,3 +106,45 @@ def test_vendor_sdk_drives_the_simulated_arm(sdk_and_sim):
     hs = piper.GetArmHighSpdInfoMsgs()
     assert abs(hs.motor_1.motor_speed) < 50  # 0.001 rad/s: at rest
     assert sim.follower.error is None and not sim.follower.refused
+
+
+def _vendor_gripper_phase(piper, width_um: int, seconds: float) -> list[int]:
+    """piper_ctrl_gripper.py's loop body for `seconds`: GripperCtrl(range, 1000, 0x01, 0)
+    every 5 ms (200 Hz, no MotionCtrl_2); returns the SDK's gripper readings (0.001 mm)."""
+    seen = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        piper.GripperCtrl(width_um, 1000, 0x01, 0)
+        seen.append(piper.GetArmGripperMsgs().gripper_state.grippers_angle)
+        time.sleep(0.005)
+    return seen
+
+
+@pytest.mark.parametrize("clear_first", [True, False], ids=["vendor-demo", "enable-only"])
+def test_the_vendors_gripper_demo_moves_the_jaws(sdk_and_sim, clear_first):
+    """piper_sdk 0.6.2's demo/V2/piper_ctrl_gripper.py, line for line: EnablePiper until it
+    says so, GripperCtrl(0, 1000, 0x02, 0) and (0, 1000, 0x01, 0), then 1.5 s of closing and
+    1.5 s of opening to 50 mm at 200 Hz, with no MotionCtrl_2 ("enable-only": without the
+    clear-and-enable pair). The jaws move as they move a real arm's, and the SDK reads them."""
+    piper, sim, arm = sdk_and_sim
+    end = time.monotonic() + 5.0
+    while not piper.EnablePiper():
+        assert time.monotonic() < end, "EnablePiper never saw the motors enabled"
+        time.sleep(0.01)
+    if clear_first:
+        piper.GripperCtrl(0, 1000, 0x02, 0)
+        piper.GripperCtrl(0, 1000, 0x01, 0)
+    start = arm.gripper_opening()
+    assert start > 0.06  # reset fully open (70 mm)
+    closing = _vendor_gripper_phase(piper, 0, 1.5)
+    closed = arm.gripper_opening()
+    opening = _vendor_gripper_phase(piper, 50_000, 1.5)
+    opened = arm.gripper_opening()
+    assert closed < 0.002, closed  # shut: the jaws travelled 70 mm in 1.5 s
+    assert opened == pytest.approx(0.05, abs=1e-3), opened
+    # the SDK's own reading followed: below 2 mm at the end of closing, 50 mm when open
+    assert closing[-1] < 2000 and opening[-1] == pytest.approx(50_000, abs=1000)
+    g = piper.GetArmGripperMsgs().gripper_state
+    assert g.foc_status.driver_enable_status
+    assert sim.follower.control_mode == 0  # no motion control was ever asked for
+    assert not sim.follower.refused and sim.follower.error is None

@@ -42,6 +42,9 @@ GRABCUT_ITERS = 4
 MIN_AREA, MAX_AREA = 0.01, 0.7  # share of the image
 MIN_COMPACTNESS = 0.2  # 4*pi*area/perimeter^2: 1 circle, 0.79 square, low = ragged or thin
 MIN_AGREEMENT = 0.8  # IoU of classic and u2netp when both ran
+# An object a few pixels across is no cutout, whatever share of a tiny capture it fills (a
+# 1x1 px one composes into a white square): smaller than this a side, it is refused.
+MIN_SIDE_PX = 8
 BORDER_TOUCH = 0.005  # share of the image's edge pixels the mask may cover
 
 
@@ -354,17 +357,20 @@ def _to_u8(values: np.ndarray, top: float) -> np.ndarray:
 def quality(mask: np.ndarray, other: np.ndarray | None = None) -> dict[str, Any]:
     """Checks on one mask (and its agreement with the other method's mask, if given).
 
-    Flags: empty, too_small, too_large (area share), touches_border (the object is cut off by
-    the frame), ragged (compactness 4*pi*A/P^2 below MIN_COMPACTNESS), disagree (IoU of the
-    two methods below MIN_AGREEMENT)."""
+    Flags: empty, degenerate (its box is under MIN_SIDE_PX a side), too_small, too_large
+    (area share), touches_border (the object is cut off by the frame), ragged (compactness
+    4*pi*A/P^2 below MIN_COMPACTNESS), disagree (IoU of the two methods below MIN_AGREEMENT)."""
     area = float(mask.mean())
     edge = np.concatenate([mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1]])
     touches = bool(edge.mean() > BORDER_TOUCH)
     compact = compactness(mask)
     agreement = None if other is None else round(iou(mask, other), 4)
     flags = []
+    w, h = box_size(mask)
     if area == 0:
         flags.append("empty")
+    elif min(w, h) < MIN_SIDE_PX:
+        flags.append("degenerate")
     elif area < MIN_AREA:
         flags.append("too_small")
     elif area > MAX_AREA:
@@ -377,12 +383,21 @@ def quality(mask: np.ndarray, other: np.ndarray | None = None) -> dict[str, Any]
         flags.append("disagree")
     return {
         "area_share": round(area, 5),
+        "box_px": [w, h],
         "touches_border": touches,
         "compactness": round(compact, 4),
         "agreement": agreement,
         "flags": flags,
         "ok": not flags,
     }
+
+
+def box_size(mask: np.ndarray) -> tuple[int, int]:
+    """(width, height) in px of the box around the mask's pixels; (0, 0) when empty."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return 0, 0
+    return int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
 
 
 def compactness(mask: np.ndarray) -> float:
@@ -546,4 +561,14 @@ def load_cutouts(
     if not chosen:
         raise FomtoolError(no_cutouts_message(ws, fo_id, include_flagged))
     folder = ws.cutouts_dir(fo_id)
-    return [(read_image(folder / it["file"], alpha=True, need_alpha=True), it) for it in chosen]
+    out = []
+    for it in chosen:
+        rgba = read_image(folder / it["file"], alpha=True, need_alpha=True)
+        w, h = box_size(rgba[..., 3] >= 128)
+        if 0 < min(w, h) < MIN_SIDE_PX:  # marked ok or not: nothing to paste (empty: skipped)
+            raise FomtoolError(
+                f"{folder / it['file']}: its object is {w}x{h} px, under {MIN_SIDE_PX} px a "
+                f"side: too small to compose; delete it, or redo `fomtool cutout --fo {fo_id}`"
+            )
+        out.append((rgba, it))
+    return out

@@ -20,7 +20,7 @@ def read_image(path: Path, alpha: bool = False, need_alpha: bool = False) -> np.
     if not path.is_file():
         raise FomtoolError(f"image not found: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    img = _imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise FomtoolError(f"cannot read image (corrupt or not an image): {path}")
     if img.dtype != np.uint8:
@@ -38,6 +38,17 @@ def read_image(path: Path, alpha: bool = False, need_alpha: bool = False) -> np.
     if alpha:
         return np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)])
     return rgb
+
+
+def _imdecode(data: np.ndarray, flags: int) -> np.ndarray | None:
+    """cv2.imdecode with OpenCV's own log silenced: a broken file is our one error line, not
+    that line after OpenCV's `[ WARN:0@...] PNG input buffer is incomplete` on stderr."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        return cv2.imdecode(data, flags)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
 
 
 def check_image_path(path: Path, what: str = "image") -> Path:
@@ -72,7 +83,7 @@ def encode_image(img: np.ndarray, suffix: str, quality: int = 95) -> bytes:
 
 def decode_image(data: bytes) -> np.ndarray:
     """RGB uint8 from encoded bytes (JPEG/PNG)."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = _imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise FomtoolError("cannot decode image bytes")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -16,6 +16,7 @@ Writes reports/eval-seg/<testset>/ (swapped in when complete):
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,7 +98,22 @@ def load_testset(ws: Workspace, name: str) -> TestSet:
         masks.setdefault(a["image_id"], {}).setdefault(fo, []).append(a["segmentation"])
     if not data["images"]:
         raise FomtoolError(f"test set {name!r} has no images ({ann_path})")
+    for im in data["images"]:
+        _inside_images(path, im, ann_path)
     return TestSet(name, path, data["images"], list(cat_name.values()), groups, masks)
+
+
+def _inside_images(testset: Path, image: dict[str, Any], ann_path: Path) -> None:
+    """An annotations file names images by `file_name`; one outside the test set's images/
+    (an absolute path, "../", a link out) is refused before anything is read: an annotations
+    file someone sends must not make eval-seg read, and draw overlays of, other files."""
+    name = image["file_name"]
+    folder = (testset / "images").resolve()
+    where = (folder / str(name)).resolve() if isinstance(name, str) and name else None
+    if where is None or os.path.commonpath([where, folder]) != str(folder) or where == folder:
+        raise FomtoolError(f"{ann_path}: image {image.get('id')} has file_name {name!r}, outside "
+                           f"the test set's {testset / 'images'}: eval-seg reads only its own "
+                           "images")  # fmt: skip
 
 
 def _size(image: dict[str, Any]) -> tuple[int, int] | None:

@@ -39,7 +39,7 @@ from torch import Tensor
 from fomtool.errors import FomtoolError
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.progress import bar
-from fomtool.robots.recording import Episode, episode_paths, read_episode, read_episode_meta
+from fomtool.robots.recording import Episode, episode_paths, read_episode, validate_episode
 from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json
 
 VIEWS = ("static", "wrist")
@@ -76,17 +76,35 @@ def task_episodes(ws: Workspace, task: str) -> list[Path]:
     return paths
 
 
-def cut_short(paths: list[Path]) -> dict[str, str]:
-    """The demonstrations a new run leaves out, by file name, with why: one stopped by a signal
-    (Ctrl-C, SIGTERM) or one whose demonstrator failed shows a task cut off or done wrong, not
-    the task. An episode that reached its time cap, or one the operator ended with a key, is
-    kept: it is the demonstration as its demonstrator meant it."""
-    out = {}
+def screen_demos(paths: list[Path], task: str) -> tuple[dict[str, str], dict[Path, Episode]]:
+    """(the demonstrations a new run leaves out, by file name with why; the others, read).
+
+    Left out: a file `demos validate` flags (truncated, damaged, ticks or messages missing),
+    one recorded for another task or a rollout's recording, and one cut short: stopped by a
+    signal (Ctrl-C, SIGTERM), or its demonstrator failed, so it shows the task cut off or done
+    wrong (the value is then its end reason). An episode that reached its time cap, or one the
+    operator ended with a key, is kept: it is the demonstration as its demonstrator meant it."""
+    out: dict[str, str] = {}
+    kept: dict[Path, Episode] = {}
     for p in paths:
-        end = str((read_episode_meta(p) or {}).get("end_reason") or "")
-        if end.startswith(("signal ", "demonstrator failed")):
+        try:
+            ep = read_episode(p)
+        except FomtoolError as e:
+            out[p.name] = f"unreadable: {e}"
+            continue
+        end = str(ep.meta.get("end_reason") or "")
+        problems = validate_episode(ep)["problems"]
+        if ep.meta.get("kind") == "rollout":
+            out[p.name] = "a rollout's recording, not a demonstration"
+        elif ep.meta.get("task") != task:
+            out[p.name] = f"recorded for {ep.meta.get('task') or 'no task'}, not {task}"
+        elif end.startswith(("signal ", "demonstrator failed")):
             out[p.name] = end
-    return out
+        elif problems:
+            out[p.name] = f"invalid: {problems[0]} (see `fomtool demos validate {task}`)"
+        else:
+            kept[p] = ep
+    return out, kept
 
 
 def pose_gripper(end_pose: np.ndarray, gripper: np.ndarray) -> np.ndarray:
@@ -193,10 +211,12 @@ class CacheBuilder:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
         return self.ws.root / "cache" / "policies" / self.task / f"{self.spec.kind}-{digest}"
 
-    def build(self, paths: list[Path]) -> list[dict[str, Tensor]]:
-        """Every episode's cached tensors (read from the cache, or computed and written)."""
+    def build(self, paths: list[Path], read: dict[Path, Episode] | None = None
+              ) -> list[dict[str, Tensor]]:  # fmt: skip
+        """Every episode's cached tensors (read from the cache, or computed and written).
+        `read`: episodes already read (by `screen_demos`), so no file is read twice."""
         t0 = time.perf_counter()
-        episodes = [read_episode(p) for p in paths]
+        episodes = [(read or {}).get(p) or read_episode(p) for p in paths]
         fos = []
         for ep in episodes:
             fos += _episode_fos(ep)

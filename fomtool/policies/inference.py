@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
 from fomtool.policies.dataset import (
     DEFAULT_THRESHOLD,
@@ -154,7 +155,7 @@ class Policy:
                                                               "scheduler", "rng")}  # fmt: skip
         self.family, self.vision = ck["family"], ck["vision"]
         self.config = config_from_dict(self.family, ck["config"])
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         model = build_model(self.family, self.config)
         # deployment uses the EMA weights where there are some (Diffusion Policy)
         model.load_state_dict(ck["ema"]["module"] if ck.get("ema") else ck["model"])

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 
 from fomtool.checkpoint import load_state, read_state_header, save_state
 from fomtool.data.images import encode_image
+from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
 from fomtool.policies.act.configuration_act import ACTConfig
 from fomtool.policies.dataset import (
@@ -44,14 +45,22 @@ from fomtool.policies.dataset import (
     CacheBuilder,
     CacheSpec,
     Windows,
-    cut_short,
+    screen_demos,
     split_episodes,
     task_episodes,
 )
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.progress import bar
 from fomtool.progress import set_enabled as set_progress
-from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json, atomic_write_text
+from fomtool.workspace import (
+    Workspace,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    check_links,
+    check_writable,
+    naming,
+)
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +124,28 @@ def make_config(family: str, vision: str, preset: str, overrides: dict[str, Any]
                                                   and isinstance(value, int))  # fmt: skip
         if not ok or isinstance(value, bool) != isinstance(default, bool):
             raise FomtoolError(f"setting {key} must be {type(default).__name__}, got {value!r}")
+        _check_range(key, value)
         clean[key] = float(value) if isinstance(default, float) else value
     return p(preset, vision=vision, **clean)
+
+
+# Settings that may be 0 (every other number must be > 0), and those below 1: a value out of
+# range is one line here, not a ZeroDivisionError or an endless loop deep in the model.
+MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
+               "temporal_ensemble_coeff", "betas", "ema_max_decay"}  # fmt: skip
+BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
+
+
+def _check_range(key: str, value: Any) -> None:
+    for v in value if isinstance(value, tuple) else (value,):
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            continue
+        low = v >= 0 if key in MAY_BE_ZERO else v > 0
+        high = {"< 1": v < 1, "<= 1": v <= 1}.get(BELOW_ONE.get(key, ""), True)
+        if not (math.isfinite(v) and low and high):
+            want = ">= 0" if key in MAY_BE_ZERO else "> 0"
+            want += f" and {BELOW_ONE[key]}" if key in BELOW_ONE else ""
+            raise FomtoolError(f"setting {key} must be {want}, got {value!r}")
 
 
 def build_model(family: str, config: Any) -> nn.Module:
@@ -377,10 +406,6 @@ def init_distributed() -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def _device(spec: str, d: Dist) -> torch.device:
-    if spec == "auto":
-        return torch.device(f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu")
-    return torch.device(spec)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -410,14 +435,21 @@ def train(ws: Workspace, opts: TrainOptions, stop_after: int | None = None,
             dist.destroy_process_group()
 
 
-def _check_run(folder: Path, resume: bool) -> None:
-    started = folder.exists() and any(folder.iterdir())
-    if resume and not (folder / "last.pt").is_file():
-        raise FomtoolError(f"nothing to resume: {folder / 'last.pt'} does not exist")
-    if started and not resume:
+def _check_run(folder: Path, resume: bool) -> Path | None:
+    """The checkpoint --resume continues from: last.pt, else the newest of checkpoints/ (a
+    full disk can fail last.pt after its step file). None for a new run. A folder without any
+    checkpoint holds nothing a run could continue (it stopped before its first one, a full
+    disk say): a new run starts over in it rather than wedge on it."""
+    saved = sorted((folder / "checkpoints").glob("step_*.pt")) if folder.is_dir() else []
+    point = folder / "last.pt" if (folder / "last.pt").is_file() else (saved or [None])[-1]
+    if resume and point is None:
+        raise FomtoolError(f"nothing to resume: {folder} has no last.pt (the run stopped before "
+                           "its first checkpoint); start it again without --resume")  # fmt: skip
+    if point is not None and not resume:
         raise FomtoolError(
             f"run {folder} exists: continue it with --resume or give a new --run name"
         )
+    return point
 
 
 def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
@@ -432,21 +464,25 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
     if opts.masks == "oracle" and vision != "fsae":
         raise FomtoolError(f"--masks oracle builds FSAE: it applies to dp and act, not "
                            f"{opts.policy}")  # fmt: skip
+    device = resolve_device(opts.device, "--device", d.local_rank)
     folder = run_dir(ws, opts.task, opts.policy, opts.run)
-    _check_run(folder, opts.resume)
+    resume_from = _check_run(folder, opts.resume)
     if opts.threads:
         torch.set_num_threads(opts.threads)
+    if d.main:
+        check_writable(folder, "run folder")  # before the cache's minutes, not after
     paths = task_episodes(ws, opts.task)
-    ck = load_checkpoint(folder / "last.pt") if opts.resume else None
+    ck = load_checkpoint(resume_from) if resume_from is not None else None
     left_out: dict[str, str] = {}
+    read: dict[Path, Any] = {}
     if ck is None:  # a resumed run keeps the demonstrations it started with
-        left_out = cut_short(paths)
+        left_out, read = screen_demos(paths, opts.task)
         if len(left_out) == len(paths):
-            raise FomtoolError(f"all {len(paths)} demonstrations of {opts.task} were cut short "
-                               f"(stopped by a signal, or the demonstrator failed): record "
-                               f"others with `fomtool record-demo`")  # fmt: skip
+            raise FomtoolError(f"all {len(paths)} demonstrations of {opts.task} are left out "
+                               f"(cut short, invalid or of another task; see the warnings): "
+                               f"record others with `fomtool record-demo`")  # fmt: skip
         for name, why in left_out.items():
-            log.warning("train: %s left out: it ended by %s", name, why)
+            log.warning("train: %s left out: %s", name, why)
         paths = [p for p in paths if p.name not in left_out]
     if ck is not None:
         changed = sorted(set(opts.overrides) - {"steps"})
@@ -456,6 +492,10 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         config = config_from_dict(family, ck["config"])
         left_out = ck.get("left_out", {})
         if "steps" in opts.overrides:
+            if int(opts.overrides["steps"]) < ck["step"]:
+                raise FomtoolError(f"{folder} is at step {ck['step']}: --steps "
+                                   f"{opts.overrides['steps']} would end it before that; give "
+                                   f"--steps {ck['step']} or more")  # fmt: skip
             config.steps = int(opts.overrides["steps"])
         saved = ck["options"]
         opts.seed, opts.masks, opts.preset = saved["seed"], saved["masks"], saved["preset"]
@@ -466,7 +506,6 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
                                "the same demonstrations")  # fmt: skip
     else:
         config = make_config(family, vision, opts.preset, opts.overrides)
-    device = _device(opts.device, d)
 
     # -- the cache: the segmenter runs here, once per frame, never in the loop ------------------
     if vision == "scene":
@@ -479,10 +518,10 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
                                          "checkpoint": seg.checkpoint}  # fmt: skip
     builder = CacheBuilder(ws, opts.task, cache_spec(vision, opts.masks, config), seg)
     if d.main:
-        episodes = builder.build(paths)
+        episodes = builder.build(paths, read)
     d.barrier()
     if not d.main:
-        episodes = builder.build(paths)
+        episodes = builder.build(paths, read)
     del seg
     if vision == "fsae":
         config.feature_dim = int(episodes[0]["fsae"].shape[2])
@@ -519,6 +558,8 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         if d.main:  # lines past the checkpoint are re-run: drop them
             kept = [r for r in read_log(log_path) if r["step"] <= step]
             atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in kept))
+    elif d.main and log_path.exists():  # a run that never reached a checkpoint: begun again
+        atomic_write_text(log_path, "")
     if ema is not None:
         ema.module.to(device)
     wrapped: nn.Module = _Loss(model)
@@ -596,8 +637,8 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
                     val = validation_loss(net, val_data, config.batch_size, device, opts.seed)
                     row = row or {"step": step}
                     row["val_loss"] = None if val is None else round(val, 6)
-                if row is not None:
-                    with open(log_path, "a") as f:
+                if row is not None:  # appended: check the path as the atomic writers do
+                    with naming(log_path), open(check_links(log_path), "a") as f:
                         f.write(json.dumps(row) + "\n")
                 if step % every == 0:
                     save_checkpoint(folder / "checkpoints" / f"step_{step:07d}.pt", checkpoint())

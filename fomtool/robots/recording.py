@@ -50,6 +50,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from fomtool import __version__
 from fomtool.data.images import contact_sheet, decode_image, encode_image
 from fomtool.errors import FomtoolError
+from fomtool.workspace import naming
 
 RATE_HZ = 10.0
 CAMERA_TOPIC = "/cam/{}"
@@ -224,7 +225,8 @@ class EpisodeWriter:
         self._closed = False
 
     def _add(self, topic: str, data: bytes, log_ns: int, pub_ns: int, sequence: int) -> None:
-        self._writer.add_message(self.channels[topic], log_ns, data, pub_ns, sequence)
+        with naming(self.partial):  # a full disk: the line names the episode file
+            self._writer.add_message(self.channels[topic], log_ns, data, pub_ns, sequence)
         self.counts[topic] += 1
 
     def image(self, camera: str, tick: int, jpeg: bytes, log_ns: int, pub_ns: int) -> None:
@@ -255,16 +257,18 @@ class EpisodeWriter:
 
     def flush(self) -> None:
         """Close the chunk in progress and hand it to the OS: a kill after this keeps it."""
-        self._writer.flush()
-        os.fsync(self._file.fileno())
+        with naming(self.partial):
+            self._writer.flush()
+            os.fsync(self._file.fileno())
 
     def finish(self, end: Mapping[str, Any]) -> Path:
         """Write `episode_end` and the summary; returns the file's final path."""
         complete = bool(end.get("complete", False))
-        self._writer.add_metadata("episode_end", _meta_strings({**end, "complete": complete}))
-        self._writer.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        with naming(self.partial):
+            self._writer.add_metadata("episode_end", _meta_strings({**end, "complete": complete}))
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
         self._file.close()
         self._closed = True
         if complete:

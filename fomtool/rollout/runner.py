@@ -45,6 +45,7 @@ import numpy as np
 
 from fomtool import __version__
 from fomtool.data.images import encode_image, write_image
+from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
 from fomtool.progress import bar, stderr
 from fomtool.robots.piper.driver import PiperDriver, PiperState
@@ -68,6 +69,7 @@ from fomtool.robots.recording import (
     episode_paths,
     ns,
     read_episode,
+    read_episode_meta,
 )
 from fomtool.rollout.interpolate import COMMAND_HZ, COMMAND_PERIOD_S, COMMANDS_PER_TICK, interpolate
 from fomtool.workspace import Workspace, atomic_write_json, check_writable, now_iso, read_json
@@ -428,18 +430,29 @@ def _home(arm: Any, q0: np.ndarray, g0: float) -> dict[str, Any]:
 
 
 def find_run(ws: Workspace, task: str, policy: str, run: str | None) -> Path:
-    """The run folder: `run`, or the one whose last.pt is newest."""
+    """The run folder: `run` (a run name, as train takes it), or the one whose last.pt is
+    newest; its checkpoint must say it is a run of `policy` on `task`."""
+    from fomtool.policies.train import checkpoint_header, run_dir
+
     folder = ws.policy_dir(task, policy)
     hint = f"train one with `fomtool train --policy {policy} --task {task}`"
     if run is not None:
-        path = folder / run
+        path = run_dir(ws, task, policy, run)
         if not (path / "last.pt").is_file():
             raise FomtoolError(f"no trained run {path} (no last.pt): {hint}")
-        return path
-    runs = [p for p in folder.iterdir() if (p / "last.pt").is_file()] if folder.is_dir() else []
-    if not runs:
-        raise FomtoolError(f"no trained run of {policy} for {task} in {folder}: {hint}")
-    return max(runs, key=lambda p: (p / "last.pt").stat().st_mtime)
+    else:
+        runs = [p for p in folder.iterdir() if (p / "last.pt").is_file()] if folder.is_dir() else []
+        if not runs:
+            raise FomtoolError(f"no trained run of {policy} for {task} in {folder}: {hint}")
+        path = max(runs, key=lambda p: (p / "last.pt").stat().st_mtime)
+    head = checkpoint_header(path / "last.pt")  # the header only: no tensor is read
+    if (head["policy"], head["task"]) != (policy, task):
+        raise FomtoolError(
+            f"{path / 'last.pt'} is a {head['policy']} run on {head['task']}, not {policy} on "
+            f"{task} (copied or moved?): roll it out with --policy {head['policy']} --task "
+            f"{head['task']}, or train {policy} on {task}"
+        )
+    return path
 
 
 def run_fos(ws: Workspace, meta: dict[str, Any]) -> tuple[str | None, str | None]:
@@ -674,7 +687,11 @@ def _prepare(ws: Workspace, opts: RolloutOptions) -> dict[str, Any]:
                 raise FomtoolError(f"FO {fo!r} is not in the simulated world")
         if opts.active is not None and opts.setting != "reuse":
             task.check(world, opts.active, opts.passive or _default_passive(task, world))
+    resolve_device(opts.device)
     run_dir = find_run(ws, opts.task, opts.policy, opts.run)
+    # before the segmenter and the policy load: a folder that cannot be written fails now
+    check_writable(output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting),
+                   "rollouts folder")  # fmt: skip
     return {"task": task, "vision": vision, "world": world, "run_dir": run_dir,
             "time_limit_s": float(limit)}  # fmt: skip
 
@@ -742,7 +759,6 @@ def run_rollouts(
         policy.hold = DetectionHold(opts.hold_ticks)
     labels = dict(zip(policy.fo_ids, (("active", target), ("passive", passive)), strict=True))
     folder = output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting)
-    check_writable(folder, "rollouts folder")
     summary = _start_summary(folder, opts, run_dir, (demo_fo, target, passive),
                              p["time_limit_s"], opts.masks if p["vision"] == "fsae" else None)
     done = {e["index"] for e in summary["episodes"]}
@@ -810,14 +826,43 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
     if changed:
         raise FomtoolError(f"--resume continues {folder} with its own settings; "
                            f"{', '.join(changed)} differ")  # fmt: skip
-    episodes = [e for e in old.get("episodes", []) if e["index"] < opts.episodes]
-    keep = {f"episode_{e['index']:06d}.mcap" for e in episodes}
-    for f in episode_paths(folder):  # this stage's own unfinished or stopped episodes
-        if f.name not in keep:
-            f.unlink()
-    summary = {**base, "episodes": episodes, "stopped_by": None}
+    episodes = list(old.get("episodes", []))
+    listed = {e["file"] for e in episodes}
+    unlisted = []  # files of this stage's that the summary does not count
+    for f in episode_paths(folder):
+        if f.name in listed:
+            continue
+        end = read_episode_meta(f) if not f.name.endswith(".partial") else None
+        if end and end.get("complete") and not str(end.get("end_reason", "")).startswith("signal"):
+            # finished, but killed before the summary counted it: counted now, not run again
+            episodes.append(episode_row(int(end.get("episode", -1)), f.name, end))
+        else:
+            unlisted.append(f)  # unfinished, or stopped by a signal: run again
+    beyond = sorted(e["index"] for e in episodes if e["index"] >= opts.episodes)
+    if beyond:
+        raise FomtoolError(
+            f"{folder} holds {len(episodes)} finished episodes, {len(beyond)} of them beyond "
+            f"--episodes {opts.episodes} (episode_{beyond[0]:06d} on): resume with --episodes "
+            f"{max(beyond) + 1} to keep them, or move the folder away to start again"
+        )
+    for f in unlisted:
+        f.unlink()
+    summary = {**base, "episodes": sorted(episodes, key=lambda e: e["index"]), "stopped_by": None}
     _totals(summary)
     return summary
+
+
+def episode_row(index: int, file: str, end: dict[str, Any]) -> dict[str, Any]:
+    """The summary's row of a finished episode, from the end metadata of its file."""
+    result = end.get("outcome") or {}
+    row = {"index": index, "success": bool(end.get("success")), "reason": end.get("reason"),
+           "seconds": end.get("duration_s"), "ticks": end.get("ticks"), "file": file,
+           "overruns": end.get("overruns", 0), "skipped_ticks": end.get("skipped_ticks", 0),
+           "wall_s": end.get("wall_s")}  # fmt: skip
+    if "moved_m" in result:  # simulation: what the arm moved, for the report's failure table
+        row["target_moved_m"] = result["moved_m"].get(result["target"])
+        row["confusers_moved"] = list(result["confusers_moved"])
+    return row
 
 
 def _totals(summary: dict[str, Any]) -> None:
@@ -875,17 +920,7 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
         **{k: v for k, v in res.end.items() if k != "outcome"},
     }  # fmt: skip
     final = writer.finish(end)
-    row = {"index": index, "success": bool(result["success"]), "reason": result["reason"],
-           "seconds": end["duration_s"], "ticks": res.ticks, "file": final.name,
-           "overruns": res.overruns, "skipped_ticks": res.skipped,
-           "wall_s": end["wall_s"]}  # fmt: skip
-    if result["success"] is None:
-        row["success"] = False
-        row["reason"] = result["reason"]
-    if "moved_m" in result:  # simulation: what the arm moved, for the report's failure table
-        row["target_moved_m"] = result["moved_m"].get(result["target"])
-        row["confusers_moved"] = list(result["confusers_moved"])
-    return res, row
+    return res, episode_row(index, final.name, end)
 
 
 def exit_status(summary: dict[str, Any]) -> int:
