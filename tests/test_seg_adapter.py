@@ -20,10 +20,11 @@ from fomtool.seg.sam3 import (
     checkpoint_sha256,
     load_config,
     mask_nms,
+    roi_align,
 )
 
 
-@pytest.fixture(scope="module", params=["vit", "cnn", "fused"])
+@pytest.fixture(scope="module", params=["vit", "cnn", "fused", "fine"])
 def seg(request) -> Segmenter:
     return tiny_segmenter(seed=0, tower=request.param)
 
@@ -53,6 +54,14 @@ def test_identity_memory_reproduces_text_path(seg):
     c, valid = seg.concept_tokens(phrases)
     w = torch.nn.Parameter(torch.eye(seg.hidden_size))
     out = seg.forward(seg.vision(px), c @ w.T, valid)
+    if seg.mask_from:  # the third generation's mask decoder reads from the x2 level on
+        grid = seg.image_size // 14
+        assert out.mask_logits.shape[-2:] == (2 * grid, 2 * grid)
+        seg.mask_from = 0  # reading every level, it is Sam3Model's exactly
+        try:
+            out = seg.forward(seg.vision(px), c @ w.T, valid)
+        finally:
+            seg.mask_from = seg.tower.mask_from
     for mine, theirs in [
         (out.logits, ref.pred_logits),
         (out.presence_logits, ref.presence_logits),
@@ -291,3 +300,89 @@ def test_load_bf16_from_settings_and_devices(seg, tmp_path):
         with pytest.raises(FomtoolError, match="CUDA is not available"):
             resolve_device("cuda")
         assert resolve_device("auto").type == "cpu"
+
+
+def _roi_align_reference(feat: torch.Tensor, box: list[float], p: int) -> torch.Tensor:
+    """torchvision's roi_align kernel (aligned=False, sampling_ratio=-1), one box, written
+    out sample by sample from its C++ source."""
+    import math
+
+    c, h, w = feat.shape
+    x0, y0, x1, y1 = box
+    rw, rh = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
+    bw, bh = rw / p, rh / p
+    gw, gh = math.ceil(rw / p), math.ceil(rh / p)
+    out = torch.zeros(c, p, p, dtype=torch.float64)
+
+    def at(y: float, x: float) -> torch.Tensor:
+        if y < -1.0 or y > h or x < -1.0 or x > w:
+            return torch.zeros(c, dtype=torch.float64)
+        y, x = max(y, 0.0), max(x, 0.0)
+        yl, xl = int(y), int(x)
+        yh, xh = (yl + 1, xl + 1)
+        if yl >= h - 1:
+            yh = yl = h - 1
+            y = float(yl)
+        if xl >= w - 1:
+            xh = xl = w - 1
+            x = float(xl)
+        ly, lx = y - yl, x - xl
+        f = feat.double()
+        return ((1 - ly) * (1 - lx) * f[:, yl, xl] + (1 - ly) * lx * f[:, yl, xh]
+                + ly * (1 - lx) * f[:, yh, xl] + ly * lx * f[:, yh, xh])  # fmt: skip
+
+    for py in range(p):
+        for px in range(p):
+            acc = torch.zeros(c, dtype=torch.float64)
+            for iy in range(gh):
+                y = y0 + py * bh + (iy + 0.5) * bh / gh
+                for ix in range(gw):
+                    acc += at(y, x0 + px * bw + (ix + 0.5) * bw / gw)
+            out[:, py, px] = acc / (gh * gw)
+    return out
+
+
+def test_roi_align_is_torchvisions_kernel():
+    torch.manual_seed(0)
+    feat = torch.randn(2, 3, 9, 11)
+    boxes = [torch.tensor([[0.3, 1.2, 7.9, 8.4], [-0.6, 0.0, 2.0, 1.5]]),
+             torch.tensor([[4.0, 4.0, 4.2, 4.1], [8.5, 6.0, 11.7, 9.6]])]  # fmt: skip
+    got = roi_align(feat, boxes, 3)
+    assert got.shape == (4, 3, 3, 3)
+    ref = [_roi_align_reference(feat[b], box.tolist(), 3) for b in range(2) for box in boxes[b]]
+    assert torch.allclose(got.double(), torch.stack(ref), atol=1e-5)
+    # on a linear ramp, bilinear sampling is exact: each bin reads the ramp at its centre
+    ramp = torch.arange(11.0).repeat(9, 1)[None, None]
+    one = roi_align(ramp, [torch.tensor([[2.0, 1.0, 8.0, 7.0]])], 3)[0, 0]
+    assert torch.allclose(one, torch.tensor([3.0, 5.0, 7.0]).repeat(3, 1))
+
+
+def test_exemplar_prompts_run_through_sams_geometry_encoder(seg):
+    """A box on one image prompts the heads on another; the box and its label matter, and
+    gradients reach the geometry encoder. (With a phrase beside the boxes, as SAM3 allows: the
+    tiny models' vocabulary has no "visual".)"""
+    px = seg.preprocess(images(2))
+    vis = seg.vision(px)
+    boxes = torch.tensor([[[0.1, 0.2, 0.5, 0.7], [0.0, 0.0, 0.0, 0.0]],
+                          [[0.1, 0.2, 0.5, 0.7], [0.6, 0.5, 0.9, 0.9]]])  # fmt: skip
+    labels = torch.tensor([[1, -10], [1, 0]])
+    with torch.no_grad():
+        tokens, valid = seg.exemplar_tokens(vis[[1, 1]], boxes, labels, "can")
+        assert tokens.shape == (2, 32 + 2 + 1, seg.hidden_size)  # text, boxes, SAM3's CLS
+        assert valid[0, 32:].tolist() == [True, True, False]  # SAM3 packs CLS after the boxes
+        assert valid[1, 32:].tolist() == [True, True, True]
+        out = seg.forward(vis[[0, 0]], tokens, valid)  # exemplars from image 1 search image 0
+        assert out.logits.shape[0] == 2 and torch.isfinite(out.presence_logits).all()
+        assert not torch.allclose(out.logits[0], out.logits[1], atol=1e-6)  # the negative box
+        moved = seg.exemplar_tokens(vis[[1]], boxes[:1] * 0.5 + 0.4, labels[:1], "can")[0]
+        assert not torch.allclose(moved[0, 32], tokens[0, 32])
+    geo = seg.model.geometry_encoder
+    geo.requires_grad_(True)
+    try:
+        tokens, valid = seg.exemplar_tokens(vis[[1]], boxes[1:], labels[1:], "can")
+        seg.forward(vis[[0]], tokens, valid).presence_logits.sum().backward()
+        assert geo.boxes_pool_project.weight.grad.abs().sum() > 0
+        assert geo.label_embed.weight.grad.abs().sum() > 0
+    finally:
+        geo.requires_grad_(False)
+        seg.model.zero_grad(set_to_none=True)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from fomtool.seg import pretrain
+from fomtool.seg.vocabulary import VISUAL_PROMPT
 
 
 def _exported(tmp_path, seed: int, history: dict | None = None):
@@ -251,16 +252,19 @@ def test_a_training_step_with_instance_contrast_logs_it_and_reaches_the_neck_onl
     assert all(p.grad is None for p in seg.tower.backbone.parameters())  # frozen
 
 
-@pytest.mark.parametrize("tower", ["efficientnet-lite0", "vit+efficientnet-lite0"])
+@pytest.mark.parametrize("tower", ["efficientnet-lite0", "vit+efficientnet-lite0", "fine"])
 def test_cached_frozen_maps_train_the_neck_and_heads_like_pixels_do(tmp_path, tower):
     """The frozen parts' maps cached per scene give the same features as the pixel path, and
     a step on them trains the neck (or fusion) and heads (the frozen parts never run again)."""
     import numpy as np
 
-    recipe = pretrain.CNN_ONLY if tower == "efficientnet-lite0" else {"init_from": None}
-    r = pretrain.Recipe(**{**recipe, "image_size": 28}, batch_scenes=2, prompts_per_scene=1)
-    size = pretrain.render_size(r)  # a 28 px segmenter input: the CNN sees 32 or 64 px
-    assert size == (32 if tower == "efficientnet-lite0" else 64)
+    recipe = {"efficientnet-lite0": pretrain.CNN_ONLY, "vit+efficientnet-lite0": {},
+              "fine": {**pretrain.THIRD_GENERATION, "vit_size": 28}}[tower]
+    side = 56 if tower == "fine" else 28
+    r = pretrain.Recipe(**{**recipe, "image_size": side, "init_from": None, "exemplar_frac": 0},
+                        batch_scenes=2, prompts_per_scene=1)  # fmt: skip
+    size = pretrain.render_size(r)  # 28 px (fine: 56) segmenter inputs: the CNN sees 32 or 64
+    assert size == {"efficientnet-lite0": 32, "vit+efficientnet-lite0": 64, "fine": 64}[tower]
     rng = np.random.default_rng(0)
     images = rng.integers(0, 255, (3, size, size, 3), dtype=np.uint8)
     ids = np.zeros((3, size, size), np.uint8)
@@ -284,7 +288,7 @@ def test_cached_frozen_maps_train_the_neck_and_heads_like_pixels_do(tmp_path, to
     for m in seg.tower.frozen():
         m.requires_grad_(False)
     batch = pretrain.make_batch(data, seg, np.random.default_rng(1), r)
-    assert isinstance(batch[0], tuple) and batch[0][0].shape[0] == 2
+    assert isinstance(batch.inputs, tuple) and batch.inputs[0].shape[0] == 2
     logs = pretrain.train_step(seg, batch, r)
     assert np.isfinite(logs["total"])
     learned = seg.tower.fuse[2] if hasattr(seg.tower, "fuse") else seg.tower.neck.lateral[2]
@@ -439,3 +443,74 @@ def test_source_history_of_a_runs_best_counts_its_own_warm_start(tmp_path):
         {"step": 700, "minutes": 60.0, "prior": {"steps": 14000, "minutes": 200.0}}))  # fmt: skip
     h = pretrain.source_history(pretrain.Recipe(init_from=str(path)))
     assert (h["steps"], h["minutes"]) == (14700, 260.0)
+
+
+def _world_scenes(size: int = 32) -> pretrain.SceneSet:
+    """Two worlds of three scenes: red_can_1 in scenes 0 and 1, its look-alike red_can_2 in 0
+    and 2, blue_box_1 in 2; the second world holds other objects."""
+    import numpy as np
+
+    def o(fo, colour, category):
+        return {"fo_id": fo, "category": category, "colour": colour,
+                "phrase": f"{colour} {category}"}  # fmt: skip
+
+    layout = [
+        [o("red_can_1", "red", "can"), o("red_can_2", "red", "can")],
+        [o("red_can_1", "red", "can")],
+        [o("red_can_2", "red", "can"), o("blue_box_1", "blue", "box")],
+        [o("green_cup_1", "green", "cup")], [o("green_cup_1", "green", "cup")],
+        [o("green_cup_2", "green", "cup")],
+    ]  # fmt: skip
+    ids = np.zeros((len(layout), size, size), np.uint8)
+    for i, inst in enumerate(layout):
+        for k in range(len(inst)):  # instance k + 1: a 10 x 10 square, left to right
+            ids[i, 2:12, 1 + 12 * k : 11 + 12 * k] = k + 1
+    images = np.zeros((len(layout), size, size, 3), np.uint8)
+    return pretrain.SceneSet(images, ids, layout)
+
+
+def test_exemplar_prompts_show_the_object_in_another_scene_of_its_world():
+    import numpy as np
+
+    data = _world_scenes()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        view, boxes, labels, named, shown = pretrain.sample_exemplar(data, 1, rng, 3, False, True)
+        # red_can_1 is in scene 1; its only other view is scene 0, red_can_2 beside it
+        assert (view, named, shown["fo_id"]) == (0, "red_can_1", "red_can_1")
+        assert np.allclose(boxes[0], [1 / 32, 2 / 32, 11 / 32, 12 / 32])
+        assert labels.tolist() == [1, 0]
+        assert np.allclose(boxes[1], [13 / 32, 2 / 32, 23 / 32, 12 / 32])
+    absent = [pretrain.sample_exemplar(data, 1, rng, 3, True, False) for _ in range(50)]
+    assert all(a[3] is None and a[4]["fo_id"] != "red_can_1" for a in absent)
+    assert all(a[2].tolist() == [1, -10] for a in absent)  # no negative box asked for
+    shown = [a[4]["fo_id"] for a in absent]
+    assert "red_can_2" in shown and shown.count("red_can_2") > shown.count("blue_box_1")
+    # scene 5's green_cup_2 is seen nowhere else (no present exemplar); an absent one shows
+    # its look-alike green_cup_1, the only other object of the world
+    assert pretrain.sample_exemplar(data, 5, rng, 3, False, True) is None
+    assert pretrain.sample_exemplar(data, 5, rng, 3, True, True)[4]["fo_id"] == "green_cup_1"
+
+
+def test_a_batch_with_exemplars_targets_the_object_and_trains_the_geometry_encoder():
+    import numpy as np
+
+    data = _world_scenes()
+    r = pretrain.Recipe(**{**pretrain.THIRD_GENERATION, "image_size": 56, "vit_size": 28,
+                           "init_from": None, "exemplar_frac": 1.0}, scenes_per_world=3,
+                        batch_scenes=3, prompts_per_scene=2, absent_frac=0.5)  # fmt: skip
+    seg = pretrain.build_segmenter(r)
+    assert VISUAL_PROMPT in seg.tokenizer.words
+    batch = pretrain.make_batch(data, seg, np.random.default_rng(3), r)
+    shown = [p for p in batch.prompts if isinstance(p, pretrain.Exemplar)]
+    assert shown and len(batch.inputs) == 3 + len({p.view for p in shown})
+    for p, t in zip(batch.prompts, batch.targets, strict=True):
+        if isinstance(p, pretrain.Exemplar):
+            assert p.view >= 3 and t.present == bool(len(t.masks))
+    seg.model.train().requires_grad_(True)
+    for m in seg.tower.frozen():
+        m.requires_grad_(False)
+    logs = pretrain.train_step(seg, batch, r)
+    assert np.isfinite(logs["total"])
+    assert seg.model.geometry_encoder.boxes_pool_project.weight.grad.abs().sum() > 0
+    assert seg.tower.fuse[2].weight.grad.abs().sum() > 0

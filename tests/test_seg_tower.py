@@ -125,3 +125,50 @@ def test_fused_checkpoint_ships_the_vit_not_the_cnn_and_round_trips(tmp_path):
     im = np.random.default_rng(0).integers(0, 256, (50, 70, 3), dtype=np.uint8)
     a, b = seg.segment([im], ["red can"]), again.segment([im], ["red can"])
     assert torch.allclose(a.mask_logits, b.mask_logits, atol=1e-5)
+
+
+def test_fine_tower_puts_the_heads_on_the_cnns_stride_16_grid():
+    """The third generation: the FPN levels are the shapes Sam3Model expects at the heads' own
+    size (x4, x2, x1, x0.5 of a grid of image_size / 14 cells), the CNN's strides 4-32 sit on
+    them, and at the fusion's zero start the levels are the ViT's own, resampled."""
+    import torch.nn.functional as F
+
+    seg = tiny_segmenter(tower="fine")
+    grid = seg.image_size // 14
+    assert seg.pixel_size == 16 * grid and seg.mask_from == 1
+    expected = seg.model.config.vision_config.backbone_feature_sizes
+    pixels = seg.preprocess([np.zeros((60, 80, 3), np.uint8)])
+    fused = seg.vision(pixels)
+    sizes = [list(f.shape[-2:]) for f in fused.fpn]
+    assert sizes == [*expected, [grid // 2, grid // 2]]
+    assert sizes == [[4 * grid] * 2, [2 * grid] * 2, [grid] * 2, [grid // 2] * 2]
+    vit_grid = seg.tower.vit_size // 14
+    assert vit_grid < grid  # the ViT reads a coarser grid than the heads
+    for conv in seg.tower.fuse:
+        conv.weight.data.zero_()
+        conv.bias.data.zero_()
+    small = F.interpolate(pixels, size=(seg.tower.vit_size,) * 2, mode="bilinear",
+                          align_corners=False, antialias=True)  # fmt: skip
+    vit = seg.tower.vit(small).fpn_hidden_states
+    for f, v in zip(seg.vision(pixels).fpn, vit, strict=True):
+        up = F.interpolate(v, size=f.shape[-2:], mode="bilinear", align_corners=False)
+        assert torch.allclose(f, up, atol=1e-6)
+
+
+def test_fine_checkpoint_round_trips_and_refuses_older_memories(tmp_path):
+    seg = tiny_segmenter(tower="fine")
+    seg.save(tmp_path / "ck")
+    again = Segmenter.load(tmp_path / "ck", device="cpu")
+    assert type(again.tower).__name__ == "FineTower"
+    assert (again.image_size, again.pixel_size, again.mask_from) == (56, 64, 1)
+    im = np.random.default_rng(0).integers(0, 256, (50, 70, 3), dtype=np.uint8)
+    a, b = seg.segment([im], ["red can"]), again.segment([im], ["red can"])
+    assert torch.allclose(a.mask_logits, b.mask_logits, atol=1e-5)
+    from fomtool.memory import bank
+    from fomtool.memory.bank import Memory
+
+    old = Segmenter.load(tiny_segmenter(tower="fused").save(tmp_path / "old"), device="cpu")
+    mem = Memory.__new__(Memory)  # a memory learned on the second generation's shape
+    mem.backbone_sha256, mem.image_size, mem.fo_id = old.sha256, old.image_size, "red_can_1"
+    with pytest.raises(FomtoolError, match="backbone"):
+        bank.check_backbone(mem, again)

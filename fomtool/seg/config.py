@@ -24,11 +24,15 @@ def small_config(
     queries: int = 10,
     text_dim: int = 128,
     text_layers: int = 2,
+    vit_image_size: int | None = None,
 ) -> Any:
-    """A Sam3Config of the given widths. `dim` is the prompt-token width D of the model."""
+    """A Sam3Config of the given widths. `dim` is the prompt-token width D of the model.
+    `vit_image_size`: the ViT's own input where it differs from the heads' grid (the third
+    generation's frozen ViT reads 168 px under heads on a 32-cell grid)."""
     from transformers import Sam3Config
 
     grid = image_size // 14
+    vit_size = vit_image_size or image_size
     return Sam3Config(
         vision_config={
             "backbone_config": {
@@ -37,12 +41,12 @@ def small_config(
                 "intermediate_size": 4 * vit_dim,
                 "num_hidden_layers": vit_layers,
                 "num_attention_heads": vit_heads,
-                "image_size": image_size,
+                "image_size": vit_size,
                 "patch_size": 14,
-                "window_size": max(grid // 2, 1),
+                "window_size": max(vit_size // 28, 1),
                 # the last layer of each half attends globally, as in SAM3 (every 8th of 32)
                 "global_attn_indexes": sorted({vit_layers // 2 - 1, vit_layers - 1}),
-                "pretrain_image_size": image_size,
+                "pretrain_image_size": vit_size,
             },
             "fpn_hidden_size": dim,
             "backbone_feature_sizes": [[4 * grid] * 2, [2 * grid] * 2, [grid] * 2],
@@ -85,12 +89,12 @@ def embedded_config(vocab_size: int, image_size: int = 336, dim: int = 128, **he
     )  # fmt: skip
 
 
-def tiny_config(vocab_size: int, image_size: int = 56) -> Any:
+def tiny_config(vocab_size: int, image_size: int = 56, vit_image_size: int | None = None) -> Any:
     """The smallest working model, for tests: ~0.3 M parameters, milliseconds per forward."""
     cfg = small_config(
         vocab_size, image_size=image_size, vit_dim=32, vit_layers=2, vit_heads=2, dim=32,
         heads=2, ffn=64, encoder_layers=1, decoder_layers=2, queries=5, text_dim=32,
-        text_layers=1,
+        text_layers=1, vit_image_size=vit_image_size,
     )  # fmt: skip
     # Wider random weights than the 0.02 default, so outputs of a random tiny model respond
     # to its prompt tokens (with 0.02 presence and boxes barely move: tests would be vacuous).
@@ -105,7 +109,8 @@ def tiny_segmenter(
     tower "vit": SAM3's own tower, as the real SAM3; "cnn": the packaged (pretrained, frozen)
     CNN under a random neck and heads; "fused": the embedded model's shape, a random ViT fused
     with the packaged CNN (random fusion weights: at their zero start the CNN would not
-    show)."""
+    show); "fine": the third generation's shape, heads on the CNN's stride-16 grid over a ViT
+    of half that grid."""
     import torch
     from transformers import Sam3Model
 
@@ -114,13 +119,14 @@ def tiny_segmenter(
 
     tok = ConceptTokenizer.build_word_level(words or concept_words())
     torch.manual_seed(seed)
-    model = Sam3Model(tiny_config(tok.vocab_size, image_size=image_size))
-    if tower in ("cnn", "fused"):
+    vit_size = image_size // 28 * 14 if tower == "fine" else None
+    model = Sam3Model(tiny_config(tok.vocab_size, image_size=image_size, vit_image_size=vit_size))
+    if tower in ("cnn", "fused", "fine"):
         from fomtool.seg.tower import attach
 
-        spec = {"backbone": "efficientnet-lite0", "dim": 32, "fused_with_vit": tower == "fused"}
-        fused = attach(model, spec)
-        if tower == "fused":
+        spec = {"backbone": "efficientnet-lite0", "dim": 32, "fused_with_vit": tower != "cnn"}
+        fused = attach(model, {**spec, **({"vit_size": vit_size} if vit_size else {})})
+        if tower != "cnn":
             for conv in fused.fuse:
                 torch.nn.init.normal_(conv.weight, std=0.05)
     return Segmenter(model, tok, image_size, sha256=f"random-tiny-{tower}-{seed}")

@@ -94,6 +94,20 @@ class Recipe:
     # across worlds (an object's identity, what the contrast asks for, does not), so it asks
     # those levels for artwork in a form that carries over to objects never seen.
     artwork_weight: float = 0.0
+    # The third generation (THIRD_GENERATION): the heads read the CNN's stride-16 grid
+    # (fomtool.seg.tower.FineTower) while the frozen ViT reads `vit_size` px (0: the heads
+    # read the ViT's own grid, generations 1 and 2)
+    vit_size: int = 0
+    # FOs of only `world_groups` similar groups of each world (0: all 30), so that an object
+    # recurs across its world's scenes with its look-alikes beside it: exemplar prompts need
+    # another view of the object they name
+    world_groups: int = 0
+    # Visual exemplar prompts, through SAM3's own geometry encoder: a box around the object
+    # in another scene of its world (positive) and, with `exemplar_negative`, a box around a
+    # look-alike in that scene (negative); `absent_frac` of them name an object of that
+    # scene that is not in this one (mostly a look-alike of one that is)
+    exemplar_frac: float = 0.0  # of prompts
+    exemplar_negative: float = 0.5
     # optimisation
     minutes: float = 60.0  # training wall-time budget; the lr schedule spans it
     batch_scenes: int = 4
@@ -142,20 +156,42 @@ CNN_ONLY: dict[str, Any] = {
 }  # fmt: skip
 
 
+# The third generation (docs/pretrain/third-generation.md): SAM3's heads on a 32 x 32 grid of
+# the CNN's stride 16 (448 px; the CNN reads 512), the first generation's ViT fused in on that
+# grid; concept, artwork and exemplar prompts from the first step, look-alike near misses in
+# each; worlds of four similar groups so objects recur across scenes with their look-alikes;
+# warm-started from the first generation (the fusion starts at zero). An 8-hour budget, run
+# in sittings (`--stop-after`); the lr's cosine spans the whole budget.
+THIRD_GENERATION: dict[str, Any] = {
+    "image_size": 448, "vit_size": 168, "tower": "vit+efficientnet-lite0",
+    "train_worlds": (1000, 1400), "world_groups": 4, "eval_scenes_per_world": 4,
+    "exemplar_frac": 0.3, "exemplar_negative": 0.5, "minutes": 480.0,
+    "eval_every_min": 20.0, "init_from": "docs/pretrain/gen1",
+}  # fmt: skip
+
+
 # ---------------------------------------------------------------------------------------------
 # 1. Rendering the scene cache
 
 
-def render_world_scenes(seed: int, n: int, size: int, n_objects: tuple[int, int]) -> list[dict]:
-    """n scenes of the random world `seed`: dict(image, ids (H, W) uint8, instances)."""
+def render_world_scenes(
+    seed: int, n: int, size: int, n_objects: tuple[int, int], groups: int = 0
+) -> list[dict]:
+    """n scenes of the random world `seed`: dict(image, ids (H, W) uint8, instances); with
+    `groups`, the FOs of that many of its similar groups only."""
     from fomtool.sim import scenes, world
 
     spec = world.generate_world(seed)
     model = world.build_model(spec)
     rng = np.random.default_rng(seed)
+    pool = None
+    if groups:
+        names = sorted(spec.groups())
+        keep = rng.choice(len(names), size=min(groups, len(names)), replace=False)
+        pool = [o.id for k in sorted(keep) for o in spec.groups()[names[k]]]
     out = []
     for _ in range(n):
-        s = scenes.random_scene(spec, model, rng, size=size, n_objects=n_objects)
+        s = scenes.random_scene(spec, model, rng, size=size, n_objects=n_objects, fo_pool=pool)
         ids = np.zeros(s["image"].shape[:2], np.uint8)
         inst = []
         for obj in s["instances"]:
@@ -196,7 +232,7 @@ def attach_patterns(data: SceneSet, worlds: tuple[int, int], per_world: int) -> 
 
 def render_cache(
     cache: Path, split: str, worlds: tuple[int, int], per_world: int, size: int,
-    n_objects: tuple[int, int], worlds_per_shard: int = 20,
+    n_objects: tuple[int, int], worlds_per_shard: int = 20, groups: int = 0,
 ) -> list[Path]:  # fmt: skip
     """Render shards `<split>_NNNN.npz` of `worlds_per_shard` worlds each; existing shards are
     kept, so an interrupted render resumes."""
@@ -212,7 +248,7 @@ def render_cache(
             continue
         scenes_ = []
         for seed in range(lo, min(lo + worlds_per_shard, worlds[1])):
-            scenes_ += render_world_scenes(seed, per_world, size, n_objects)
+            scenes_ += render_world_scenes(seed, per_world, size, n_objects, groups)
         tmp = path.with_suffix(".tmp.npz")
         np.savez_compressed(
             tmp,
@@ -222,6 +258,16 @@ def render_cache(
         )
         os.replace(tmp, path)
     return shards
+
+
+def render_caches(r: Recipe, cache: Path) -> tuple[list[Path], list[Path]]:
+    """The recipe's training and held-out shards (rendered where missing)."""
+    size, n_obj, g = render_size(r), r.n_objects, r.world_groups
+    train = render_cache(cache, "train", r.train_worlds, r.scenes_per_world, size, n_obj, groups=g)
+    held_out = render_cache(
+        cache, "eval", r.eval_worlds, r.eval_scenes_per_world, size, n_obj, groups=g
+    )
+    return train, held_out
 
 
 @dataclass
@@ -249,6 +295,15 @@ class SceneSet:
 
     def __len__(self) -> int:
         return len(self.images)
+
+    def pixels(self, i: int) -> np.ndarray:
+        """Visible pixels of each instance of scene i (index 0: background)."""
+        if not hasattr(self, "_pixels"):
+            self._pixels: dict[int, np.ndarray] = {}
+        if i not in self._pixels:
+            n = len(self.instances[i]) + 1
+            self._pixels[i] = np.bincount(self.ids[i].ravel(), minlength=n)
+        return self._pixels[i]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -343,13 +398,17 @@ def build_segmenter(r: Recipe) -> Segmenter:
 
     from fomtool.seg.config import embedded_config, small_config
 
-    tok = ConceptTokenizer.build_word_level(concept_words(uses_patterns(r)))
+    words = concept_words(uses_patterns(r), visual=r.exemplar_frac > 0)
+    tok = ConceptTokenizer.build_word_level(words)
     torch.manual_seed(r.seed)
     if r.tower.startswith("vit+"):  # the first generation's ViT, fused with a frozen CNN
         from fomtool.seg.tower import attach
 
-        model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size, **r.model))
-        attach(model, {"backbone": r.tower[4:], "dim": r.model["dim"], "fused_with_vit": True})
+        vit_size = r.vit_size or None
+        model = Sam3Model(small_config(tok.vocab_size, image_size=r.image_size,
+                                       vit_image_size=vit_size, **r.model))  # fmt: skip
+        spec = {"backbone": r.tower[4:], "dim": r.model["dim"], "fused_with_vit": True}
+        attach(model, {**spec, **({"vit_size": r.vit_size} if r.vit_size else {})})
     elif r.tower:
         model = Sam3Model(embedded_config(tok.vocab_size, image_size=r.image_size, **r.model))
         from fomtool.seg.tower import attach
@@ -367,6 +426,8 @@ def render_size(r: Recipe) -> int:
 
     if not r.tower:
         return r.image_size
+    if r.vit_size:  # the third generation: the CNN's stride 16 is the heads' grid
+        return r.image_size // 14 * PX_PER_CELL
     return r.image_size // 14 * (FUSED_PX_PER_CELL if r.tower.startswith("vit+") else PX_PER_CELL)
 
 
@@ -474,31 +535,153 @@ def lr_at(step: int, progress: float, r: Recipe) -> float:
     return r.lr * warm * (r.min_lr_frac + (1 - r.min_lr_frac) * cos)
 
 
-def make_batch(
-    data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe
-) -> tuple[torch.Tensor, list[int], list[str], list[Target]]:
-    idx = rng.integers(len(data), size=r.batch_scenes)
-    images, flips, scene_of, phrases, targets = [], [], [], [], []
+def make_batch(data: SceneSet, seg: Segmenter, rng: np.random.Generator, r: Recipe) -> Batch:
+    idx = list(rng.integers(len(data), size=r.batch_scenes))
+    images, flips, scene_of, prompts, targets = [], [], [], [], []
+    views: list[int] = []  # the scenes exemplar boxes lie on
     for j, i in enumerate(idx):
         if data.maps is None:
             im, ids = augment(data.images[i], data.ids[i], rng)
             images.append(im)
         else:  # cached backbone maps: a flip of the maps stands in for a flip of the image
             flips.append(bool(rng.random() < 0.5))
-            ids = data.ids[i][:, ::-1] if flips[-1] else data.ids[i]
+            ids = np.ascontiguousarray(data.ids[i][:, ::-1] if flips[-1] else data.ids[i])
         for _ in range(r.prompts_per_scene):
-            phrase = sample_prompt(data.instances[i], rng, r)
+            ex = None
+            if r.exemplar_frac and rng.random() < r.exemplar_frac:
+                ex = sample_exemplar(data, int(i), rng, r.scenes_per_world,
+                                     rng.random() < r.absent_frac,
+                                     rng.random() < r.exemplar_negative)  # fmt: skip
             scene_of.append(j)
-            phrases.append(phrase)
-            targets.append(target_for(np.ascontiguousarray(ids), data.instances[i], phrase))
+            if ex is None:
+                phrase = sample_prompt(data.instances[i], rng, r)
+                prompts.append(phrase)
+                targets.append(target_for(ids, data.instances[i], phrase))
+                continue
+            view, boxes, labels, named, _ = ex
+            if view not in views:  # the exemplar's scene rides along after the batch, unflipped
+                views.append(view)
+            prompts.append(Exemplar(r.batch_scenes + views.index(view), boxes, labels))
+            hit = [k for k, o in enumerate(data.instances[i], 1) if o["fo_id"] == named]
+            targets.append(Target(torch.from_numpy(np.stack([ids == k for k in hit])).float())
+                           if hit else Target.absent(ids.shape))  # fmt: skip
+    idx += views
+    flips += [False] * len(views)
     if data.maps is None:
-        return seg.preprocess(images), scene_of, phrases, targets
+        images += [data.images[v] for v in views]
+        return Batch(seg.preprocess(images), scene_of, prompts, targets)
     maps = []
     for level in data.maps:
         m = torch.from_numpy(np.stack([level[i] for i in idx]).astype(np.float32))
         flip = torch.tensor(flips)[:, None, None, None]
         maps.append(torch.where(flip, m.flip(-1), m).to(seg.device))
-    return tuple(maps), scene_of, phrases, targets
+    return Batch(tuple(maps), scene_of, prompts, targets)
+
+
+@dataclass
+class Exemplar:
+    """A visual exemplar prompt: boxes (K, 4) xyxy normalised on scene `view` of the batch,
+    labels (K,) 1 positive, 0 negative, -10 padding."""
+
+    view: int
+    boxes: np.ndarray
+    labels: np.ndarray
+
+
+@dataclass
+class Batch:
+    inputs: torch.Tensor | tuple  # pixels, or the cached frozen maps, of every scene used
+    scene_of: list[int]  # per prompt: the scene it searches
+    prompts: list[str | Exemplar]
+    targets: list[Target]
+
+
+EXEMPLAR_PIXELS = 64  # an exemplar box is drawn only around an object at least this visible
+
+
+def lookalike(a: dict, b: dict) -> bool:
+    """Two instances of one similar group: same category and colour, different objects."""
+    same = a["category"] == b["category"] and a["colour"] == b["colour"]
+    return same and a["fo_id"] != b["fo_id"]
+
+
+def sample_exemplar(
+    data: SceneSet, i: int, rng: np.random.Generator, per_world: int, absent: bool,
+    negative: bool,
+) -> tuple[int, np.ndarray, np.ndarray, str | None, dict] | None:  # fmt: skip
+    """An exemplar prompt for scene i from another scene of its world: (that scene, boxes
+    (2, 4), labels (2,), the object it names in scene i or None when `absent`, the instance
+    the positive box shows). Present: an
+    object of scene i as seen in the other scene. Absent: an object of the other scene that
+    scene i does not hold, a look-alike of one it holds where there is one (7 in 10). With
+    `negative`, a look-alike's box in the exemplar's scene is added as a negative. None when
+    the world offers no such view."""
+    w0 = i // per_world * per_world
+    here = data.instances[i]
+    names = {o["fo_id"] for o in here}
+    views = [
+        (j, k) for j in range(w0, min(w0 + per_world, len(data))) if j != i
+        for k in range(1, len(data.instances[j]) + 1) if data.pixels(j)[k] >= EXEMPLAR_PIXELS
+    ]  # fmt: skip
+
+    def obj(v: tuple[int, int]) -> dict:
+        return data.instances[v[0]][v[1] - 1]
+
+    if absent:
+        views = [v for v in views if obj(v)["fo_id"] not in names]
+        near = [v for v in views if any(lookalike(obj(v), o) for o in here)]
+        views = near if near and rng.random() < 0.7 else views
+    else:
+        views = [v for v in views if obj(v)["fo_id"] in names]
+    if not views:
+        return None
+    j, k = views[int(rng.integers(len(views)))]
+    o = obj((j, k))
+    boxes = np.zeros((2, 4), np.float32)
+    labels = np.array([1, -10])
+    boxes[0] = box_of(data.ids[j] == k)
+    mates = [
+        m for m, p in enumerate(data.instances[j], 1)
+        if lookalike(p, o) and data.pixels(j)[m] >= EXEMPLAR_PIXELS
+    ]  # fmt: skip
+    if negative and mates:
+        boxes[1] = box_of(data.ids[j] == mates[int(rng.integers(len(mates)))])
+        labels[1] = 0
+    return j, boxes, labels, None if absent else o["fo_id"], o
+
+
+def box_of(mask: np.ndarray) -> np.ndarray:
+    """The tight xyxy box of a mask, normalised to [0, 1] (pixel edges)."""
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    return np.array([xs.min() / w, ys.min() / h, (xs.max() + 1) / w, (ys.max() + 1) / h],
+                    np.float32)  # fmt: skip
+
+
+def prompt_tokens(
+    seg: Segmenter, vis: Any, prompts: list[str | Exemplar]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Tokens of a batch of phrase and exemplar prompts, one row each; phrase rows are padded
+    (invalid tokens) to the exemplar rows' length."""
+    text = [p for p in prompts if isinstance(p, str)]
+    shown = [p for p in prompts if isinstance(p, Exemplar)]
+    rows: list[tuple[torch.Tensor, torch.Tensor]] = []
+    if text:
+        rows += list(zip(*seg.concept_tokens(text), strict=True))
+    if shown:
+        boxes = torch.from_numpy(np.stack([p.boxes for p in shown]))
+        labels = torch.from_numpy(np.stack([p.labels for p in shown]))
+        tokens, valid = seg.exemplar_tokens(vis.select([p.view for p in shown]), boxes, labels)
+        rows += list(zip(tokens, valid, strict=True))
+    length = max(t.shape[0] for t, _ in rows)
+    order = [i for i, p in enumerate(prompts) if isinstance(p, str)]
+    order += [i for i, p in enumerate(prompts) if isinstance(p, Exemplar)]
+    out_t, out_v = [None] * len(prompts), [None] * len(prompts)
+    for i, (t, v) in zip(order, rows, strict=True):
+        pad = length - t.shape[0]
+        out_t[i] = F.pad(t, (0, 0, 0, pad))
+        out_v[i] = F.pad(v, (0, pad), value=False)
+    return torch.stack(out_t), torch.stack(out_v)
 
 
 def augment(
@@ -588,14 +771,14 @@ def vision_of(seg: Segmenter, inputs: torch.Tensor | tuple) -> Any:
 
 
 def train_step(
-    seg: Segmenter, batch: tuple, r: Recipe, instances: tuple | None = None,
+    seg: Segmenter, batch: Batch, r: Recipe, instances: tuple | None = None,
     head: torch.nn.Module | None = None,
 ) -> dict[str, float]:  # fmt: skip
-    pixels, scene_of, phrases, targets = batch
+    targets = batch.targets
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=r.bf16 and seg.device.type == "cpu"):
-        vis = vision_of(seg, pixels).select(scene_of)
-        tokens, valid = seg.concept_tokens(phrases)
-        out = seg.forward(vis, tokens, valid)
+        scenes = vision_of(seg, batch.inputs)
+        tokens, valid = prompt_tokens(seg, scenes, batch.prompts)
+        out = seg.forward(scenes.select(batch.scene_of), tokens, valid)
         contrast = instances is not None and len(instances[3]) >= 2
         if contrast:
             inst_pixels, masks, inst_scene, labels, artwork = instances
@@ -627,14 +810,10 @@ def train(
     # 7-14 s on 2; set FOMTOOL_THREADS on an idle or bigger machine
     torch.set_num_threads(int(os.environ.get("FOMTOOL_THREADS", "1")))
     cache = run / "cache"
-    n_obj, size = r.n_objects, render_size(r)
-    train_shards = render_cache(cache, "train", r.train_worlds, r.scenes_per_world, size, n_obj)
-    eval_shards = render_cache(
-        cache, "eval", r.eval_worlds, r.eval_scenes_per_world, size, n_obj
-    )
+    train_shards, eval_shards = render_caches(r, cache)
     seg = build_segmenter(r)
     last = run / "last.pt"
-    ck = torch.load(last, weights_only=False) if resume and last.exists() else None
+    ck = load_last(last) if resume and last.exists() else None
     # the weights first: a frozen ViT's cached maps are those of the weights it starts from
     if ck is not None:
         seg.model.load_state_dict(ck["model"])
@@ -679,6 +858,8 @@ def train(
     rng = np.random.default_rng(r.seed + state["step"] + (prior["steps"] if prior else 0))
     budget = r.minutes * 60
     curve = run / "curve.jsonl"
+    if state["step"] == 0 and not state["evals"]:  # where the warm start begins, on the curve
+        log_eval(seg, held_out, r, state, curve, r.quick_eval_scenes)
     t_ckpt = t_eval = time.time()
     t0, e0 = time.time(), state["elapsed"]
     running: dict[str, float] = {}
@@ -712,18 +893,7 @@ def train(
         done = state["elapsed"] >= budget
         if done or time.time() - t_eval > r.eval_every_min * 60:
             n = len(held_out) if done else r.quick_eval_scenes
-            metrics = evaluate(seg, held_out, limit=n)
-            if uses_patterns(r):
-                metrics["artwork_auc"] = artwork_auc(seg, held_out, limit=n)
-            rec = {
-                "step": state["step"],
-                "minutes": round(state["elapsed"] / 60, 2),
-                "eval": metrics,
-            }
-            state["evals"].append(rec)
-            with open(curve, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            print(json.dumps(rec), flush=True)
+            metrics = log_eval(seg, held_out, r, state, curve, n)
             # the end of the schedule ships (evaluated on every held-out scene); until then
             # best/ holds the best quick-evaluated model, in case the run is cut short
             if done or metrics["score"] >= state["best_score"]:
@@ -734,10 +904,29 @@ def train(
             t0, e0 = time.time(), state["elapsed"]
         paused = state["elapsed"] >= stop
         if done or paused or time.time() - t_ckpt > r.ckpt_every_min * 60:
-            extra = {"artwork_head": {"model": head.state_dict(), "opt": head_opt.state_dict()}}
-            save_last(seg, opt, state, last, extra if head else None)
+            extra = None
+            if head is not None:
+                extra = {"artwork_head": {"model": head.state_dict(), "opt": head_opt.state_dict()}}
+            save_last(seg, opt, state, last, extra)
             t_ckpt = time.time()
     return state
+
+
+def log_eval(
+    seg: Segmenter, held_out: SceneSet, r: Recipe, state: dict, curve: Path, n: int
+) -> dict[str, float]:
+    """The held-out measures of the model as it is, on `n` scenes, into the curve and state."""
+    metrics = evaluate(seg, held_out, limit=n)
+    if uses_patterns(r):
+        metrics["artwork_auc"] = artwork_auc(seg, held_out, limit=n)
+    if r.exemplar_frac:
+        metrics.update(exemplar_auc(seg, held_out, r.eval_scenes_per_world, limit=n))
+    rec = {"step": state["step"], "minutes": round(state["elapsed"] / 60, 2), "eval": metrics}
+    state["evals"].append(rec)
+    with open(curve, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    print(json.dumps(rec), flush=True)
+    return metrics
 
 
 PHASE_KEYS = (
@@ -765,13 +954,32 @@ def record_phase(state: dict, r: Recipe, run: Path) -> None:
     atomic_write_json(run / "recipe.json", _jsonable(r))
 
 
+LAST_KIND = "fomtool.pretrain.last"  # what a run's last.pt says it is (version 1)
+
+
 def save_last(
     seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path, extra: dict | None = None
 ) -> None:
     tmp = path.with_suffix(".tmp")
-    ck = {"model": seg.model.state_dict(), "opt": opt.state_dict(), "state": state}
+    ck = {"kind": LAST_KIND, "version": 1, "model": seg.model.state_dict(),
+          "opt": opt.state_dict(), "state": state}  # fmt: skip
     torch.save({**ck, **(extra or {})}, tmp)
     os.replace(tmp, path)
+
+
+def load_last(path: Path) -> dict[str, Any]:
+    """A run's last.pt, read without unpickling code (tensors, numbers, strings and
+    containers only: `weights_only`), and refused unless it says it is one."""
+    from fomtool.errors import FomtoolError
+
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise FomtoolError(f"{path}: not a readable pretraining checkpoint ({type(e).__name__}); "
+                           "move it away to start the run afresh") from None  # fmt: skip
+    if not isinstance(ck, dict) or ck.get("kind", LAST_KIND) != LAST_KIND or "model" not in ck:
+        raise FomtoolError(f"{path}: not a pretraining checkpoint of fomtool")
+    return ck
 
 
 def save_best(seg: Segmenter, path: Path, r: Recipe, state: dict, metrics: dict) -> None:
@@ -902,6 +1110,37 @@ def artwork_auc(seg: Segmenter, data: SceneSet, limit: int | None = None) -> flo
         pos.append(p[0])
         neg.append(p[1])
     return presence_auc(pos, neg)
+
+
+@torch.no_grad()
+def exemplar_auc(
+    seg: Segmenter, data: SceneSet, per_world: int, limit: int | None = None
+) -> dict[str, float]:
+    """Presence AUC of visual exemplar prompts (a box on another scene of the world, with a
+    look-alike's box as a negative where one is in view): for each scene, one exemplar of an
+    object it holds against one of an object it does not hold (a look-alike of one it holds
+    where the world has one); `exemplar_auc_lookalike` counts only look-alike negatives.
+    Deterministic."""
+    seg.model.eval()
+    rng = np.random.default_rng(0)
+    pos, neg, near = [], [], []
+    for i in range(len(data) if limit is None else min(limit, len(data))):
+        shown = [sample_exemplar(data, i, rng, per_world, absent, True) for absent in (0, 1)]
+        if None in shown:
+            continue
+        vis = seg.vision(seg.preprocess([data.images[i], *(data.images[e[0]] for e in shown)]))
+        prompts = [Exemplar(k + 1, e[1], e[2]) for k, e in enumerate(shown)]
+        tokens, valid = prompt_tokens(seg, vis, prompts)
+        p = seg.forward(vis.select([0, 0]), tokens, valid).presence.tolist()
+        pos.append(p[0])
+        neg.append(p[1])
+        if any(lookalike(shown[1][4], o) for o in data.instances[i]):
+            near.append(p[1])
+    return {
+        "exemplar_auc": presence_auc(pos, neg),
+        "exemplar_auc_lookalike": presence_auc(pos, near),
+        "exemplar_pairs": len(pos),
+    }
 
 
 def presence_auc(pos: list[float], neg: list[float]) -> float:
@@ -1161,7 +1400,8 @@ def _param_count(path: Path) -> int:
 
 def recipe_from_args(a: argparse.Namespace) -> Recipe:
     """The generation's recipe with the flags that were given in place of its defaults."""
-    base = Recipe(**FIRST_GENERATION) if a.generation == 1 else Recipe()
+    presets = {1: FIRST_GENERATION, 3: THIRD_GENERATION}
+    base = Recipe(**presets.get(a.generation, {}))
     if a.generation == 2 and getattr(a, "cnn_only", False):
         base = Recipe(**CNN_ONLY)
     given = {
@@ -1184,9 +1424,10 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", type=Path, default=RUN_DIR)
     ap.add_argument(
-        "--generation", type=int, choices=(1, 2), default=2,
+        "--generation", type=int, choices=(1, 2, 3), default=2,
         help="2: SAM3's heads over the first generation's ViT fused with the frozen packaged "
-        "CNN (default); 1: the first embedded model, a ViT trained from scratch at 168 px",
+        "CNN (default); 1: the first embedded model, a ViT trained from scratch at 168 px; "
+        "3: the heads on a 32-cell grid of the CNN, exemplar prompts",
     )  # fmt: skip
     ap.add_argument("--cnn-only", action="store_true",
                     help="generation 2's first attempt (run 6): the CNN alone, heads from scratch")
@@ -1220,10 +1461,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     a.run.mkdir(parents=True, exist_ok=True)
     if a.cache_only:
-        c = a.run / "cache"
-        size = render_size(r)
-        render_cache(c, "train", r.train_worlds, r.scenes_per_world, size, r.n_objects)
-        render_cache(c, "eval", r.eval_worlds, r.eval_scenes_per_world, size, r.n_objects)
+        render_caches(r, a.run / "cache")
         return
     state = train(r, a.run, resume=not a.fresh, stop_after=a.stop_after)
     if state["elapsed"] < r.minutes * 60:

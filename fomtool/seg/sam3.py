@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from fomtool.errors import FomtoolError
+from fomtool.seg.vocabulary import VISUAL_PROMPT
 
 BUILTIN_DIR = Path(__file__).parent / "builtin"
 MAX_TOKENS = 32  # SAM3 pads every prompt to 32 text tokens
@@ -356,6 +357,8 @@ class Segmenter:
         # CNN that reads `px_per_cell` pixels per cell of the same stride-14 grid
         tower = model.vision_encoder
         self.tower = tower if isinstance(tower, CnnTower) else None
+        # the first of the x4, x2, x1 levels the mask decoder reads (0 for SAM3's own tower)
+        self.mask_from = int(getattr(self.tower, "mask_from", 0))
         grid = self.image_size // 14
         self.pixel_size = grid * tower.px_per_cell if self.tower is not None else self.image_size
         p = next(model.parameters())
@@ -382,7 +385,8 @@ class Segmenter:
         patch = int(config.vision_config.backbone_config.patch_size)
         if size % patch or size < 2 * patch:
             raise FomtoolError(f"segmenter image_size {size} must be a multiple of {patch}")
-        config.image_size = size
+        # the config's image size is its ViT's input: the third generation's ViT keeps its own
+        config.image_size = int(meta.get("tower", {}).get("vit_size") or size)
         tokenizer = ConceptTokenizer.from_dir(path)
         if "tower" in meta:  # fomtool's own: SAM3's heads over a packaged CNN + trained neck
             from fomtool.seg import tower
@@ -463,8 +467,41 @@ class Segmenter:
         text = self.model.text_encoder(input_ids=ids, attention_mask=mask, return_dict=True)
         return self.model.text_projection(text.last_hidden_state), mask.bool()
 
+    def exemplar_tokens(
+        self,
+        vision: VisionFeatures,
+        boxes_xyxy: Tensor,
+        labels: Tensor,
+        phrase: str = VISUAL_PROMPT,
+    ) -> tuple[Tensor, Tensor]:
+        """Visual exemplar prompts through SAM3's own geometry encoder: boxes (B, K, 4), xyxy
+        normalised to [0, 1] of the images of `vision` (one per prompt, or one for all),
+        labels (B, K): 1 positive, 0 negative, -10 padding. Returns the prompt tokens as
+        `Sam3Model.forward` builds them (the phrase's text tokens, then the geometry
+        tokens) and their valid mask, for `forward` on any image: the exemplar may lie on
+        another view than the one searched, which is how an FO's cutouts prompt it."""
+        from transformers.models.sam3 import modeling_sam3
+
+        m = self.model
+        b = boxes_xyxy.shape[0]
+        vision = vision.expand(b)
+        text, text_valid = self.concept_tokens([phrase] * b)
+        labels = labels.to(self.device).long()
+        boxes = xyxy_to_cxcywh(boxes_xyxy.to(self.device, self.dtype))
+        if not hasattr(modeling_sam3, "torchvision"):  # its box pooling, from torch alone
+            modeling_sam3.torchvision = _TorchvisionOps
+        geo = m.geometry_encoder(
+            box_embeddings=boxes,
+            box_mask=labels != -10,
+            box_labels=torch.where(labels == -10, 0, labels),
+            img_feats=vision.fpn[:-1],
+            img_pos_embeds=tuple(p.expand(b, -1, -1, -1) for p in vision.pos[:-1]),
+        )
+        tokens = torch.cat([text, geo.last_hidden_state.to(text.dtype)], 1)
+        return tokens, torch.cat([text_valid, geo.attention_mask.bool()], 1)
+
     def forward(self, vision: VisionFeatures, tokens: Tensor, valid: Tensor) -> SegOutput:
-        """The heads on injected prompt tokens (B, 32, D); gradients flow back to `tokens`.
+        """The heads on injected prompt tokens (B, T, D); gradients flow back to `tokens`.
 
         Mirrors `Sam3Model.forward` for text-only prompts (a test checks it is identical),
         and also returns every decoder layer's boxes, logits and presence in `aux`.
@@ -498,7 +535,7 @@ class Segmenter:
         ).squeeze(-1)
         masks = m.mask_decoder(
             decoder_queries=hidden[-1],
-            backbone_features=fpn,
+            backbone_features=fpn[self.mask_from :],
             encoder_hidden_states=enc.last_hidden_state,
             prompt_features=tokens,
             prompt_mask=valid,
@@ -606,6 +643,56 @@ def cxcywh_to_xyxy(b: Tensor) -> Tensor:
 def xyxy_to_cxcywh(b: Tensor) -> Tensor:
     x0, y0, x1, y1 = b.unbind(-1)
     return torch.stack([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0], -1)
+
+
+def roi_align(features: Tensor, boxes: list[Tensor], output_size: int) -> Tensor:
+    """torchvision.ops.roi_align (spatial_scale 1, sampling_ratio -1, aligned False) in torch
+    alone: torchvision does not import beside the CPU torch this project installs, and SAM3's
+    geometry encoder pools its box prompts with it. boxes: per image, (K, 4) xyxy in the
+    map's cells. Each of the P x P bins averages ceil(box side / P) bilinear samples a side;
+    the samples form a grid, so the interpolation is two matrix products."""
+    p = int(output_size)
+    out = []
+    h, w = features.shape[-2:]
+    for b, per_image in enumerate(boxes):
+        for x0, y0, x1, y1 in per_image.float().tolist():
+            wy = _bilinear_rows(y0, max(y1 - y0, 1.0), p, h).to(features)
+            wx = _bilinear_rows(x0, max(x1 - x0, 1.0), p, w).to(features)
+            samples = wy @ features[b] @ wx.T  # (C, P * gy, P * gx)
+            out.append(F.avg_pool2d(samples[None], (len(wy) // p, len(wx) // p))[0])
+    return torch.stack(out) if out else features.new_zeros(0, features.shape[1], p, p)
+
+
+def _bilinear_rows(start: float, length: float, bins: int, size: int) -> Tensor:
+    """(bins * g, size): bilinear weights of the sample coordinates of one box side, with
+    torchvision's rules at the border (beyond one cell outside: 0; else clamped)."""
+    import math
+
+    g = max(math.ceil(length / bins), 1)
+    step = length / bins
+    coords = [start + i * step + (j + 0.5) * step / g for i in range(bins) for j in range(g)]
+    rows = torch.zeros(len(coords), size, dtype=torch.float64)
+    for r, y in enumerate(coords):
+        if y < -1.0 or y > size:
+            continue
+        y = max(y, 0.0)
+        lo = int(y)
+        if lo >= size - 1:
+            rows[r, size - 1] = 1.0
+            continue
+        rows[r, lo] += 1.0 - (y - lo)
+        rows[r, lo + 1] += y - lo
+    return rows
+
+
+class _TorchvisionOps:
+    """Stands in for the `torchvision` module SAM3's geometry encoder calls, where it is not
+    installed: only `ops.roi_align`, with torchvision's semantics."""
+
+    class ops:
+        @staticmethod
+        def roi_align(features: Tensor, boxes: Any, output_size: int) -> Tensor:
+            return roi_align(features, list(boxes), output_size)
 
 
 def _inverse_sigmoid(x: Tensor, eps: float = 1e-3) -> Tensor:

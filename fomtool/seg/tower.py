@@ -69,6 +69,7 @@ class CnnTower(nn.Module):
 
     px_per_cell = PX_PER_CELL
     map_names = ("s4", "s8", "s16", "s32")
+    mask_from = 0  # the first FPN level the mask decoder reads (SAM3's own: x4)
 
     def __init__(self, backbone: str = "efficientnet-lite0", dim: int = 128, pretrained=True):
         super().__init__()
@@ -200,6 +201,80 @@ class FusedTower(CnnTower):
                 "fused_with_vit": True}  # fmt: skip
 
 
+class FineTower(CnnTower):
+    """The third generation's tower: SAM3's heads read a grid as fine as the CNN's stride 16.
+
+    The second generation's heads read a 12 x 12 grid, where a small object covers 1-2 cells
+    and label artwork is averaged away (the look-alike probe: 0.49 on that level, 0.84 on the
+    CNN's stride-8 map). Here the CNN reads `PX_PER_CELL` (16) px per cell, so its strides 4,
+    8, 16, 32 are the x4, x2, x1, x0.5 levels (a 448 px segmenter input, 32 cells: the CNN
+    sees 512 px; levels 128, 64, 32, 16, the shapes Sam3Model expects at 448). The first
+    generation's ViT (frozen; it finds concepts) still reads the image at `vit_size` px; its
+    levels are resampled onto the finer grid and each level becomes
+    `up(vit_level) + conv(CNN maps of its cells)`, the finer CNN map folded into channels.
+    The convolutions start at zero, so step 0 is the ViT's features on the finer grid and
+    the heads warm-started from the second generation keep what they found; the read level
+    gets a 3x3 convolution (neighbouring cells of an object's artwork), the others 1x1.
+
+    `mask_from = 1`: the mask decoder reads the x2 and x1 levels only, so masks come at twice
+    the grid (64 x 64) instead of four times: at 128 x 128 the mask decoder's convolutions
+    would cost more than all the rest of a training step (bench/bench_seg.py)."""
+
+    px_per_cell = PX_PER_CELL
+    map_names = ("s4", "s8", "s16", "s32", "vit4", "vit2", "vit1", "vit05")
+    mask_from = 1
+
+    def __init__(self, vit: nn.Module, backbone: str = "efficientnet-lite0", dim: int = 96,
+                 pretrained: bool = True, vit_size: int = 168):  # fmt: skip
+        super().__init__(backbone, dim, pretrained)
+        del self.neck, self.position_encoding
+        self.vit = vit
+        self.vit_size = int(vit_size)
+        c4, c8, c16, c32 = BACKBONES[backbone].channels
+        self.fuse = nn.ModuleList(
+            [nn.Conv2d(c4, dim, 1), nn.Conv2d(c8 + 4 * c4, dim, 1),
+             nn.Conv2d(c16 + 4 * c8, dim, 3, padding=1), nn.Conv2d(c32 + 4 * c16, dim, 1)]
+        )  # fmt: skip
+        for conv in self.fuse:
+            nn.init.zeros_(conv.weight)
+            nn.init.zeros_(conv.bias)
+
+    def frozen(self) -> list[nn.Module]:
+        return [self.backbone, self.vit]
+
+    @torch.no_grad()
+    def frozen_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
+        s = self.vit_size
+        small = F.interpolate(pixel_values.float(), size=(s, s), mode="bilinear",
+                              align_corners=False, antialias=True)  # fmt: skip
+        vit = self.vit(small.to(next(self.vit.parameters()).dtype))
+        return (*self.backbone_maps(pixel_values), *vit.fpn_hidden_states)
+
+    def from_maps(self, maps: tuple[Tensor, ...]) -> Any:
+        from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
+
+        dtype = self.fuse[0].weight.dtype
+        s4, s8, s16, s32, *vit = (m.to(dtype) for m in maps)
+        g = s16.shape[-1]  # the read grid
+        cnn = (s4, torch.cat([s8, _fold(s4, 2 * g)], 1), torch.cat([s16, _fold(s8, g)], 1),
+               torch.cat([s32, _fold(s16, s32.shape[-1])], 1))  # fmt: skip
+        fpn = tuple(
+            F.interpolate(v, size=c.shape[-2:], mode="bilinear", align_corners=False) + conv(c)
+            for v, conv, c in zip(vit, self.fuse, cnn, strict=True)
+        )
+        pos = tuple(self.vit.neck.position_encoding(f.shape, f.device, f.dtype) for f in fpn)
+        return Sam3VisionEncoderOutput(
+            last_hidden_state=fpn[2], fpn_hidden_states=fpn, fpn_position_encoding=pos
+        )
+
+    def forward(self, pixel_values: Tensor, **_: Any) -> Any:
+        return self.from_maps(self.frozen_maps(pixel_values))
+
+    def spec(self) -> dict[str, Any]:
+        return {"backbone": self.backbone_name, "dim": int(self.fuse[0].out_channels),
+                "fused_with_vit": True, "vit_size": self.vit_size}  # fmt: skip
+
+
 def _fold(x: Tensor, side: int) -> Tensor:
     """A map of `side * k` cells folded into k*k times the channels at `side` cells."""
     k = x.shape[-1] // side
@@ -223,7 +298,10 @@ def combined_sha256(weights_sha: str, backbone_sha: str) -> str:
 def attach(model: nn.Module, spec: dict[str, Any], pretrained: bool = True) -> CnnTower:
     """Put a CNN tower in place of a Sam3Model's vision encoder, or (`fused_with_vit`) fuse one
     with it (fomtool's own models only)."""
-    if spec.get("fused_with_vit"):
+    if spec.get("vit_size"):
+        tower = FineTower(model.vision_encoder, spec["backbone"], int(spec["dim"]), pretrained,
+                          int(spec["vit_size"]))  # fmt: skip
+    elif spec.get("fused_with_vit"):
         tower = FusedTower(model.vision_encoder, spec["backbone"], int(spec["dim"]), pretrained)
     else:
         tower = CnnTower(spec["backbone"], int(spec["dim"]), pretrained=pretrained)

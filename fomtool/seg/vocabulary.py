@@ -26,11 +26,16 @@ PATTERN_WORDS = {
 }  # fmt: skip
 
 
-def concept_words(patterns: bool = False) -> list[str]:
+# SAM3's text for a prompt that is only visual (exemplar boxes): the model reads the boxes
+# beside this one word (the official SAM3 uses the same word).
+VISUAL_PROMPT = "visual"
+
+
+def concept_words(patterns: bool = False, visual: bool = False) -> list[str]:
     """Every word of the builtin tokenizer, specials excluded, in a fixed order; with
-    `patterns`, the artwork adjectives at the end."""
+    `patterns`, the artwork adjectives at the end; with `visual`, then VISUAL_PROMPT."""
     words: list[str] = []
-    extra = PATTERN_WORDS.values() if patterns else ()
+    extra = (*(PATTERN_WORDS.values() if patterns else ()), *((VISUAL_PROMPT,) if visual else ()))
     for w in (*CATEGORIES, *COLOURS, *MODIFIERS, *_sim_words(), *extra):
         if w not in words:
             words.append(w)

@@ -237,8 +237,10 @@ def random_scene(
     static_prob: float = 0.3,
     wrist_prob: float = 0.2,
     min_pixels: int = 16,
+    fo_pool: list[str] | None = None,
 ) -> dict[str, Any]:
-    """One random labelled scene of `world` (compiled as `model`, e.g. by build_model).
+    """One random labelled scene of `world` (compiled as `model`, e.g. by build_model), its FOs
+    drawn from `fo_pool` (default: all of the world's).
 
     n_objects (inclusive range) objects stand on the table: FOs, their group mates often
     beside them, and distractors (about `distractor_frac` of the objects). The view is the
@@ -252,7 +254,7 @@ def random_scene(
     renderer, data, diffuse, radii = _cache.get(model, size)
     n = int(rng.integers(n_objects[0], n_objects[1] + 1))
     n_dis = int(rng.binomial(n, distractor_frac))
-    ids, near = choose_objects(world, rng, n - n_dis, n_dis)
+    ids, near = choose_objects(world, rng, n - n_dis, n_dis, fo_pool=fo_pool)
     u = rng.random()
     if u < wrist_prob and "arm/wrist" in renderer.cameras:
         kind, camera = "wrist", "arm/wrist"
