@@ -313,8 +313,8 @@ def _legacy(path: Path, data: bytes, kind: str, version: int, what: str,
         if unsafe:
             raise FomtoolError(
                 f"{path}: refused, an old pickle that would import {', '.join(unsafe[:3])} to "
-                f"load, which no fomtool {what} holds (loading it would run that code): it was "
-                "not made by fomtool; delete it, or train it again"
+                f"load, which no {what} holds (loading it would run that code): it was not "
+                "made by fomtool; delete it, or train it again"
             ) from None
         raise FomtoolError(f"{path} is a damaged old {what} ({_first_line(e)})") from None
     converted = legacy(old)

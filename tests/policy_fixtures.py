@@ -42,3 +42,31 @@ def make_policy_ws(root: Path, episodes: int = 3, seconds: float = 1.5) -> Path:
     for i, fo in enumerate((ACTIVE, PASSIVE)):
         write_memory(ws, seg, fo, i)
     return root
+
+
+def rewrite_meta(path: Path, section: str = "episode_end", **values: str) -> None:
+    """Rewrite an episode file with metadata `section` ("episode": how it began, "episode_end":
+    how it ended) changed, its messages as they were: as if it had been recorded otherwise."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = list(reader.iter_messages())
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    metadata[section].update(values)
+    out = path.with_suffix(".tmp")
+    with open(out, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data)
+                   for sid, s in summary.schemas.items()}  # fmt: skip
+        channels = {cid: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id])
+                    for cid, c in summary.channels.items()}  # fmt: skip
+        w.add_metadata("episode", metadata["episode"])
+        for _, ch, m in messages:
+            w.add_message(channels[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.add_metadata("episode_end", metadata["episode_end"])
+        w.finish()
+    out.replace(path)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
+import shlex
 import shutil
 import signal
 import subprocess
@@ -18,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from fom_world import make_world, tiny_checkpoint, write_testset
+from policy_fixtures import make_policy_ws, rewrite_meta
 from safetensors.torch import load_file, save_file
 from typer.testing import CliRunner
 
@@ -54,15 +58,41 @@ def templates(tmp_path_factory) -> dict[str, Path]:
     write_world(Workspace.create(base / "sim"), generate_world(0))
     write_world(Workspace.create(base / "sim_no_arm"), generate_world(0), with_arm=False)
     return {"blank": base / "blank", "fo": fo.root, "sim": base / "sim",
-            "sim_no_arm": base / "sim_no_arm"}  # fmt: skip
+            "sim_no_arm": base / "sim_no_arm", "policy": _policy_template(base / "policy")}
+
+
+def _policy_template(root: Path) -> Path:
+    """Three recorded Collect_Can demonstrations, a tiny dp trained 2 steps on them
+    (policies/Collect_Can/dp/run1) and a rollout of 2 episodes (rollouts/.../dp/demo)."""
+    from fomtool.policies.train import TrainOptions, train
+    from fomtool.rollout.runner import RolloutOptions, run_rollouts
+
+    make_policy_ws(root)
+    ws = Workspace.open(root)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # a shared 2-core machine: two threads spin against each other
+    try:
+        train(ws, TrainOptions("dp", "Collect_Can", overrides={
+            "down_dims": (16, 32, 64), "warmup_steps": 5, "steps": 2, "batch_size": 4}))
+        run_rollouts(ws, RolloutOptions("dp", "Collect_Can", episodes=2, time_limit_s=0.2))
+    finally:
+        torch.set_num_threads(n)
+    return root
 
 
 def _tree(root: Path) -> dict[str, str]:
+    """Every entry under root: a file's checksum, "dir", or a link's target (links are not
+    followed: what a stage did through one shows at its target, wherever that is in root)."""
     out = {}
-    for p in sorted(root.rglob("*")):
-        key = str(p.relative_to(root))
-        out[key] = hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else "dir"
-    return out
+    for folder, dirs, files in os.walk(root):
+        for name in dirs + files:
+            p = Path(folder) / name
+            key = str(p.relative_to(root))
+            if p.is_symlink():
+                out[key] = f"link -> {os.readlink(p)}"
+            else:
+                out[key] = hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+    return dict(sorted(out.items()))
 
 
 def _read_only(path: Path, on: bool) -> None:
@@ -98,6 +128,97 @@ def _coco(ws: Path, edit: Callable[[dict], object]) -> None:
 def _set_seg(data: dict, seg: object) -> dict:
     data["annotations"][0]["segmentation"] = seg
     return data
+
+
+# ---------------------------------------------------------------------------------------------
+# Files from someone else, links out of the workspace, resumes that would drop work (issue 32)
+
+RUN = "policies/Collect_Can/dp/run1"
+MARKER = "PWNED"  # in the case folder: what a payload that ran would have created
+
+
+class Payload:
+    """What a shared checkpoint can hold: unpickling it (torch.load(weights_only=False), or
+    pickle.loads) runs `touch <marker>` before any format check could look at it."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return os.system, (f"touch {shlex.quote(self.marker)}",)
+
+
+def _payload(path: Path, d: Path, bare: bool = False) -> None:
+    """A pickle with a payload at `path`, laid out as an older fomtool's file would be."""
+    obj = {"format": "fomtool-policy-1", "fo_id": "red_can_a", "module": Payload(d / MARKER)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if bare:
+        path.write_bytes(pickle.dumps(obj, protocol=2))
+    else:
+        torch.save(obj, path)
+
+
+def _newer_checkpoint(ws: Path) -> None:
+    from safetensors import safe_open
+
+    path = ws / RUN / "last.pt"
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    save_file(load_file(str(path)), str(path), metadata={**meta, "fomtool.version": "99"})
+
+
+def _link_out(ws: Path, d: Path, inside: str) -> None:
+    """Move ws/<inside> (if any) to d/outside and leave a symbolic link to it in its place:
+    a folder someone pointed at a shared disk, a home directory."""
+    target, link = d / "outside", ws / inside
+    if link.exists():
+        shutil.move(str(link), str(target))
+    else:
+        target.mkdir()
+        (target / "NOTES.txt").write_text("not the workspace's\n")
+    link.parent.mkdir(parents=True, exist_ok=True)
+    link.symlink_to(target, target_is_directory=True)
+
+
+def _cache_key_link(ws: Path, d: Path) -> list[str]:
+    """The policy cache's key.json a link out; one episode's cache gone, so train rebuilds
+    it and writes the key again."""
+    folder = next((ws / "cache/policies/Collect_Can").glob("fsae-*"))
+    shutil.move(str(folder / "key.json"), str(d / "key.json"))
+    (folder / "key.json").symlink_to(d / "key.json")
+    next(folder.glob("episode_000000-*.safetensors")).unlink()
+    return [*TRAIN, "--run", "run2", "-w", str(ws)]
+
+
+def _demos_invalid_or_another_task(ws: Path, d: Path) -> list[str]:
+    demos = ws / "demos/Collect_Can"
+    rewrite_meta(demos / "episode_000000.mcap", "episode", task="Push_Box")
+    cut = demos / "episode_000001.mcap"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 2 // 3])  # truncated in transit
+    rewrite_meta(demos / "episode_000002.mcap", "episode", kind="rollout")
+    return [*TRAIN, "--run", "run2", "-w", str(ws)]
+
+
+def _copied_run(ws: Path, d: Path) -> list[str]:
+    shutil.copytree(ws / RUN, ws / "policies/Push_Box/dp/run1")
+    return ["rollout", "--policy", "dp", "--task", "Push_Box", "--episodes", "1", "-w", str(ws)]
+
+
+def _one_pixel_cutouts(ws: Path, d: Path) -> list[str]:
+    folder = ws / "fos/red_can_a/cutouts"
+    index = json.loads((folder / "index.json").read_text()) if (folder / "index.json").exists() \
+        else {"items": [{"file": p.name} for p in sorted(folder.glob("*.png"))]}
+    for it in index["items"]:
+        write_image(folder / it["file"], np.full((1, 1, 4), 255, np.uint8))
+        it["ok"] = True  # marked ok, as an older cutout (or a hand) left it
+    (folder / "index.json").write_text(json.dumps(index))
+    return ["compose", "--fo", "red_can_a", "--present", "2", "--absent", "0", "-w", str(ws)]
+
+
+POL = ["rollout", "--policy", "dp", "--task", "Collect_Can", "--episodes", "1", "--time-limit",
+       "0.2"]  # fmt: skip
+TRAIN = ["train", "--policy", "dp", "--task", "Collect_Can", "--steps", "2", "--set",
+         "batch_size=4", "--set", "down_dims=[16,32,64]", "--set", "warmup_steps=5"]  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -258,6 +379,94 @@ CASES = [
          lambda ws, d: [*ROLL, "--setting", "crowded", "-w", str(ws)], "unknown setting"),
     Case("rollout-unknown-fo", "sim",
          lambda ws, d: [*ROLL, "--passive", "bucket", "-w", str(ws)], "not in the simulated world"),
+    # 32.1 no pickle from a file: a payload never runs, whichever stage meets it first
+    Case("rollout-checkpoint-pickle-payload", "policy",
+         lambda ws, d: (_payload(ws / RUN / "last.pt", d), [*POL, "-w", str(ws)])[-1],
+         "refused, an old pickle that would import posix.system"),
+    Case("train-resume-checkpoint-pickle-payload", "policy",
+         lambda ws, d: (_payload(ws / RUN / "last.pt", d),
+                        ["train", "--policy", "dp", "--task", "Collect_Can", "--resume", "-w",
+                         str(ws)])[-1], "refused, an old pickle"),
+    Case("rollout-run-bare-pickle-payload", "policy",
+         lambda ws, d: (_payload(ws / RUN / "last.pt", d, bare=True),
+                        [*POL, "--run", "run1", "-w", str(ws)])[-1], "posix.system"),
+    Case("register-resume-state-pickle-payload", "fo",
+         lambda ws, d: (_payload(ws / "memory/.train/fom/red_can_a/state.pt", d, bare=True),
+                        [*REG, "--resume", "-w", str(ws)])[-1], "state.pt: refused"),
+    Case("rollout-checkpoint-a-memory-file", "policy",
+         lambda ws, d: (shutil.copy(ws / "memory/red_can_1.safetensors", ws / RUN / "last.pt"),
+                        [*POL, "-w", str(ws)])[-1], "a safetensors file without fomtool's kind"),
+    Case("rollout-checkpoint-newer-version", "policy",
+         lambda ws, d: (_newer_checkpoint(ws), [*POL, "-w", str(ws)])[-1],
+         "version 99, newer than this fomtool reads"),
+    Case("rollout-checkpoint-garbage", "policy",
+         lambda ws, d: ((ws / RUN / "last.pt").write_bytes(b"not a checkpoint\n"),
+                        [*POL, "-w", str(ws)])[-1], "neither safetensors nor"),
+    # 32.2 a resume never deletes finished work
+    Case("rollout-resume-fewer-episodes", "policy",
+         lambda ws, d: [*POL, "--resume", "-w", str(ws)],
+         "holds 2 finished episodes, 1 of them beyond --episodes 1"),
+    Case("train-resume-fewer-steps", "policy",
+         lambda ws, d: ["train", "--policy", "dp", "--task", "Collect_Can", "--resume", "--steps",
+                        "1", "-w", str(ws)], "is at step 2: --steps 1 would end it"),
+    # 32.3 nothing written, replaced or deleted through a link out of the workspace
+    Case("compose-output-a-link-out", "fo",
+         lambda ws, d: (_link_out(ws, d, "scenes/red_can_a"),
+                        ["compose", "--fo", "red_can_a", "--present", "2", "--absent", "0", "-w",
+                         str(ws)])[-1], "scenes/red_can_a is a symbolic link to"),
+    Case("cutout-output-a-link-out", "fo",
+         lambda ws, d: (_link_out(ws, d, "fos/red_can_a/cutouts"),
+                        ["cutout", "--fo", "red_can_a", "--method", "classic", "-w",
+                         str(ws)])[-1], "cutouts is a symbolic link to"),
+    Case("eval-seg-report-a-link-out", "fo",
+         lambda ws, d: (_link_out(ws, d, "reports/eval-seg/tiny"),
+                        ["eval-seg", "tiny", "-w", str(ws)])[-1], "outside the workspace"),
+    Case("rollout-resume-folder-a-link-out", "policy",
+         lambda ws, d: (_link_out(ws, d, "rollouts/Collect_Can/dp/demo"),
+                        [*POL, "--episodes", "2", "--resume", "-w", str(ws)])[-1],
+         "demo is a symbolic link to"),
+    Case("train-cache-key-a-link-out", "policy", _cache_key_link, "key.json is a symbolic link"),
+    Case("rollout-run-a-path", "policy",
+         lambda ws, d: [*POL, "--run", "../../Collect_Can/dp/run1", "-w", str(ws)],
+         "invalid run name"),
+    Case("eval-seg-image-outside-the-test-set", "fo",
+         lambda ws, d: (_coco(ws, lambda c: (c["images"][0].update(file_name="../../../fomtool"
+                                                                   ".toml"), c)[1]),
+                        ["eval-seg", "tiny", "-w", str(ws)])[-1], "outside the test set"),
+    Case("eval-seg-image-an-absolute-path", "fo",
+         lambda ws, d: (_coco(ws, lambda c: (c["images"][1].update(file_name=str(d / "FILE")),
+                                             c)[1]),
+                        ["eval-seg", "tiny", "-w", str(ws)])[-1], "outside the test set"),
+    # 32.4 inputs checked where they enter
+    Case("train-every-demo-invalid-or-another-task", "policy", _demos_invalid_or_another_task,
+         "all 3 demonstrations of Collect_Can are left out"),
+    Case("rollout-run-of-another-task", "policy", _copied_run,
+         "is a dp run on Collect_Can, not dp on Push_Box"),
+    Case("init-empty-name", None, lambda ws, d: ["init", ""], "the folder name is empty"),
+    Case("compose-cutouts-of-one-pixel", "fo", _one_pixel_cutouts, "is 1x1 px"),
+    # 32.5 the smaller ones
+    Case("train-batch-size-0", "policy",
+         lambda ws, d: [*TRAIN, "--run", "r0", "--set", "batch_size=0", "-w", str(ws)],
+         "setting batch_size must be > 0, got 0"),
+    Case("train-lr-negative-by-set", "policy",
+         lambda ws, d: [*TRAIN, "--run", "r0", "--set", "lr=-1", "-w", str(ws)],
+         "setting lr must be > 0"),
+    Case("train-device-absent-gpu", "policy",
+         lambda ws, d: [*TRAIN, "--run", "r0", "--device", "cuda:99", "-w", str(ws)],
+         "--device cuda:99"),
+    Case("train-device-unknown", "policy",
+         lambda ws, d: [*TRAIN, "--run", "r0", "--device", "tpu", "-w", str(ws)],
+         "use auto, cpu, cuda or cuda:N"),
+    *([Case("train-device-cuda-without-cuda", "policy",
+            lambda ws, d: [*TRAIN, "--run", "r0", "--device", "cuda", "-w", str(ws)],
+            "CUDA is not available")] if not torch.cuda.is_available() else []),
+    Case("settings-image-size-14", "blank",
+         lambda ws, d: (_toml(ws, "[segmenter]\nimage_size = 14\n"),
+                        ["memory", "list", "-w", str(ws)])[-1],
+         "a multiple of 14 from 28 to 1008, got 14"),
+    Case("settings-image-size-huge", "blank",
+         lambda ws, d: (_toml(ws, "[segmenter]\nimage_size = 14000\n"),
+                        ["memory", "list", "-w", str(ws)])[-1], "from 28 to 1008, got 14000"),
 ]
 
 
@@ -267,6 +476,7 @@ def test_bad_input_is_one_line(case: Case, templates, tmp_path, monkeypatch):
     monkeypatch.delenv("FOMTOOL_DEBUG", raising=False)
     d = tmp_path / "case"
     d.mkdir()
+    monkeypatch.chdir(d)  # what a stage wrote to "." shows in the tree too (init '')
     (d / "FILE").write_text("a file, not a folder\n")
     ws = d / "ws"
     if case.template:
@@ -285,6 +495,7 @@ def test_bad_input_is_one_line(case: Case, templates, tmp_path, monkeypatch):
     assert len(lines) == 1 and lines[0].startswith("fomtool: error: "), r.stderr
     assert case.fragment in lines[0], lines[0]
     assert "Traceback" not in r.stderr + r.stdout
+    assert not (d / MARKER).exists(), "a pickle's payload ran"
     after = _tree(d)
     if case.keeps:
         after = {k: v for k, v in after.items() if not k.startswith(case.keeps)}
@@ -293,7 +504,7 @@ def test_bad_input_is_one_line(case: Case, templates, tmp_path, monkeypatch):
 
 
 def test_the_table_covers_each_kind():
-    assert len(CASES) >= 40 and len({c.id for c in CASES}) == len(CASES)
+    assert len(CASES) >= 70 and len({c.id for c in CASES}) == len(CASES)
 
 
 def _ws(templates, name: str, tmp_path: Path) -> Path:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
+from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, rewrite_meta, write_memory
 
 from fomtool.policies.train import TrainOptions, load_checkpoint, read_log, train
 from fomtool.workspace import Workspace
@@ -255,29 +255,7 @@ def test_bad_inputs_give_one_line(ws, cli, tmp_path):
 
 def _rewrite_end(path: Path, **end: str) -> None:
     """Rewrite an episode file with its end metadata changed (as if it had ended otherwise)."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        messages = list(reader.iter_messages())
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    metadata["episode_end"].update(end)
-    out = path.with_suffix(".tmp")
-    with open(out, "wb") as f:
-        w = Writer(f)
-        w.start()
-        schemas = {sid: w.register_schema(s.name, s.encoding, s.data)
-                   for sid, s in summary.schemas.items()}  # fmt: skip
-        channels = {cid: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id])
-                    for cid, c in summary.channels.items()}  # fmt: skip
-        w.add_metadata("episode", metadata["episode"])
-        for _, ch, m in messages:
-            w.add_message(channels[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.add_metadata("episode_end", metadata["episode_end"])
-        w.finish()
-    out.replace(path)
+    rewrite_meta(path, "episode_end", **end)
 
 
 def test_a_demonstration_cut_short_is_left_out_of_a_new_run(ws, seg, tmp_path, cli):

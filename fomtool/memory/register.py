@@ -584,6 +584,9 @@ def register(
         else:
             todo.append(fo)
     mine = todo[rank::world]
+    if resume:  # every saved state checked (kind, version, settings) before the vision passes
+        for fo in mine:
+            _load_state(bank.train_dir(ws, fo, cfg.method) / STATE_FILE, fo, cfg)
 
     pool, val_pool = ScenePool(seg, composer), ScenePool(seg, composer)
     t0 = time.perf_counter()

@@ -40,7 +40,7 @@ from fomtool.errors import FomtoolError
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.progress import bar
 from fomtool.robots.recording import Episode, episode_paths, read_episode, validate_episode
-from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json
+from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json, check_links
 
 VIEWS = ("static", "wrist")
 ROLES = ("active", "passive")
@@ -230,6 +230,7 @@ class CacheBuilder:
                 self._memory(fo)
         key = self.key(fos)
         folder = self.folder(key)
+        check_links(folder / "key.json")  # a link out refused now, not after minutes of work
         out = []
         todo = sum(len(ep) for ep in episodes)
         with bar(f"cache {self.spec.kind}", total=todo) as b:
