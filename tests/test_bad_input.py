@@ -677,3 +677,165 @@ def test_atomic_writes_honour_the_umask(mask, tmp_path):
     assert f.stat().st_mode & 0o777 == 0o666 & ~mask
     assert (tmp_path / "d").stat().st_mode & 0o777 == 0o777 & ~mask
     assert (tmp_path / "d/y.json").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 32, what the table cannot say in one row: successes, and runs in several steps
+
+
+def _full_disk_at(monkeypatch, fragment: str) -> list[str]:
+    """os.fsync fails with ENOSPC, as on a full disk, for the next file whose name holds
+    `fragment` (once); returns the names it failed, for the test to check."""
+    import errno
+
+    real, failed = os.fsync, []
+
+    def fsync(fd: int) -> None:
+        name = os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
+        if fragment in name and not failed:
+            failed.append(name)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return failed
+
+
+@pytest.mark.parametrize("at", [".last.pt.", ".step_0000001.pt."],
+                         ids=["last.pt", "the first checkpoint"])  # fmt: skip
+def test_a_full_disk_names_the_file_and_the_run_goes_on(at, templates, tmp_path, monkeypatch):
+    ws = _ws(templates, "policy", tmp_path)
+    args = [*TRAIN, "--run", "full", "--checkpoint-every", "1", "--log-every", "1", "-q",
+            "-w", ws]  # fmt: skip
+    failed = _full_disk_at(monkeypatch, at)
+    r = _cli(*args)
+    assert failed and r.exit_code == 1, r.stderr
+    name = "last.pt" if at == ".last.pt." else "checkpoints/step_0000001.pt"
+    assert r.stderr == (f"fomtool: error: {ws / RUN.replace('run1', 'full') / name}: No space "
+                        "left on device (the disk is full)\n")  # fmt: skip
+    run = ws / "policies/Collect_Can/dp/full"
+    assert not list(run.rglob("*.tmp"))  # the temporary of the failed write is gone
+    monkeypatch.undo()
+    # with a checkpoint on disk the run resumes from it; without one a new run starts over
+    resume = [*TRAIN[:5], "--run", "full", "--resume", "--log-every", "1", "-q", "-w", ws]
+    again = _cli(*resume) if at == ".last.pt." else _cli(*args)
+    assert again.exit_code == 0, again.stderr
+    from fomtool.policies.train import load_checkpoint, read_log
+
+    assert load_checkpoint(run / "last.pt")["step"] == 2
+    assert [row["step"] for row in read_log(run / "train_log.jsonl")] == [1, 2]
+
+
+def test_a_full_disk_in_a_rollout_names_the_episode_and_resume_goes_on(templates, tmp_path,
+                                                                        monkeypatch):  # fmt: skip
+    ws = _ws(templates, "policy", tmp_path)
+    args = [*POL, "--episodes", "2", "--setting", "distractors", "-q", "-w", ws]
+    failed = _full_disk_at(monkeypatch, "episode_000001.mcap.partial")
+    r = _cli(*args)
+    assert failed and r.exit_code == 1
+    folder = ws / "rollouts/Collect_Can/dp/distractors"
+    assert r.stderr == (f"fomtool: error: {folder / 'episode_000001.mcap.partial'}: No space "
+                        "left on device (the disk is full)\n")  # fmt: skip
+    assert json.loads((folder / "summary.json").read_text())["n"] == 1
+    monkeypatch.undo()
+    again = _cli(*args, "--resume", "--json")
+    assert again.exit_code == 0, again.stderr
+    out = json.loads(again.stdout)
+    assert out["n"] == 2 and out["complete"] and [e["index"] for e in out["episodes"]] == [0, 1]
+    assert sorted(p.name for p in folder.glob("episode_*.mcap*")) == [
+        "episode_000000.mcap", "episode_000001.mcap"]  # fmt: skip
+
+
+def test_train_leaves_out_invalid_and_other_task_demos_and_says_so(templates, tmp_path,
+                                                                    caplog):  # fmt: skip
+    ws = _ws(templates, "policy", tmp_path)
+    demos = ws / "demos/Collect_Can"
+    rewrite_meta(demos / "episode_000000.mcap", "episode", task="Push_Box")
+    cut = demos / "episode_000001.mcap"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 2 // 3])
+    r = _cli(*TRAIN, "--run", "screened", "--json", "-w", ws)
+    assert r.exit_code == 0, r.stderr
+    warnings = [rec.getMessage() for rec in caplog.records if "left out" in rec.getMessage()]
+    assert len(warnings) == 2, warnings
+    assert "episode_000000.mcap left out: recorded for Push_Box, not Collect_Can" in warnings[0]
+    assert "episode_000001.mcap left out: invalid: incomplete" in warnings[1]
+    out = json.loads(r.stdout)
+    assert sorted(out["left_out"]) == ["episode_000000.mcap", "episode_000001.mcap"]
+    assert out["train_episodes"] + out["val_episodes"] == 1
+    meta = json.loads((ws / "policies/Collect_Can/dp/screened/policy.json").read_text())
+    assert meta["episodes"] == ["episode_000002.mcap"]
+
+
+def test_a_resume_counts_a_finished_episode_the_summary_missed(templates, tmp_path):
+    """Killed between an episode's file and the summary's line for it: the file is finished
+    work, counted on --resume, not deleted and run again."""
+    ws = _ws(templates, "policy", tmp_path)
+    folder = ws / "rollouts/Collect_Can/dp/demo"
+    summary = json.loads((folder / "summary.json").read_text())
+    row = summary["episodes"].pop()
+    (folder / "summary.json").write_text(json.dumps(summary))
+    before = (folder / "episode_000001.mcap").read_bytes()
+    r = _cli(*POL, "--episodes", "2", "--resume", "--json", "-q", "-w", ws)
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["n"] == 2 and out["episodes"][1] == row
+    assert (folder / "episode_000001.mcap").read_bytes() == before
+
+
+def test_an_old_pickle_checkpoint_is_converted_once_and_rolls_out(templates, tmp_path,
+                                                                   caplog):  # fmt: skip
+    from fomtool.policies.train import OLD_FORMAT, load_checkpoint
+
+    ws = _ws(templates, "policy", tmp_path)
+    last = ws / RUN / "last.pt"
+    torch.save({"format": OLD_FORMAT, **load_checkpoint(last)}, last)  # as fomtool wrote it
+    assert last.read_bytes()[:2] == b"PK"
+    args = [*POL, "--setting", "similar", "-q", "-w", ws]
+    r = _cli(*args)
+    assert r.exit_code == 0, r.stderr
+    assert "converted the old pickle fomtool policy checkpoint" in caplog.text
+    assert last.read_bytes()[8:9] == b"{"  # safetensors from now on
+    caplog.clear()
+    r = _cli(*args[:-3], "--setting", "distractors", "-q", "-w", ws)
+    assert r.exit_code == 0 and "converted" not in caplog.text, r.stderr
+
+
+def test_a_swap_left_pointing_out_of_the_workspace_is_not_followed(templates, tmp_path):
+    """An older fomtool's replace of a linked output folder left `.<name>.old` a link to
+    the link's target; every later run failed ("Cannot call rmtree on a symbolic link") and
+    left its temporary. Now the link itself is removed; what it points at is not touched."""
+    ws = _ws(templates, "fo", tmp_path)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "precious.txt").write_text("keep me\n")
+    (ws / "scenes").mkdir(exist_ok=True)
+    (ws / "scenes/.red_can_a.old").symlink_to(outside, target_is_directory=True)
+    for _ in range(2):
+        r = _cli("compose", "--fo", "red_can_a", "--present", "2", "--absent", "0", "-q",
+                 "-w", ws)  # fmt: skip
+        assert r.exit_code == 0, r.stderr
+    assert (outside / "precious.txt").read_text() == "keep me\n"
+    assert sorted(p.name for p in (ws / "scenes").iterdir()) == ["red_can_a"]
+
+
+def test_a_link_inside_the_workspace_is_fine(templates, tmp_path):
+    ws = _ws(templates, "fo", tmp_path)
+    (ws / "elsewhere").mkdir()
+    (ws / "scenes").mkdir(exist_ok=True)
+    (ws / "scenes/red_can_a").symlink_to(ws / "elsewhere", target_is_directory=True)
+    r = _cli("compose", "--fo", "red_can_a", "--present", "2", "--absent", "0", "-q", "-w", ws)
+    assert r.exit_code == 0, r.stderr
+    assert (ws / "scenes/red_can_a/annotations.json").is_file()
+
+
+def test_a_broken_png_is_our_one_line_and_nothing_from_opencv(templates, tmp_path, capfd):
+    """OpenCV logs to the process's stderr itself (fd 2), past Python: only capfd sees it."""
+    import cv2
+
+    ok, png = cv2.imencode(".png", np.zeros((50, 50, 3), np.uint8))
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(png.tobytes()[:60])
+    capfd.readouterr()
+    r = _cli("locate", broken, "--phrase", "red can", "-w", templates["fo"])
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1 and "cannot read image" in r.stderr
+    assert capfd.readouterr().err == ""

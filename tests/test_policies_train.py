@@ -226,9 +226,10 @@ def test_bad_inputs_give_one_line(ws, cli, tmp_path):
         cli("train", "--policy", "dp", "--task", "Fly", "-w", ws))
     assert "unknown policy" in one_line_error(
         cli("train", "--policy", "dq", "--task", TASK, "-w", ws))
-    # an existing run without --resume
+    # an existing run without --resume (one without any checkpoint is begun again: a run
+    # stopped before its first one, tests/test_bad_input.py's full disk)
     (ws / "policies" / TASK / "dp" / "taken").mkdir(parents=True)
-    (ws / "policies" / TASK / "dp" / "taken" / "train_log.jsonl").write_text("")
+    (ws / "policies" / TASK / "dp" / "taken" / "last.pt").write_text("")
     err = one_line_error(cli(*base, "--policy", "dp", "--run", "taken", "-w", ws))
     assert "exists" in err and "--resume" in err
     assert "nothing to resume" in one_line_error(

@@ -215,6 +215,8 @@ def test_signal_ends_the_episode_cleanly_with_its_exit_status(ws, sig, status):
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == status, err.decode()
+    line = "fomtool: terminated" if sig == signal.SIGTERM else "fomtool: interrupted"
+    assert err.decode().strip().splitlines()[-1] == line  # the line every stage prints
     summary = json.loads(out)
     assert summary["episodes"] == 1 and summary["stopped_by"] == f"signal {sig.name}"
     ep = R.read_episode(final)

@@ -335,6 +335,7 @@ def test_sigint_stops_the_arm_and_leaves_a_readable_episode(ws):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err.decode()
+    assert err.decode().strip().splitlines()[-1] == "fomtool: interrupted"  # as every stage
     summary = json.loads(out)
     assert summary["stopped_by"] == "signal SIGINT" and summary["n"] == 0
     ep = R.read_episode(folder / "episode_000000.mcap")

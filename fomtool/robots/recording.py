@@ -264,13 +264,16 @@ class EpisodeWriter:
     def finish(self, end: Mapping[str, Any]) -> Path:
         """Write `episode_end` and the summary; returns the file's final path."""
         complete = bool(end.get("complete", False))
-        with naming(self.partial):
-            self._writer.add_metadata("episode_end", _meta_strings({**end, "complete": complete}))
-            self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-        self._file.close()
-        self._closed = True
+        try:
+            with naming(self.partial):
+                self._writer.add_metadata("episode_end",
+                                          _meta_strings({**end, "complete": complete}))
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+        finally:  # a full disk: the partial file stays, closed, for a resume to run again
+            self._file.close()
+            self._closed = True
         if complete:
             os.replace(self.partial, self.path)
             return self.path
