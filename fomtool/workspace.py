@@ -231,6 +231,16 @@ def atomic_dir(path: Path) -> Iterator[Path]:
         _remove_entry(old)
 
 
+def remove_path(path: Path) -> bool:
+    """Delete a file or a folder of a stage's own (a memory, a training state, an episode to
+    run again), once no link on its way leads out of the workspace; a link is removed itself,
+    not what it points at. False when there was nothing."""
+    path = check_links(Path(path))
+    existed = os.path.lexists(path)
+    _remove_entry(path)
+    return existed
+
+
 def _remove_entry(path: Path) -> None:
     """Remove a file, a folder or a symbolic link itself (never what a link points at:
     rmtree refuses links, and following one would delete outside the workspace)."""

@@ -14,7 +14,6 @@ any other.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,14 @@ from torch import Tensor
 from fomtool import __version__
 from fomtool.errors import FomtoolError, error_line
 from fomtool.memory.tokens import METHODS, PromptModule, build, check_method
-from fomtool.workspace import FOCard, Workspace, atomic_write_bytes, check_slug, now_iso
+from fomtool.workspace import (
+    FOCard,
+    Workspace,
+    atomic_write_bytes,
+    check_slug,
+    now_iso,
+    remove_path,
+)
 
 JSON_KEYS = ("options", "config", "metrics")
 FORMAT = "fomtool-memory-1"
@@ -293,11 +299,7 @@ def remove(ws: Workspace, fo_id: str, method: str | None = None) -> list[Path]:
     removed = []
     for m in methods:
         for path in (memory_path(ws, fo_id, m), train_dir(ws, fo_id, m)):
-            if path.is_file():
-                path.unlink()
-                removed.append(path)
-            elif path.is_dir():
-                shutil.rmtree(path)
+            if remove_path(path):  # a link out of the workspace: refused, nothing deleted
                 removed.append(path)
     if not removed:
         what = f"{method} memory" if method else "memory"

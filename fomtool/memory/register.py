@@ -20,6 +20,7 @@ split across ranks; each rank writes its own FOs' banks.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
@@ -43,7 +44,7 @@ from fomtool.memory.tokens import METHOD_DEFAULTS, PromptModule, build, check_me
 from fomtool.progress import bar
 from fomtool.seg.losses import OFFICIAL, Target, sam3_loss
 from fomtool.seg.sam3 import Segmenter, VisionFeatures
-from fomtool.workspace import Workspace, check_writable
+from fomtool.workspace import Workspace, check_writable, remove_path
 
 VISION_BATCH = 8  # images per vision pass while building the pool
 STATE_FILE = "state.pt"  # safetensors (fomtool.checkpoint), the name kept from version 1
@@ -484,10 +485,8 @@ def train_fo(
     }  # fmt: skip
     memory = bank.Memory.from_module(module, card, seg, cfg.to_dict(), metrics)
     path = bank.save(ws, memory)
-    if state_path.parent.is_dir():
-        import shutil
-
-        shutil.rmtree(state_path.parent, ignore_errors=True)
+    with contextlib.suppress(OSError):  # the state of a finished FO: nothing to resume
+        remove_path(state_path.parent)
     return {
         "fo_id": fo_id,
         "method": cfg.method,

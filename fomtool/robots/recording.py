@@ -50,7 +50,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from fomtool import __version__
 from fomtool.data.images import contact_sheet, decode_image, encode_image
 from fomtool.errors import FomtoolError
-from fomtool.workspace import naming
+from fomtool.workspace import check_links, naming
 
 RATE_HZ = 10.0
 CAMERA_TOPIC = "/cam/{}"
@@ -890,6 +890,8 @@ def validate_demos(
     """Validate every episode file of a folder; prune=True deletes orphan partial files (no
     tick recorded, untouched for ORPHAN_AFTER_S) instead of reporting them."""
     rows, pruned = [], []
+    if prune:  # it deletes: not through a link out of the workspace
+        check_links(Path(folder))
     for p in episode_paths(folder):
         if p.name.endswith(PARTIAL) and p.stat().st_size == 0 and _stale(p):  # never written
             if prune:

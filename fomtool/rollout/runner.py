@@ -72,7 +72,14 @@ from fomtool.robots.recording import (
     read_episode_meta,
 )
 from fomtool.rollout.interpolate import COMMAND_HZ, COMMAND_PERIOD_S, COMMANDS_PER_TICK, interpolate
-from fomtool.workspace import Workspace, atomic_write_json, check_writable, now_iso, read_json
+from fomtool.workspace import (
+    Workspace,
+    atomic_write_json,
+    check_writable,
+    now_iso,
+    read_json,
+    remove_path,
+)
 
 PERIOD_S = 1.0 / RATE_HZ
 ROBOTS = ("sim", "piper")
@@ -846,7 +853,7 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
             f"{max(beyond) + 1} to keep them, or move the folder away to start again"
         )
     for f in unlisted:
-        f.unlink()
+        remove_path(f)
     summary = {**base, "episodes": sorted(episodes, key=lambda e: e["index"]), "stopped_by": None}
     _totals(summary)
     return summary
