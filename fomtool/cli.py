@@ -337,10 +337,10 @@ def cutout_cmd(
     """Automatic masks for an FO's plain-background captures.
 
     Writes fos/<fo>/cutouts/NNNN.png (RGBA, alpha = mask, same number as the capture),
-    cutouts/index.json (per-mask quality: area share, touching the border, compactness,
-    agreement of the two methods, flags) and cutouts/contact_sheet.png (overlays; flagged ones
-    in red). Flagged cutouts are left out of compose unless --include-flagged. A failed run
-    keeps the previous cutouts.
+    cutouts/index.json (per-mask quality: box size, area share, touching the border,
+    compactness, agreement of the two methods, flags; an object under 8 px a side is
+    degenerate) and cutouts/contact_sheet.png (overlays; flagged ones in red). Flagged cutouts
+    are left out of compose unless --include-flagged. A failed run keeps the previous cutouts.
     """
     from fomtool.data.cutout import cutout_fo, cutout_targets
 
@@ -1037,10 +1037,11 @@ def train_cmd(
     and what the policy needs is cached under cache/policies/<task>/, keyed by the segmenter,
     image size and memory checksums: a second run reuses it. Writes
     policies/<task>/<policy>/<run>/ (last.pt, checkpoints/, train_log.jsonl, loss_curve.png,
-    policy.json). Never overwrites a run: give --resume or a new --run. A new run leaves out
-    the demonstrations cut short (stopped by a signal, or the demonstrator failed), each with a
-    warning, and names them under left_out. Multi-GPU:
-    torchrun --nproc_per_node N -m fomtool.cli train ...
+    policy.json), as safetensors checkpoints that hold no pickle (an older fomtool's are
+    converted once). Never overwrites a run: give --resume or a new --run. A new run leaves
+    out the demonstrations cut short (stopped by a signal, or the demonstrator failed), those
+    `demos validate` flags and those of another task, each with a warning, and names them
+    under left_out. Multi-GPU: torchrun --nproc_per_node N -m fomtool.cli train ...
     """
     from fomtool.policies.train import POLICIES, TrainOptions, parse_settings, train
 
@@ -1080,7 +1081,8 @@ def _rollout(
     ] = None,
     task: Annotated[str | None, typer.Option("--task", help="The task of the policy.")] = None,
     run: Annotated[
-        str | None, typer.Option("--run", help="policies/<task>/<policy>/<run> [default: latest].")
+        str | None,
+        typer.Option("--run", help="Run name: policies/<task>/<policy>/<run> [default: latest]."),
     ] = None,
     robot: Annotated[
         str | None, typer.Option("--robot", help="sim or piper [default: robot.kind].")
@@ -1137,7 +1139,8 @@ def _rollout(
     episode_NNNNNN.mcap (the demonstration schema plus /policy/chunk,
     /fo/detections/<camera>, /robot/commands; `fomtool demos info` reads them),
     episode_NNNNNN.png (eight frames of the static view, to look at) and summary.json,
-    rewritten after every episode (--resume continues it).
+    rewritten after every episode (--resume continues it, never dropping a finished episode:
+    fewer --episodes than the folder holds is refused).
     """
     if ctx.invoked_subcommand is not None:
         if policy or task:
