@@ -206,8 +206,7 @@ def _copied_run(ws: Path, d: Path) -> list[str]:
 
 def _one_pixel_cutouts(ws: Path, d: Path) -> list[str]:
     folder = ws / "fos/red_can_a/cutouts"
-    index = json.loads((folder / "index.json").read_text()) if (folder / "index.json").exists() \
-        else {"items": [{"file": p.name} for p in sorted(folder.glob("*.png"))]}
+    index = {"items": [{"file": p.name} for p in sorted(folder.glob("*.png"))]}
     for it in index["items"]:
         write_image(folder / it["file"], np.full((1, 1, 4), 255, np.uint8))
         it["ok"] = True  # marked ok, as an older cutout (or a hand) left it
@@ -238,6 +237,12 @@ class Case:
 
 def ro(id_: str, template: str, args: list[str], fragment: str) -> Case:
     return Case(id_, template, lambda ws, d: [*args, "-w", str(ws)], fragment, read_only=True)
+
+
+def tr(id_: str, extra: list[str], fragment: str) -> Case:
+    """A new tiny dp run on the policy template, with `extra` options."""
+    return Case(id_, "policy", lambda ws, d: [*TRAIN, "--run", "r0", *extra, "-w", str(ws)],
+                fragment)  # fmt: skip
 
 
 def _hand_made_testset(ws: Path, d: Path) -> list[str]:
@@ -452,21 +457,12 @@ CASES = [
     Case("init-empty-name", None, lambda ws, d: ["init", ""], "the folder name is empty"),
     Case("compose-cutouts-of-one-pixel", "fo", _one_pixel_cutouts, "is 1x1 px"),
     # 32.5 the smaller ones
-    Case("train-batch-size-0", "policy",
-         lambda ws, d: [*TRAIN, "--run", "r0", "--set", "batch_size=0", "-w", str(ws)],
-         "setting batch_size must be > 0, got 0"),
-    Case("train-lr-negative-by-set", "policy",
-         lambda ws, d: [*TRAIN, "--run", "r0", "--set", "lr=-1", "-w", str(ws)],
-         "setting lr must be > 0"),
-    Case("train-device-absent-gpu", "policy",
-         lambda ws, d: [*TRAIN, "--run", "r0", "--device", "cuda:99", "-w", str(ws)],
-         "--device cuda:99"),
-    Case("train-device-unknown", "policy",
-         lambda ws, d: [*TRAIN, "--run", "r0", "--device", "tpu", "-w", str(ws)],
-         "use auto, cpu, cuda or cuda:N"),
-    *([Case("train-device-cuda-without-cuda", "policy",
-            lambda ws, d: [*TRAIN, "--run", "r0", "--device", "cuda", "-w", str(ws)],
-            "CUDA is not available")] if not torch.cuda.is_available() else []),
+    tr("train-batch-size-0", ["--set", "batch_size=0"], "setting batch_size must be > 0, got 0"),
+    tr("train-lr-negative-by-set", ["--set", "lr=-1"], "setting lr must be > 0"),
+    tr("train-device-absent-gpu", ["--device", "cuda:99"], "--device cuda:99"),
+    tr("train-device-unknown", ["--device", "tpu"], "use auto, cpu, cuda or cuda:N"),
+    *([tr("train-device-cuda-without-cuda", ["--device", "cuda"], "CUDA is not available")]
+      if not torch.cuda.is_available() else []),
     Case("settings-image-size-14", "blank",
          lambda ws, d: (_toml(ws, "[segmenter]\nimage_size = 14\n"),
                         ["memory", "list", "-w", str(ws)])[-1],
