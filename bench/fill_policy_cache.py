@@ -22,7 +22,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 
 from fomtool.errors import FomtoolError  # noqa: E402
-from fomtool.policies.dataset import CacheBuilder, cut_short, task_episodes  # noqa: E402
+from fomtool.policies.dataset import CacheBuilder, screen_demos, task_episodes  # noqa: E402
 from fomtool.policies.train import POLICIES, cache_spec, make_config  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
@@ -50,9 +50,9 @@ def main() -> int:
             seg = Segmenter.from_settings(ws.settings["segmenter"])
         builder = CacheBuilder(ws, args.task, cache_spec(vision, masks, config), seg)
         paths = task_episodes(ws, args.task)
-        left_out = cut_short(paths)  # as a new train run: those are never cached
+        left_out, read = screen_demos(paths, args.task)  # as a new train run: never cached
         paths = [p for p in paths if p.name not in left_out]
-        builder.build(paths if args.forward else list(reversed(paths)))
+        builder.build(paths if args.forward else list(reversed(paths)), read)
     except FomtoolError as e:
         print(f"fill_policy_cache: error: {e}", file=sys.stderr)
         return 1
