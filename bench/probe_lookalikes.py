@@ -13,7 +13,11 @@ the test image at its own resolution and from the image resized to the segmenter
 time (x4, x2, x1).
 
     .venv/bin/python bench/probe_lookalikes.py -w syn30-ws SYN-30-DEV SYN-30-DEV-C \
-        [--checkpoint builtin|DIR] [--size PX] [--json]
+        [--checkpoint builtin|DIR] [--size PX] [--raw-cnn PX ...] [--json]
+
+`features_read` is the level SAM3's fusion encoder, decoder and presence read (x1: a grid of
+image_size / 14 cells, `read_grid`); `--raw-cnn` adds the packaged CNN's own maps at other
+input sizes, the ceiling a read grid of that stride could reach.
 
 Render probe sets with other seeds than the test sets (`fomtool sim testset SYN-30-DEV
 --images 150 --seed 11`), so that nothing is read off a test set.
@@ -107,6 +111,44 @@ def probe(z: torch.Tensor, y: torch.Tensor, test: torch.Tensor, groups: list, se
     return {"accuracy": round(hits / max(n, 1), 3), "chance": round(chance / max(n, 1), 3), "n": n}
 
 
+def raw_cnn_probe(ws, names: list[str], sizes: list[int], images: list[str], held: set) -> dict:
+    """Within-group accuracy of the frozen packaged CNN's stride-8 and stride-16 maps,
+    mask-pooled, with the image resized to each size (same instances and split as above)."""
+    from fomtool.data.images import read_image
+    from fomtool.evaluation.eval_seg import gt_mask, load_testset
+    from fomtool.seg.efficientnet_lite import EfficientNetLite0
+
+    net = EfficientNetLite0.pretrained()
+    out = {}
+    for px in sizes:
+        rows: dict[str, list] = {"s8": [], "s16": [], "fo": [], "image": []}
+        groups: dict[str, str | None] = {}
+        fo_ids: list[str] = []
+        for name in names:
+            ts = load_testset(ws, name)
+            fo_ids = fo_ids or ts.fo_ids
+            groups.update(ts.groups)
+            for im in ts.images:
+                rgb = cv2.resize(read_image(ts.path / "images" / im["file_name"]), (px, px),
+                                 interpolation=cv2.INTER_AREA)  # fmt: skip
+                x = (torch.from_numpy(rgb).permute(2, 0, 1)[None].float() - 127.0) / 128.0
+                with torch.no_grad():
+                    _, s8, s16, _ = net(x)
+                for fo, rles in ts.masks.get(im["id"], {}).items():
+                    m = torch.from_numpy(gt_mask(rles)).float()[None, None]
+                    for key, f in (("s8", s8), ("s16", s16)):
+                        w = F.interpolate(m, size=f.shape[-2:], mode="area")
+                        rows[key].append((f * w).sum((0, 2, 3)) / w.sum().clamp_min(1e-6))
+                    rows["fo"].append(fo_ids.index(fo))
+                    rows["image"].append(f"{name}/{im['id']}")
+        y = torch.tensor(rows["fo"])
+        test = torch.tensor([i in held for i in rows["image"]])
+        g = [groups[f] for f in fo_ids]
+        out[str(px)] = {f"{k}_grid{px // int(k[1:])}": probe(torch.stack(rows[k]), y, test, g)
+                        for k in ("s8", "s16")}  # fmt: skip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("testsets", nargs="+")
@@ -114,6 +156,10 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="default: the workspace's segmenter")
     ap.add_argument("--size", type=int, default=0, help="image size (0: the checkpoint's own)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--raw-cnn", type=int, nargs="*", default=[], metavar="PX",
+                    help="also probe the packaged CNN's own maps (strides 8 and 16, "
+                    "mask-pooled) with the image at each PX: what a grid of that stride at "
+                    "that input could see before any training")  # fmt: skip
     a = ap.parse_args()
     from fomtool.seg.sam3 import Segmenter
     from fomtool.workspace import Workspace
@@ -145,17 +191,26 @@ def main() -> None:
             f"features_{level}": probe(z[:, k * d : (k + 1) * d], y, test, data["groups"])
             for k, level in enumerate(("x4", "x2", "x1"))
         },
+        # SAM3's fusion encoder, decoder and presence read the x1 level only
+        "read_grid": seg.image_size // 14,
         "mean_rgb": probe(torch.stack(r["rgb"]), y, test, data["groups"]),
         "raw_crop": probe(torch.stack(r["crop"]), y, test, data["groups"]),
         "raw_crop_model_input": probe(torch.stack(r["seen"]), y, test, data["groups"]),
     }
+    out["features_read"] = {**out["features_x1"], "level": "x1"}
+    if a.raw_cnn:
+        out["raw_cnn"] = raw_cnn_probe(ws, a.testsets, a.raw_cnn, images, held)
     if a.json:
         print(json.dumps(out))
         return
-    print(f"{out['checkpoint']} ({out['sha256']}) at {out['image_size']} px, {out['instances']}")
-    for k in ("features", "features_x4", "features_x2", "features_x1", "features_box_grid",
-              "mean_rgb", "raw_crop", "raw_crop_model_input"):  # fmt: skip
-        p = out[k]
+    print(f"{out['checkpoint']} ({out['sha256']}) at {out['image_size']} px, {out['instances']}"
+          f"; the heads read a {out['read_grid']} x {out['read_grid']} grid")  # fmt: skip
+    raw = {f"raw_cnn_{px}px_{k}": v for px, levels in out.get("raw_cnn", {}).items()
+           for k, v in levels.items()}  # fmt: skip
+    for k, p in [*((k, out[k]) for k in (
+            "features", "features_read", "features_x4", "features_x2", "features_x1",
+            "features_box_grid", "mean_rgb", "raw_crop", "raw_crop_model_input")),
+            *raw.items()]:  # fmt: skip
         print(f"  {k:20s} within-group accuracy {p['accuracy']:.3f} (chance {p['chance']:.3f}, "
               f"n={p['n']})")  # fmt: skip
 

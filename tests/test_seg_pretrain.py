@@ -514,3 +514,45 @@ def test_a_batch_with_exemplars_targets_the_object_and_trains_the_geometry_encod
     assert np.isfinite(logs["total"])
     assert seg.model.geometry_encoder.boxes_pool_project.weight.grad.abs().sum() > 0
     assert seg.tower.fuse[2].weight.grad.abs().sum() > 0
+
+
+def test_a_runs_last_checkpoint_is_safetensors_and_an_old_pickle_converts_once(tmp_path):
+    """last.pt round-trips model, optimiser and state; a version-1 torch.save file is read
+    without unpickling code and rewritten once; a payload in one never runs."""
+    import os
+    import pickle
+
+    from fomtool.errors import FomtoolError
+
+    seg = pretrain.build_segmenter(pretrain.Recipe(init_from=None))
+    seg.model.requires_grad_(True)
+    opt = torch.optim.AdamW(seg.model.parameters(), lr=1e-3)
+    seg.model.text_projection.weight.sum().backward()
+    opt.step()
+    state = {"step": 7, "elapsed": 12.5, "evals": [{"step": 5, "eval": {"recall": 0.25}}],
+             "prior": {"from": "docs/pretrain/gen1", "steps": 3}, "phases": []}  # fmt: skip
+    last = tmp_path / "last.pt"
+    pretrain.save_last(seg, opt, state, last)
+    assert last.read_bytes()[8:9] == b"{"  # a safetensors header, not a pickle
+    ck = pretrain.load_last(last)
+    assert ck["state"] == state
+    w = "text_projection.weight"
+    assert torch.equal(ck["model"][w], seg.model.state_dict()[w])
+    opt.load_state_dict(ck["opt"])  # the optimiser's own layout comes back
+    old = tmp_path / "old.pt"
+    torch.save({"kind": pretrain.OLD_LAST_KIND, "version": 1, "model": seg.model.state_dict(),
+                "opt": opt.state_dict(), "state": state}, old)  # fmt: skip
+    assert pretrain.load_last(old)["state"] == state
+    assert old.read_bytes()[8:9] == b"{"  # converted in place
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    evil = tmp_path / "evil.pt"
+    evil.write_bytes(pickle.dumps({"model": {}, "state": Payload()}, protocol=2))
+    with pytest.raises(FomtoolError, match="evil.pt"):
+        pretrain.load_last(evil)
+    assert not marker.exists()

@@ -954,32 +954,39 @@ def record_phase(state: dict, r: Recipe, run: Path) -> None:
     atomic_write_json(run / "recipe.json", _jsonable(r))
 
 
-LAST_KIND = "fomtool.pretrain.last"  # what a run's last.pt says it is (version 1)
+# A run's last.pt: safetensors + JSON (fomtool.checkpoint), never a pickle. Version 1 was a
+# torch.save file: it is read without unpickling code and converted in place once.
+LAST_KIND, LAST_VERSION = "fomtool-pretrain", 2
+OLD_LAST_KIND = "fomtool.pretrain.last"
 
 
 def save_last(
     seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path, extra: dict | None = None
 ) -> None:
-    tmp = path.with_suffix(".tmp")
-    ck = {"kind": LAST_KIND, "version": 1, "model": seg.model.state_dict(),
-          "opt": opt.state_dict(), "state": state}  # fmt: skip
-    torch.save({**ck, **(extra or {})}, tmp)
-    os.replace(tmp, path)
+    from fomtool.checkpoint import save_state
+
+    ck = {"model": seg.model.state_dict(), "opt": opt.state_dict(), "state": state}
+    save_state(path, {**ck, **(extra or {})}, LAST_KIND, LAST_VERSION)
 
 
 def load_last(path: Path) -> dict[str, Any]:
-    """A run's last.pt, read without unpickling code (tensors, numbers, strings and
-    containers only: `weights_only`), and refused unless it says it is one."""
+    """A run's last.pt, its kind and version checked before anything else is read."""
+    from fomtool.checkpoint import load_state
     from fomtool.errors import FomtoolError
 
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise FomtoolError(f"{path}: not a readable pretraining checkpoint ({type(e).__name__}); "
-                           "move it away to start the run afresh") from None  # fmt: skip
-    if not isinstance(ck, dict) or ck.get("kind", LAST_KIND) != LAST_KIND or "model" not in ck:
-        raise FomtoolError(f"{path}: not a pretraining checkpoint of fomtool")
+    ck = load_state(path, LAST_KIND, LAST_VERSION, "fomtool pretraining checkpoint", _old_last)
+    if not isinstance(ck, dict) or "model" not in ck:
+        raise FomtoolError(f"{path}: not a fomtool pretraining checkpoint (no model weights)")
     return ck
+
+
+def _old_last(old: Any) -> dict[str, Any] | None:
+    """A version-1 (torch.save) last.pt as this version's state; None: not one."""
+    if not isinstance(old, dict) or "model" not in old:
+        return None
+    if old.get("kind", OLD_LAST_KIND) != OLD_LAST_KIND:
+        return None
+    return {k: v for k, v in old.items() if k not in ("kind", "version")}
 
 
 def save_best(seg: Segmenter, path: Path, r: Recipe, state: dict, metrics: dict) -> None:

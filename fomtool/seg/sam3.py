@@ -29,6 +29,7 @@ from torch import Tensor
 
 from fomtool.errors import FomtoolError
 from fomtool.seg.vocabulary import VISUAL_PROMPT
+from fomtool.workspace import MAX_IMAGE_SIZE
 
 BUILTIN_DIR = Path(__file__).parent / "builtin"
 MAX_TOKENS = 32  # SAM3 pads every prompt to 32 text tokens
@@ -383,8 +384,9 @@ class Segmenter:
         config = load_config(path)
         size = int(image_size or 0) or int(meta.get("image_size", REAL_SAM3_IMAGE_SIZE))
         patch = int(config.vision_config.backbone_config.patch_size)
-        if size % patch or size < 2 * patch:
-            raise FomtoolError(f"segmenter image_size {size} must be a multiple of {patch}")
+        if size % patch or not 2 * patch <= size <= MAX_IMAGE_SIZE:
+            raise FomtoolError(f"segmenter image_size {size} must be a multiple of {patch} "
+                               f"from {2 * patch} to {MAX_IMAGE_SIZE}")  # fmt: skip
         # the config's image size is its ViT's input: the third generation's ViT keeps its own
         config.image_size = int(meta.get("tower", {}).get("vit_size") or size)
         tokenizer = ConceptTokenizer.from_dir(path)
@@ -702,14 +704,9 @@ def _inverse_sigmoid(x: Tensor, eps: float = 1e-3) -> Tensor:
 
 
 def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise FomtoolError(f"segmenter device {device!r}: CUDA is not available; use cpu or auto")
-    try:
-        return torch.device(device)
-    except RuntimeError:
-        raise FomtoolError(f"segmenter device {device!r}: use auto, cpu, cuda or cuda:N") from None
+    from fomtool.device import resolve_device as resolve
+
+    return resolve(device, "segmenter device")
 
 
 def _read_meta(path: Path) -> dict[str, Any]:
