@@ -10,6 +10,7 @@ import contextlib
 import copy
 import datetime as dt
 import glob
+import hashlib
 import json
 import math
 import os
@@ -172,6 +173,29 @@ def atomic_write_text(path: Path, text: str) -> Path:
 
 def atomic_write_json(path: Path, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, cached in a `<file>.sha256` sidecar keyed by size and mtime."""
+    st = path.stat()
+    key = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    sidecar = path.with_name(path.name + ".sha256")
+    try:
+        cached = json.loads(sidecar.read_text())
+        if {k: cached.get(k) for k in key} == key:
+            return str(cached["sha256"])
+    except (OSError, ValueError, KeyError):
+        pass
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    digest = h.hexdigest()
+    try:
+        atomic_write_json(sidecar, {**key, "sha256": digest})
+    except (OSError, FomtoolError):
+        pass  # a read-only install (or a link out of a workspace) re-hashes: ~0.1 s for 20 MB
+    return digest
 
 
 def read_json(path: Path, what: str = "file") -> Any:

@@ -10,8 +10,9 @@ import torch
 from fomtool.errors import FomtoolError
 from fomtool.seg.config import tiny_segmenter
 from fomtool.seg.efficientnet_lite import EfficientNetLite0, weights_path
-from fomtool.seg.sam3 import Segmenter, checkpoint_sha256, file_sha256
+from fomtool.seg.sam3 import Segmenter, checkpoint_sha256
 from fomtool.seg.tower import CnnTower, combined_sha256
+from fomtool.workspace import file_sha256
 
 
 def test_backbone_loads_offline_from_its_package_and_is_frozen():

@@ -1335,7 +1335,7 @@ def _model_lines(r: dict, cfg: dict, params: int, dest: Path) -> list[str]:
         return lines + [f"- input {r['image_size']} px; ViT {m.get('vit_dim')}-d x "
                         f"{m.get('vit_layers')} layers, {heads}."]  # fmt: skip
     from fomtool.seg.efficientnet_lite import PACKAGE, weights_path
-    from fomtool.seg.sam3 import file_sha256
+    from fomtool.workspace import file_sha256
 
     grid = r["image_size"] // 14
     backbone = (

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from fomtool.errors import FomtoolError
 from fomtool.seg.vocabulary import VISUAL_PROMPT
-from fomtool.workspace import MAX_IMAGE_SIZE
+from fomtool.workspace import MAX_IMAGE_SIZE, file_sha256
 
 BUILTIN_DIR = Path(__file__).parent / "builtin"
 MAX_TOKENS = 32  # SAM3 pads every prompt to 32 text tokens
@@ -263,31 +263,6 @@ def weight_files(path: Path) -> list[Path]:
         files = [path / n for n in names]
         return files if all(f.is_file() for f in files) else []
     return []
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 of a file, cached in a `<file>.sha256` sidecar keyed by size and mtime."""
-    st = path.stat()
-    key = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
-    sidecar = path.with_name(path.name + ".sha256")
-    try:
-        cached = json.loads(sidecar.read_text())
-        if {k: cached.get(k) for k in key} == key:
-            return str(cached["sha256"])
-    except (OSError, ValueError, KeyError):
-        pass
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    digest = h.hexdigest()
-    try:
-        from fomtool.workspace import atomic_write_json
-
-        atomic_write_json(sidecar, {**key, "sha256": digest})
-    except OSError:
-        pass  # a read-only install re-hashes; the 20 MB builtin costs ~0.1 s
-    return digest
 
 
 def checkpoint_sha256(path: Path) -> str:

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fomtool.seg.efficientnet_lite import EfficientNetLite0, weights_path
+from fomtool.workspace import file_sha256
 
 PX_PER_CELL = 16  # CNN input pixels per grid cell (the CNN's stride 16 = SAM3's stride 14)
 BACKBONES = {"efficientnet-lite0": EfficientNetLite0}
@@ -119,8 +120,6 @@ class CnnTower(nn.Module):
     def backbone_sha256(self) -> str:
         """Checksum of the pretrained weights file this backbone loads (part of the
         segmenter's identity: a memory learned over other features is refused)."""
-        from fomtool.seg.sam3 import file_sha256
-
         return file_sha256(weights_path())
 
     def spec(self) -> dict[str, Any]:
