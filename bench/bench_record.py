@@ -28,16 +28,13 @@ import numpy as np  # noqa: E402
 from bench_can import feedback_group, rate  # noqa: E402
 
 from fomtool.cameras.base import Frame  # noqa: E402
+from fomtool.data.episodes import EpisodeWriter, read_episode  # noqa: E402
+from fomtool.robots.controls import Controls  # noqa: E402
+from fomtool.robots.loop import WallClock  # noqa: E402
 from fomtool.robots.piper import protocol as P  # noqa: E402
 from fomtool.robots.piper.driver import LeaderSniffer  # noqa: E402
-from fomtool.robots.record import (  # noqa: E402
-    CanTap,
-    Controls,
-    WallClock,
-    record_demos,
-    record_episode,
-)
-from fomtool.robots.recording import EpisodeWriter, read_episode  # noqa: E402
+from fomtool.robots.record import record_demos, record_episode  # noqa: E402
+from fomtool.robots.robot import CanTap  # noqa: E402
 from fomtool.sim import arm as A  # noqa: E402
 from fomtool.sim.piper import SimPiper  # noqa: E402
 from fomtool.sim.world import generate_world, write_world  # noqa: E402

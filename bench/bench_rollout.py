@@ -57,7 +57,7 @@ def setup(root: Path, threads: int) -> tuple[Workspace, object]:
 
 
 def _topic(path: Path, topic: str) -> list[dict]:
-    from fomtool.robots.recording import read_mcap
+    from fomtool.data.episodes import read_mcap
 
     return [json.loads(m.data) for m in read_mcap(path).messages[topic]]
 
@@ -68,7 +68,8 @@ def _pct(v: list[float]) -> str:
 
 
 def bench_ticks(ws: Workspace, seg: object, seconds: float, threads: int) -> None:
-    from fomtool.rollout.runner import CHUNK_TOPIC, TIME_LIMIT_S, RolloutOptions, run_rollouts
+    from fomtool.rollout.episode import CHUNK_TOPIC
+    from fomtool.rollout.runner import TIME_LIMIT_S, RolloutOptions, run_rollouts
 
     for policy in ("dp", "act"):
         t0 = time.perf_counter()
@@ -98,7 +99,8 @@ def bench_ticks(ws: Workspace, seg: object, seconds: float, threads: int) -> Non
 
 
 def bench_paced(ws: Workspace, seg: object, seconds: float, threads: int) -> None:
-    from fomtool.rollout.runner import COMMANDS_TOPIC, RolloutOptions, run_rollouts
+    from fomtool.rollout.episode import COMMANDS_TOPIC
+    from fomtool.rollout.runner import RolloutOptions, run_rollouts
 
     for policy in ("dp", "act"):
         s, rows = run_rollouts(ws, RolloutOptions(policy, TASK, setting="similar", episodes=1,

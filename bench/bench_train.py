@@ -89,9 +89,9 @@ def bench_training(ws: Workspace, steps: int, threads: int) -> dict[str, str]:
 
 
 def bench_inference(ws: Workspace, runs: dict[str, str], repeats: int) -> None:
+    from fomtool.data.episodes import episode_paths, read_episode
     from fomtool.memory import bank
     from fomtool.policies.inference import Policy
-    from fomtool.robots.recording import episode_paths, read_episode
 
     ep = read_episode(episode_paths(ws.demos_dir(TASK))[0])
     s = ep[0]

@@ -34,9 +34,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
+from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.policies.dataset import VIEWS, CacheBuilder, CacheSpec  # noqa: E402
 from fomtool.policies.fsae import mask_box  # noqa: E402
-from fomtool.robots.recording import read_episode  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 FO_VIEWS = ("active@static", "passive@static", "active@wrist", "passive@wrist")

@@ -35,9 +35,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 from policy_open_loop import load_run  # noqa: E402
 
+from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.policies.inference import Policy  # noqa: E402
-from fomtool.robots.recording import read_episode  # noqa: E402
 from fomtool.rollout.runner import run_fos  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
 from fomtool.sim.lab import SimLab  # noqa: E402

@@ -30,10 +30,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.memory import bank  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.policies.inference import Policy  # noqa: E402
-from fomtool.robots.recording import read_episode  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 

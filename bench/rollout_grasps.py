@@ -28,7 +28,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 
-from fomtool.robots.recording import read_episode  # noqa: E402
+from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 # (closing, held) in m per task: closing sits between the open gripper (70 mm) and the

@@ -27,8 +27,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
+from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.policies.dataset import VIEWS, _resize, task_episodes  # noqa: E402
-from fomtool.robots.recording import read_episode  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))

@@ -40,9 +40,9 @@ import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from fomtool.data.episodes import STATE_TOPIC, read_mcap  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
-from fomtool.robots.recording import STATE_TOPIC, read_mcap  # noqa: E402
-from fomtool.rollout.runner import DETECTIONS_TOPIC  # noqa: E402
+from fomtool.rollout.episode import DETECTIONS_TOPIC  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
 from fomtool.sim.lab import SimLab  # noqa: E402
 from fomtool.sim.tasks import get_task  # noqa: E402

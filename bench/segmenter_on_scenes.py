@@ -72,7 +72,7 @@ def main() -> int:
     task = get_task(args.task)
     active, passive = args.active, args.passive
     if active is None or passive is None:
-        from fomtool.robots.recording import read_episode
+        from fomtool.data.episodes import read_episode
 
         meta = read_episode(sorted(ws.demos_dir(args.task).glob("episode_*.mcap"))[0]).meta
         active, passive = active or meta["active"], passive or meta["passive"]

@@ -856,7 +856,7 @@ def locate_cmd(
 
 
 # ---------------------------------------------------------------------------------------------
-# record-demo | demos info | demos validate (fomtool/robots/record.py, recording.py)
+# record-demo | demos info | demos validate (fomtool/robots/record.py, fomtool/data/episodes/)
 
 
 @command(app, "record-demo")
@@ -896,7 +896,8 @@ def record_demo_cmd(
     Enter ends an episode, r re-records it, q stops; Ctrl-C (SIGINT) or SIGTERM ends the
     episode cleanly and stops with exit status 130 or 143.
     """
-    from fomtool.robots.record import exit_status, record_demos
+    from fomtool.robots.controls import exit_status
+    from fomtool.robots.record import record_demos
 
     ws = Workspace.open(workspace)
     summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
@@ -925,7 +926,7 @@ def demos_info_cmd(
     quiet: QuietOpt = False,
 ) -> None:
     """Episodes, ticks, durations, success flags and topic counts of recorded demonstrations."""
-    from fomtool.robots.recording import demo_folders, demos_report
+    from fomtool.data.episodes import demo_folders, demos_report
 
     ws = Workspace.open(workspace)
     summary, rows = demos_report(demo_folders(ws.root / "demos", target))
@@ -950,7 +951,7 @@ def demos_validate_cmd(
     topic. The problems are listed under the table, one per line.
 
     Exit status 1 when an episode has a problem (an interrupted recording is incomplete)."""
-    from fomtool.robots.recording import demo_folders, demos_report
+    from fomtool.data.episodes import demo_folders, demos_report
 
     ws = Workspace.open(workspace)
     summary, rows = demos_report(demo_folders(ws.root / "demos", target), validate=True,
@@ -1148,7 +1149,8 @@ def _rollout(
         return
     if not policy or not task:
         raise FomtoolError("give --policy and --task (or `fomtool rollout report`)")
-    from fomtool.rollout.runner import RolloutOptions, exit_status, run_rollouts
+    from fomtool.robots.controls import exit_status
+    from fomtool.rollout.runner import RolloutOptions, run_rollouts
 
     ws = Workspace.open(workspace)
     opts = RolloutOptions(policy=policy, task=task, run=run,

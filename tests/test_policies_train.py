@@ -69,9 +69,9 @@ def run_cli(cli, ws, policy, run, *extra):
 
 
 def test_oracle_masks_are_recorded_and_old_recordings_still_read(ws, tmp_path):
+    from fomtool.data import episodes as R
     from fomtool.data.images import encode_image
     from fomtool.errors import FomtoolError
-    from fomtool.robots import recording as R
 
     ep = R.read_episode(R.episode_paths(Workspace.open(ws).demos_dir(TASK))[0])
     assert ep.has_masks and ACTIVE in ep.masks("static", 0)
@@ -193,9 +193,9 @@ def test_baselines_train(ws, seg, policy):
 
 
 def test_policy_api_steps_dp_and_act(ws, seg):
+    from fomtool.data.episodes import episode_paths, read_episode
     from fomtool.memory import bank
     from fomtool.policies.inference import Policy
-    from fomtool.robots.recording import episode_paths, read_episode
 
     w = Workspace.open(ws)
     ep = read_episode(episode_paths(w.demos_dir(TASK))[0])
@@ -264,11 +264,11 @@ def test_a_demonstration_cut_short_is_left_out_of_a_new_run(ws, seg, tmp_path, c
     shutil.copytree(ws, other, ignore=shutil.ignore_patterns("policies"))
     demos = other / "demos" / TASK
     _rewrite_end(demos / "episode_000001.mcap", end_reason="signal SIGTERM")
-    from fomtool.robots.recording import read_episode
+    from fomtool.data.episodes import read_episode
 
     ep = read_episode(demos / "episode_000001.mcap")
     assert ep.complete and ep.meta["end_reason"] == "signal SIGTERM"  # still a readable file
-    from fomtool.robots.recording import read_episode_meta
+    from fomtool.data.episodes import read_episode_meta
 
     assert read_episode_meta(demos / "episode_000001.mcap")["end_reason"] == "signal SIGTERM"
     cut = tmp_path / "cut.mcap"  # no intact summary: nothing to read without the messages

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fomtool.robots import recording as R
+from fomtool.data import episodes as R
 from fomtool.robots.piper import protocol as P
 from fomtool.workspace import Workspace
 
@@ -275,8 +275,11 @@ def test_wall_clock_loop_against_the_live_arm(tmp_path):
     import mujoco
 
     from fomtool.cameras.base import Frame
+    from fomtool.robots.controls import Controls
+    from fomtool.robots.loop import WallClock
     from fomtool.robots.piper.driver import LeaderSniffer
-    from fomtool.robots.record import CanTap, Controls, WallClock, record_episode
+    from fomtool.robots.record import record_episode
+    from fomtool.robots.robot import CanTap
     from fomtool.sim import arm as A
     from fomtool.sim.piper import SimPiper
 

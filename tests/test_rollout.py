@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
 
+from fomtool.data import episodes as R
 from fomtool.data.images import read_image
 from fomtool.errors import FomtoolError
 from fomtool.policies.inference import DetectionHold
 from fomtool.policies.train import TrainOptions, train
-from fomtool.robots import recording as R
-from fomtool.rollout.interpolate import COMMANDS_PER_TICK, interpolate
-from fomtool.rollout.runner import CHUNK_TOPIC, COMMANDS_TOPIC, DETECTIONS_TOPIC
+from fomtool.robots.interpolate import COMMANDS_PER_TICK, interpolate
+from fomtool.rollout.episode import CHUNK_TOPIC, COMMANDS_TOPIC, DETECTIONS_TOPIC
 from fomtool.workspace import Workspace
 
 MATE = "red_can_2"  # red_can_1's SimilarFO in the world of seed 0

@@ -36,10 +36,10 @@ from safetensors.torch import save as st_save
 from scipy.spatial.transform import Rotation
 from torch import Tensor
 
+from fomtool.data.episodes import Episode, episode_paths, read_episode, validate_episode
 from fomtool.errors import FomtoolError
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.progress import bar
-from fomtool.robots.recording import Episode, episode_paths, read_episode, validate_episode
 from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json, check_links
 
 VIEWS = ("static", "wrist")

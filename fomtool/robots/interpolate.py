@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from fomtool.data.episodes import RATE_HZ
 from fomtool.errors import FomtoolError
 
-TICK_HZ = 10.0
 COMMAND_HZ = 50.0
-COMMANDS_PER_TICK = round(COMMAND_HZ / TICK_HZ)  # 5
+COMMANDS_PER_TICK = round(COMMAND_HZ / RATE_HZ)  # 5
 COMMAND_PERIOD_S = 1.0 / COMMAND_HZ
 
 

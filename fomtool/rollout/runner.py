@@ -32,46 +32,38 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import threading
 import time
 import types
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from fomtool import __version__
-from fomtool.data.images import encode_image, write_image
-from fomtool.device import resolve_device
-from fomtool.errors import FomtoolError
-from fomtool.progress import bar, stderr
-from fomtool.robots.piper.driver import PiperDriver, PiperState
-from fomtool.robots.record import (
-    JPEG_QUALITY,
-    OVERRUN_S,
-    SIGNAL_EXIT_CODES,
-    CanTap,
-    Controls,
-    WallClock,
-    _state_json,
-    open_robot_cameras,
-)
-from fomtool.robots.recording import (
-    ACTION_TOPIC,
-    FLUSH_EVERY_S,
+from fomtool.data.episodes import (
     RATE_HZ,
-    STATE_TOPIC,
-    TICK_TOPIC,
     EpisodeWriter,
     episode_paths,
-    ns,
     read_episode,
     read_episode_meta,
 )
-from fomtool.rollout.interpolate import COMMAND_HZ, COMMAND_PERIOD_S, COMMANDS_PER_TICK, interpolate
+from fomtool.data.images import write_image
+from fomtool.device import resolve_device
+from fomtool.errors import FomtoolError
+from fomtool.progress import bar
+from fomtool.robots.controls import Controls
+from fomtool.robots.interpolate import COMMAND_HZ
+from fomtool.robots.loop import PERIOD_S
+from fomtool.robots.open import open_robot
+from fomtool.robots.robot import ROBOTS, Robot
+from fomtool.rollout.episode import (
+    EXTRA_SCHEMAS,
+    EpisodeResult,
+    OperatorScene,
+    SimScene,
+    run_episode,
+)
 from fomtool.workspace import (
     Workspace,
     atomic_write_json,
@@ -81,73 +73,11 @@ from fomtool.workspace import (
     remove_path,
 )
 
-PERIOD_S = 1.0 / RATE_HZ
-ROBOTS = ("sim", "piper")
 MASKS = ("segmenter", "oracle")
 # Time limits per task (simulated s): about twice a scripted demonstration at the driver's
 # capped speed; a policy that has not finished by then has failed.
 TIME_LIMIT_S = {"Collect_Can": 40.0, "Push_Box": 40.0, "Lid_Cup": 45.0}
 HOLD_TICKS = 3
-SPEED_PERCENT = 100  # as the demonstrations' leader; the driver's step cap limits the speed
-# Simulated time stands still while the policy thinks, so host-time feedback age says
-# nothing about the simulated arm: its watchdog only catches a simulation that stopped.
-SIM_WATCHDOG_S = 60.0
-SUCCESS_HOLD_S = 0.5  # the task's check holds this long: the episode is over
-HOME_TOLERANCE_RAD = 0.01
-HOME_TIMEOUT_S = 20.0
-STOP_SETTLE_S = 0.5  # simulation: how long the stopped arm is watched (its speed is reported)
-
-CHUNK_TOPIC = "/policy/chunk"
-DETECTIONS_TOPIC = "/fo/detections/{}"
-COMMANDS_TOPIC = "/robot/commands"
-_VEC = {"type": "array", "items": {"type": "number"}}
-_DETECTION = {
-    "type": "object",
-    "properties": {
-        "fo": {"type": "string"},
-        "role": {"type": "string", "description": "active (the target) or passive"},
-        "box_xyxy": {"type": ["array", "null"], "items": {"type": "number"},
-                     "description": "normalised to the frame, [0, 1]"},
-        "score": {"type": ["number", "null"]},
-        "state": {"type": "string", "description": "fresh, held (last detection kept), lost, "
-                  "oracle (the simulator's mask), text (dp-s2: one of the "
-                  "detections of the FO's category phrase)"},
-        "age": {"type": "integer", "description": "ticks since last found (-1 lost)"},
-        "outline": {"type": "array", "items": _VEC, "description": "mask contour, normalised"},
-    },
-}  # fmt: skip
-EXTRA_SCHEMAS: dict[str, dict[str, Any]] = {
-    CHUNK_TOPIC: {
-        "title": "fomtool.PolicyChunk",
-        "description": "The chunk the policy predicted at this tick (leader joint targets in "
-                       "rad and gripper in m per step): DP its 16 executed steps when it "
-                       "replanned, ACT its whole chunk every tick.",
-        "type": "object",
-        "properties": {"tick": {"type": "integer"}, "replanned": {"type": "boolean"},
-                       "actions": {"type": "array", "items": _VEC},
-                       "timing_ms": {"type": "object"}},
-        "required": ["tick", "replanned", "actions"],
-    },
-    COMMANDS_TOPIC: {
-        "title": "fomtool.RobotCommands",
-        "description": "The five 50 Hz commands of one tick: interpolated targets and what the "
-                       "driver sent after its caps, with their scheduled and actual times.",
-        "type": "object",
-        "properties": {"tick": {"type": "integer"},
-                       "commands": {"type": "array", "items": {"type": "object"}}},
-        "required": ["tick", "commands"],
-    },
-}  # fmt: skip
-for _cam in ("static", "wrist"):
-    EXTRA_SCHEMAS[DETECTIONS_TOPIC.format(_cam)] = {
-        "title": "fomtool.FODetections",
-        "description": "What the policy saw of each FO in one camera at one tick.",
-        "type": "object",
-        "properties": {"tick": {"type": "integer"}, "camera": {"type": "string"},
-                       "fos": {"type": "array", "items": _DETECTION}},
-        "required": ["tick", "camera", "fos"],
-    }  # fmt: skip
-
 
 @dataclass
 class RolloutOptions:
@@ -167,269 +97,6 @@ class RolloutOptions:
     paced: bool = False  # simulation: hold the loop to the wall clock
     device: str = "cpu"
     threads: int = 0
-
-
-# ---------------------------------------------------------------------------------------------
-# The arms: simulated and real, one interface for the loop
-
-
-class SimArm:
-    """The simulated lab with `PiperDriver` on the simulated PiPER's virtual CAN bus."""
-
-    robot = "sim"
-
-    def __init__(self, ws: Workspace, paced: bool = False):
-        from fomtool.sim.lab import SimLab
-
-        self.lab = SimLab.open(ws)
-        self.cameras = dict(self.lab.cameras)
-        self.tap = CanTap()
-        self.paced = paced
-        self.wall = WallClock()
-        self.t0 = 0.0
-        # the bus opens before the simulation sends anything, so every frame sent reaches it
-        self._bus = can.Bus(interface="virtual", channel=self.lab.channel)
-        self._sent0 = self.lab.piper.frames_sent
-        self._received = 0
-        self.driver = PiperDriver(self._bus, "virtual", watchdog_s=SIM_WATCHDOG_S)
-        self.driver.add_listener(self._count)
-        self.driver.add_listener(self.tap)
-        self._objmaps: dict[str, np.ndarray] = {}
-        self.segmented = False  # render the object maps too (--masks oracle)
-        self._connected = False
-        self.task: Any = None
-        self.scene: Any = None
-        self.scenario: Any = None
-
-    def _count(self, msg: can.Message, host: float, sent: bool) -> None:
-        if not sent:
-            self._received += 1
-
-    def _caught_up(self) -> bool:
-        return self._received >= self.lab.piper.frames_sent - self._sent0
-
-    def _sync(self, timeout_s: float = 10.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not self._caught_up():
-            if time.monotonic() > deadline:
-                raise FomtoolError(
-                    "the CAN receiver did not keep up with the simulated arm within "
-                    f"{timeout_s:g} s: the machine is overloaded"
-                )
-            time.sleep(0.0002)
-
-    @contextlib.contextmanager
-    def _pumping(self) -> Any:
-        """Simulated time runs on its own (small steps) while the driver's handshakes wait
-        for the arm's answers on the wall clock."""
-        stop = threading.Event()
-
-        def pump() -> None:
-            while not stop.is_set():
-                self.lab.advance_to(self.lab.now() + self.lab.piper.period)
-                time.sleep(0.0005)
-
-        th = threading.Thread(target=pump, name="sim-pump", daemon=True)
-        th.start()
-        try:
-            yield
-        finally:
-            stop.set()
-            th.join()
-
-    def begin(self, task: Any, scenario: Any) -> dict[str, Any]:
-        from fomtool.rollout.scenario import place
-        from fomtool.sim.tasks import TaskScene
-
-        lab = self.lab
-        lab.piper.hooks.clear()
-        place(scenario, lab.arm)
-        lab.piper.reset()  # sim time 0, a fresh follower (powered, as in record-demo)
-        lab.task, self.task, self.scenario = task, task, scenario
-        lab.scene = self.scene = TaskScene(lab.arm, lab.spec, scenario.target, scenario.passive)
-        self.tap.drain()
-        lab.piper.prime()
-        with self._pumping():
-            if not self._connected:
-                self.driver.connect(timeout=5.0)
-                self._connected = True
-            self.driver.set_mode_can_joint(SPEED_PERCENT, timeout=5.0)
-        self._sync()
-        self.t0 = lab.now()  # the handshake took a few simulated periods at rest
-        self.wall.start()
-        return {"world_seed": lab.spec.seed, "scenario": scenario.to_json(),
-                "placements": {k: [round(v, 4) for v in p]
-                               for k, p in scenario.placements.items()},
-                "confusers": list(scenario.confusers),
-                "task_description": task.description}  # fmt: skip
-
-    def now(self) -> float:
-        """Seconds of this episode: simulated (also when paced: the wall clock only waits)."""
-        return self.lab.now() - self.t0
-
-    def wall_now(self) -> float:
-        return self.wall.now()
-
-    def wait_until(self, t: float, wall: float | None = None) -> None:
-        """Simulate up to episode time t; paced, first wait for wall-clock second `wall`
-        (default t) of the episode. The simulation stands still in between: paced runs
-        measure whether the loop keeps its wall-clock slots, not a world moving meanwhile."""
-        if self.paced:
-            self.wall.wait_until(t if wall is None else wall)
-        self.lab.advance_to(self.t0 + t)
-        self._sync()
-
-    def log_ns(self, t: float) -> int:
-        return ns(self.t0 + t)
-
-    def observe(self) -> PiperState:
-        return self.driver.check_watchdog()
-
-    def grab(self, name: str) -> np.ndarray:
-        if not self.segmented:
-            return self.cameras[name].read().image
-        frame, self._objmaps[name] = self.cameras[name].read_segmented()
-        return frame.image
-
-    def truth(self, name: str, keys: tuple[str, str], objects: tuple[str, str]
-              ) -> dict[str, np.ndarray]:  # fmt: skip
-        """The simulator's masks of `objects` in the last frame of `name`, under `keys`."""
-        ids = self.cameras[name].renderer.ids
-        objmap = self._objmaps[name]
-        out = {}
-        for key, obj in zip(keys, objects, strict=True):
-            m = objmap == ids.index(obj) if obj in ids else None
-            if m is not None and m.any():
-                out[key] = m
-        return out
-
-    def command(self, c: np.ndarray) -> tuple[np.ndarray, float]:
-        return self.driver.send_joint_targets(c[:6]), self.driver.send_gripper(float(c[6]))
-
-    def outcome(self, timed_out: bool) -> dict[str, Any]:
-        from fomtool.rollout.scenario import outcome
-
-        return outcome(self.task, self.scene, self.scenario, timed_out)
-
-    def stop(self) -> dict[str, Any]:
-        """Hold the arm where it is; report how fast it still moves after STOP_SETTLE_S."""
-        q = np.asarray(self.observe().joints_rad)
-        self.driver.send_joint_targets(q)
-        t = self.now()
-        self.wait_until(t + STOP_SETTLE_S)
-        speeds = self.lab.piper.plant.joint_velocities()
-        return {"stopped": True, "held_at_rad": np.round(q, 5).tolist(),
-                "max_joint_speed_rad_s": round(float(np.abs(speeds).max()), 5),
-                "after_s": STOP_SETTLE_S}  # fmt: skip
-
-    def home(self, q0: np.ndarray, g0: float) -> dict[str, Any]:
-        return _home(self, q0, g0)
-
-    def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self.driver.close()
-        self._bus.shutdown()
-        self.lab.close()
-
-
-class PiperArm:
-    """The real PiPER on socketcan (`robot.can_channel`) and the `[cameras]` settings, driven
-    by `PiperDriver` and paced by the wall clock."""
-
-    robot = "piper"
-
-    def __init__(self, ws: Workspace, keys: bool | None = None):
-        from fomtool.robots.piper.driver import open_bus
-
-        self.cameras: dict[str, Any] = {}
-        self.tap = CanTap()
-        self.wall = WallClock()
-        self.paced = True
-        self.keys = os.isatty(0) if keys is None else keys
-        self._bus = None
-        self.driver: PiperDriver | None = None
-        try:
-            open_robot_cameras(ws, self.cameras)
-            self._bus = open_bus(ws.settings["robot"]["can_channel"], "socketcan")
-            self.driver = PiperDriver(self._bus, "socketcan")
-            self.driver.add_listener(self.tap)
-            self.driver.connect(timeout=2.0)
-            self.driver.enable()
-            self.driver.set_mode_can_joint(SPEED_PERCENT)
-        except BaseException:
-            self.close()
-            raise
-
-    def begin(self, task: Any, scenario: Any) -> dict[str, Any]:
-        if self.keys:  # the operator sets the scene (the real desk has no placements to apply)
-            stderr.print(f"set up the scene for {task.name} with {scenario['target']} and "
-                         f"{scenario['passive']}, then press Enter")  # fmt: skip
-            input()
-        self.tap.drain()
-        self.wall.start()
-        return {"can_channel": self.driver.channel, "scenario": scenario}
-
-    def now(self) -> float:
-        return self.wall.now()
-
-    wall_now = now
-
-    def wait_until(self, t: float, wall: float | None = None) -> None:
-        self.wall.wait_until(t if wall is None else wall)
-
-    def log_ns(self, t: float) -> int:
-        return self.wall.log_ns(t)
-
-    def observe(self) -> PiperState:
-        return self.driver.check_watchdog()
-
-    def grab(self, name: str) -> np.ndarray:
-        return self.cameras[name].latest().image
-
-    def command(self, c: np.ndarray) -> tuple[np.ndarray, float]:
-        return self.driver.send_joint_targets(c[:6]), self.driver.send_gripper(float(c[6]))
-
-    def outcome(self, timed_out: bool) -> dict[str, Any]:
-        """The operator's verdict in a terminal; unknown (None) without one."""
-        if timed_out:
-            return {"success": False, "reason": "timeout"}
-        if not self.keys:
-            return {"success": None, "reason": "not judged (no terminal)"}
-        stderr.print("did the arm succeed? [y/n]")
-        ok = input().strip().lower().startswith("y")
-        return {"success": ok, "reason": "success" if ok else "operator: failed"}
-
-    def stop(self) -> dict[str, Any]:
-        q = np.asarray(self.observe().joints_rad)
-        self.driver.send_joint_targets(q)
-        return {"stopped": True, "held_at_rad": np.round(q, 5).tolist()}
-
-    def home(self, q0: np.ndarray, g0: float) -> dict[str, Any]:
-        return _home(self, q0, g0)
-
-    def close(self) -> None:
-        if self.driver is not None:
-            self.driver.close()
-        if self._bus is not None:
-            self._bus.shutdown()
-        for cam in self.cameras.values():
-            cam.close()
-
-
-def _home(arm: Any, q0: np.ndarray, g0: float) -> dict[str, Any]:
-    """Stream the initial pose at 50 Hz (the driver caps each step) until the arm is there."""
-    t = start = arm.now()
-    target = np.array([*q0, g0])
-    while True:
-        state = arm.observe()
-        err = float(np.abs(np.asarray(state.joints_rad) - q0).max())
-        if err < HOME_TOLERANCE_RAD:
-            return {"homed": True, "home_s": round(t - start, 3)}
-        if t - start > HOME_TIMEOUT_S:
-            return {"homed": False, "home_s": round(t - start, 3), "home_error_rad": round(err, 4)}
-        arm.command(target)
-        t += COMMAND_PERIOD_S
-        arm.wait_until(t)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -490,165 +157,6 @@ def _fo_handle(ws: Workspace, fo: str, world: Any) -> Any:
 
 def output_dir(ws: Workspace, task: str, policy: str, masks: str, setting: str) -> Path:
     return ws.rollout_dir(task, f"{policy}-oracle" if masks == "oracle" else policy, setting)
-
-
-# ---------------------------------------------------------------------------------------------
-# One episode
-
-
-@dataclass
-class EpisodeResult:
-    ticks: int = 0
-    overruns: int = 0
-    skipped: int = 0  # paced: ticks skipped after the loop fell a period behind
-    span_ticks: int = 0  # the last tick's index + 1: the episode's length in ticks
-    can_frames: int = 0
-    end_reason: str = ""
-    stop: bool = False
-    command_lags: list[float] = field(default_factory=list)  # wall s (paced / real arm)
-    timing: dict[str, list[float]] = field(default_factory=dict)  # per tick, s
-    end: dict[str, Any] = field(default_factory=dict)
-
-
-def _action_json(tick: int, a: np.ndarray) -> dict[str, Any]:
-    return {"tick": tick, "joints_rad": [round(float(v), 6) for v in a[:6]],
-            "gripper_m": round(float(a[6]), 6), "speed_percent": SPEED_PERCENT,
-            "age_s": 0.0}  # fmt: skip
-
-
-def _detections_json(policy: Any, tick: int, camera: str,
-                     labels: dict[str, tuple[str, str]]) -> dict[str, Any]:  # fmt: skip
-    fos = []
-    hold = policy.hold
-    for key, (role, fo) in labels.items():
-        if hold is None:
-            continue
-        seen = hold.prompted.get((camera, key)) or [hold.seen.get((camera, key))]
-        fos += [{"fo": fo, "role": role, "box_xyxy": d.box_xyxy, "score": d.score,
-                 "state": d.state, "age": d.age, "outline": d.outline}
-                for d in seen if d is not None]  # fmt: skip
-    return {"tick": tick, "camera": camera, "fos": fos}
-
-
-def run_episode(
-    arm: Any,
-    policy: Any,
-    writer: EpisodeWriter,
-    time_limit_s: float,
-    controls: Controls,
-    oracle: tuple[str, str] | None = None,
-    labels: dict[str, tuple[str, str]] | None = None,
-    on_tick: Callable[[int], None] | None = None,
-) -> EpisodeResult:
-    """The 10 Hz loop of one episode (the arm already set up by `arm.begin`). `oracle`:
-    (target, passive) whose simulator masks feed FSAE; `labels`: the policy's FO keys ->
-    (role, FO id) for the detection topics. Returns how it ended; the caller finishes the
-    recording."""
-    out = EpisodeResult()
-    labels = labels or {}
-    keys = tuple(policy.fo_ids)
-    max_ticks = max(1, round(time_limit_s * RATE_HZ))
-    state = arm.observe()
-    q0 = np.asarray(state.joints_rad, dtype=np.float64)
-    g0 = float(state.gripper_m)
-    prev = np.array([*q0, g0])
-    wall0 = time.monotonic()
-    flushed, since_ok, timed_out = 0, None, False
-    flush_ticks = max(1, round(FLUSH_EVERY_S * RATE_HZ))
-    k = 0
-    while True:
-        if k >= max_ticks:
-            out.end_reason, timed_out = "time_limit", True
-            break
-        scheduled = k * PERIOD_S
-        arm.wait_until(scheduled)
-        lag = (arm.wall_now() if arm.paced else arm.now()) - scheduled
-        if arm.paced and lag >= PERIOD_S:  # fell behind: skip the ticks missed, as record-demo
-            skip = int(lag // PERIOD_S)
-            out.skipped += skip
-            k += skip
-            continue
-        overrun = arm.paced and lag > OVERRUN_S
-        out.overruns += int(overrun)
-        state = arm.observe()
-        if state.end_pose is None or state.gripper_m is None:
-            raise FomtoolError("the arm reports no flange pose or gripper opening")
-        images = {name: arm.grab(name) for name in arm.cameras}
-        truth = None
-        if oracle is not None:
-            truth = {name: arm.truth(name, keys, oracle) for name in arm.cameras}
-        t0 = time.perf_counter()
-        action = policy.step(images, state.end_pose.as_tuple(), state.gripper_m, truth)
-        step_s = time.perf_counter() - t0
-        for key in ("segment", "fsae", "policy"):
-            out.timing.setdefault(key, []).append(policy.timings.get(f"{key}_s", 0.0))
-        out.timing.setdefault("step", []).append(step_s)
-        commands = []
-        # paced: the five commands' wall-clock slots start when the action is ready (a late
-        # tick shifts them rather than bursting them out), so their lateness is the 50 Hz
-        # stream's own jitter; on the timeline they stay 20 ms apart from the tick
-        start = max(scheduled, arm.wall_now()) if arm.paced else scheduled
-        for j, c in enumerate(interpolate(prev, action, COMMANDS_PER_TICK)):
-            t_cmd = scheduled + j * COMMAND_PERIOD_S
-            slot = start + j * COMMAND_PERIOD_S
-            arm.wait_until(t_cmd, slot)
-            c_lag = arm.wall_now() - slot if arm.paced else 0.0
-            q_sent, g_sent = arm.command(c)
-            if arm.paced:
-                out.command_lags.append(c_lag)
-            commands.append({"t_s": round(t_cmd, 4), "slot_s": round(slot, 6),
-                             "lag_s": round(c_lag, 6),
-                             "target": np.round(c, 6).tolist(),
-                             "sent_joints_rad": np.round(q_sent, 6).tolist(),
-                             "sent_gripper_m": round(float(g_sent), 6)})  # fmt: skip
-        prev = action
-        # -- record the tick ---------------------------------------------------------------
-        t_log = arm.log_ns(scheduled)
-        for msg, _host in arm.tap.drain():
-            writer.can(msg.arbitration_id, msg.data, msg.timestamp, t_log, ns(msg.timestamp))
-            out.can_frames += 1
-        writer.json(STATE_TOPIC, k, _state_json(k, state, state.bus_time["joints"]), t_log,
-                    ns(state.bus_time["joints"]))  # fmt: skip
-        writer.json(ACTION_TOPIC, k, _action_json(k, action), t_log, t_log)
-        for name, img in images.items():
-            writer.image(name, k, encode_image(img, ".jpg", JPEG_QUALITY), t_log, t_log)
-            writer.json(DETECTIONS_TOPIC.format(name), k,
-                        _detections_json(policy, k, name, labels), t_log, t_log)  # fmt: skip
-        chunk = policy.last_chunk if policy.replanned else None
-        timing_ms = {key: round(v[-1] * 1000, 2) for key, v in out.timing.items()}
-        writer.json(CHUNK_TOPIC, k, {"tick": k, "replanned": policy.replanned,
-                                     "actions": [] if chunk is None else
-                                     np.round(chunk, 5).tolist(), "timing_ms": timing_ms},
-                    t_log, t_log)  # fmt: skip
-        writer.json(COMMANDS_TOPIC, k, {"tick": k, "commands": commands}, t_log, t_log)
-        writer.json(TICK_TOPIC, k, {"index": k, "scheduled_s": round(scheduled, 9),
-                                    "actual_s": round(scheduled + lag, 9), "lag_s": round(lag, 6),
-                                    "overrun": bool(overrun),
-                                    "wall_s": round(time.monotonic() - wall0, 4)},
-                    t_log, t_log)  # fmt: skip
-        out.ticks += 1
-        out.span_ticks = k + 1
-        if out.ticks - flushed >= flush_ticks:  # a chunk per second: what a crash can lose
-            writer.flush()
-            flushed = out.ticks
-        if on_tick is not None:
-            on_tick(k)
-        if controls.signal:
-            out.end_reason, out.stop = f"signal {controls.signal}", True
-            break
-        if arm.robot == "sim":
-            ok = arm.outcome(False)["success"]
-            since_ok = (since_ok if since_ok is not None else arm.now()) if ok else None
-            if since_ok is not None and arm.now() - since_ok >= SUCCESS_HOLD_S - 1e-9:
-                out.end_reason = "success"
-                break
-        k += 1
-    if out.stop:
-        out.end = {"outcome": {"success": False, "reason": out.end_reason}, **arm.stop()}
-        return out
-    result = arm.outcome(timed_out)
-    out.end = {"outcome": result, **arm.home(q0, g0)}
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -769,21 +277,23 @@ def run_rollouts(
     summary = _start_summary(folder, opts, run_dir, (demo_fo, target, passive),
                              p["time_limit_s"], opts.masks if p["vision"] == "fsae" else None)
     done = {e["index"] for e in summary["episodes"]}
-    arm = arm or (SimArm(ws, opts.paced) if opts.robot == "sim" else PiperArm(ws, keys))
-    arm.segmented = oracle
+    arm = arm or open_robot(ws, opts.robot, drive=True, paced=opts.paced, segmented=oracle)
     wall0 = time.monotonic()
     rows: list[dict[str, Any]] = []
     lags: list[float] = []
     timing: dict[str, list[float]] = {}
     try:
+        arm.connect()
         with Controls(keys=False) as controls, bar(f"rollout {opts.policy} {opts.setting}",
                                              total=opts.episodes) as b:  # fmt: skip
             b.advance(len(done))
             for i in range(opts.episodes):
                 if i in done:
                     continue
-                scenario = scenarios[i] if scenarios else {"target": target, "passive": passive}
-                res, row = _one_episode(arm, policy, task, scenario, folder, i, opts, summary,
+                scene = (SimScene(arm, task, scenarios[i]) if arm.simulated else
+                         OperatorScene(task, target, passive, os.isatty(0) if keys is None
+                                       else keys))  # fmt: skip
+                res, row = _one_episode(arm, policy, scene, folder, i, opts, summary,
                                         (p["time_limit_s"], controls, oracle, labels))
                 lags += res.command_lags
                 for key, v in res.timing.items():
@@ -800,7 +310,7 @@ def run_rollouts(
                             read_episode(folder / row["file"]).strip())  # fmt: skip
                 b.advance(1, ok=f"{summary['successes']}/{summary['n']}")
     finally:
-        arm.close()
+        arm.disconnect()
     summary["wall_s"] = round(time.monotonic() - wall0, 2)
     summary["complete"] = summary["n"] >= opts.episodes and not summary.get("stopped_by")
     summary["timing_ms"] = {k: round(float(np.mean(v)) * 1000, 2) for k, v in timing.items() if v}
@@ -880,20 +390,21 @@ def _totals(summary: dict[str, Any]) -> None:
     summary["skipped_ticks"] = sum(e.get("skipped_ticks", 0) for e in eps)
 
 
-def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, index: int,
+def _one_episode(arm: Robot, policy: Any, scene: Any, folder: Path, index: int,
                  opts: RolloutOptions, summary: dict[str, Any], how: tuple
                  ) -> tuple[EpisodeResult, dict[str, Any]]:  # fmt: skip
     limit, controls, oracle, labels = how
-    extra = arm.begin(task, scenario)
+    scene_meta = scene.set()
+    extra = {**arm.begin(), **scene_meta}
     policy.reset()
     target, passive = summary["target"], summary["passive"]
     meta = {
         "task": opts.task, "active": target, "passive": passive, "setting": opts.setting,
         "demo_fo": summary["demo_fo"], "policy": opts.policy, "run": summary["run"],
-        "masks": summary["masks"], "robot": arm.robot, "camera_names": list(arm.cameras),
+        "masks": summary["masks"], "robot": arm.name, "camera_names": list(arm.cameras),
         "cameras": {n: c.info for n, c in arm.cameras.items()}, "rate_hz": RATE_HZ,
         "command_hz": COMMAND_HZ, "seed": opts.seed, "episode": index,
-        "time_limit_s": limit, "hold_ticks": opts.hold_ticks, "paced": arm.paced,
+        "time_limit_s": limit, "hold_ticks": opts.hold_ticks, "paced": arm.clock.paced,
         "fomtool_version": __version__, "started": now_iso(), "kind": "rollout", **extra,
     }  # fmt: skip
     path = folder / f"episode_{index:06d}.mcap"
@@ -903,13 +414,13 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
     detections = {}
     with bar(f"{opts.task} episode {index}", total=round(limit * RATE_HZ)) as b:
         try:
-            res = run_episode(arm, policy, writer, limit, controls,
+            res = run_episode(arm, policy, writer, limit, controls, scene,
                               (target, passive) if oracle else None, labels,
                               on_tick=lambda k: b.advance())  # fmt: skip
         except BaseException as e:
             if isinstance(e, KeyboardInterrupt):  # a second Ctrl-C: stop the arm, keep the file
                 with contextlib.suppress(Exception):
-                    arm.driver.quick_stop()
+                    arm.quick_stop()
             reason = "interrupted" if isinstance(e, KeyboardInterrupt) else f"error: {e}"
             with contextlib.suppress(Exception):
                 writer.finish({"complete": False, "end_reason": reason, "finished": now_iso()})
@@ -928,9 +439,3 @@ def _one_episode(arm: Any, policy: Any, task: Any, scenario: Any, folder: Path, 
     }  # fmt: skip
     final = writer.finish(end)
     return res, episode_row(index, final.name, end)
-
-
-def exit_status(summary: dict[str, Any]) -> int:
-    """130 / 143 when SIGINT / SIGTERM ended the run (after the episode's clean finish)."""
-    stopped = str(summary.get("stopped_by") or "")
-    return SIGNAL_EXIT_CODES.get(stopped.removeprefix("signal "), 0)

@@ -1,24 +1,11 @@
-"""Demonstration recordings: one MCAP file per episode, written crash-safe, read back as
-aligned 10 Hz samples.
+"""Reading episodes (`format.py`): `read_episode` gives an `Episode` of aligned 10 Hz samples
+(a file cut off by a crash up to its last complete chunk, a damaged one around its damage);
+`read_mcap` everything readable in any MCAP file; `episode_paths` a folder's episode files.
 
-Layout of `demos/<task>/episode_NNNNNN.mcap` (docs/demonstrations.md):
-
-| topic | encoding | one message per | content |
-|---|---|---|---|
-| /cam/static, /cam/wrist | protobuf foxglove.CompressedImage | tick | JPEG, frame_id = camera |
-| /robot/state | JSON (jsonschema) | tick | follower joints (rad), gripper (m), end pose (m, rad) |
-| /robot/action | JSON (jsonschema) | tick | leader joint targets (rad), gripper (m) |
-| /can/raw | JSON (jsonschema) | CAN frame | id, data (hex), bus timestamp |
-| /tick | JSON (jsonschema) | tick | index, scheduled and actual time, overrun flag |
-| /sim/masks/<camera> | JSON (jsonschema) | tick | simulation only: instance masks (PNG labels) |
-
-Every per-tick message carries the tick index as its MCAP `sequence`, which is how the reader
-aligns them. `log_time` is the host receive time on the recording's timeline (simulated time
-from 0 in simulation, Unix time on the real robot), `publish_time` the source's own stamp.
-Metadata `episode` (task, FO ids, setting, robot, cameras, seed, version...) is written first;
-`episode_end` (complete, reason, ticks, success...) only by a clean finish, together with the
-MCAP summary. The file is `*.mcap.partial` until then: a killed recording leaves the partial
-file, whose completed chunks (flushed every second) the reader still reads.
+    from fomtool.data.episodes import read_episode, iter_samples
+    ep = read_episode("demos/Collect_Can/episode_000000.mcap")
+    for s in iter_samples("demos/Collect_Can"):   # every aligned sample, episode by episode
+        s.images["static"], s.joints_rad, s.action_joints_rad
 """
 
 from __future__ import annotations
@@ -33,7 +20,7 @@ import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import cv2
 import numpy as np
@@ -44,295 +31,23 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.summary import Summary
-from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
+from mcap.writer import MCAP0_MAGIC
 
-from fomtool import __version__
-from fomtool.data.images import contact_sheet, decode_image, encode_image
+from fomtool.data.episodes.format import (
+    ACTION_TOPIC,
+    CAMERA_TOPIC,
+    CAN_TOPIC,
+    EPISODE_GLOB,
+    MASKS_TOPIC,
+    PARTIAL,
+    RATE_HZ,
+    STATE_TOPIC,
+    TICK_TOPIC,
+    episode_index,
+    meta_values,
+)
+from fomtool.data.images import contact_sheet, decode_image
 from fomtool.errors import FomtoolError
-from fomtool.workspace import check_links, naming
-
-RATE_HZ = 10.0
-CAMERA_TOPIC = "/cam/{}"
-STATE_TOPIC, ACTION_TOPIC = "/robot/state", "/robot/action"
-CAN_TOPIC, TICK_TOPIC = "/can/raw", "/tick"
-MASKS_TOPIC = "/sim/masks/{}"  # simulation only; recordings without it stay readable
-PARTIAL = ".partial"
-CHUNK_BYTES = 4 * 1024 * 1024  # chunks also close every FLUSH_EVERY_S: what a kill can lose
-FLUSH_EVERY_S = 1.0
-EPISODE_GLOB = "episode_*.mcap*"
-
-_NUM6 = {"type": "array", "items": {"type": "number"}, "minItems": 6, "maxItems": 6}
-_NULLABLE_NUM = {"type": ["number", "null"]}
-SCHEMAS: dict[str, dict[str, Any]] = {
-    STATE_TOPIC: {
-        "title": "fomtool.RobotState",
-        "description": "The follower arm's newest feedback at one 10 Hz tick.",
-        "type": "object",
-        "properties": {
-            "tick": {"type": "integer"},
-            "joints_rad": _NUM6,
-            "joint_speeds_rad_s": {"type": ["array", "null"], "items": {"type": "number"}},
-            "gripper_m": _NULLABLE_NUM,
-            "end_pose": {
-                "type": ["object", "null"],
-                "description": "flange pose: metres and Euler 'sxyz' radians (CAN 0x2A2-0x2A4)",
-                "properties": {
-                    k: {"type": "number"}
-                    for k in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")
-                },  # fmt: skip
-            },
-            "status": {"type": ["string", "null"]},
-            "age_s": {"type": "number", "description": "tick time minus the feedback's time"},
-        },
-        "required": ["tick", "joints_rad", "gripper_m"],
-    },
-    ACTION_TOPIC: {
-        "title": "fomtool.RobotAction",
-        "description": "The leader arm's newest command at one tick: the demonstrated action.",
-        "type": "object",
-        "properties": {
-            "tick": {"type": "integer"},
-            "joints_rad": _NUM6,
-            "gripper_m": _NULLABLE_NUM,
-            "speed_percent": {"type": ["integer", "null"]},
-            "age_s": {"type": "number"},
-        },
-        "required": ["tick", "joints_rad", "gripper_m"],
-    },
-    CAN_TOPIC: {
-        "title": "fomtool.CanFrame",
-        "description": "One raw CAN frame seen on the bus.",
-        "type": "object",
-        "properties": {
-            "id": {"type": "integer"},
-            "data": {"type": "string", "description": "payload, hex"},
-            "t": {"type": "number", "description": "the frame's bus timestamp (s)"},
-        },
-        "required": ["id", "data", "t"],
-    },
-    TICK_TOPIC: {
-        "title": "fomtool.Tick",
-        "description": "One 10 Hz control tick of the recording loop.",
-        "type": "object",
-        "properties": {
-            "index": {"type": "integer"},
-            "scheduled_s": {"type": "number"},
-            "actual_s": {"type": "number"},
-            "lag_s": {"type": "number"},
-            "overrun": {"type": "boolean"},
-            "wall_s": {"type": "number", "description": "wall-clock seconds since the start"},
-        },
-        "required": ["index", "scheduled_s", "actual_s", "overrun"],
-    },
-}
-MASKS_SCHEMA: dict[str, Any] = {
-    "title": "fomtool.InstanceMasks",
-    "description": "The simulator's exact visible-instance masks of one camera frame.",
-    "type": "object",
-    "properties": {
-        "tick": {"type": "integer"},
-        "camera": {"type": "string"},
-        "png": {"type": "string", "description": "base64 PNG, uint8 label per pixel, 0 = none"},
-        "labels": {"type": "object", "additionalProperties": {"type": "integer"},
-                   "description": "object id -> its label in the map (visible objects only)"},
-    },
-    "required": ["tick", "camera", "png", "labels"],
-}  # fmt: skip
-
-
-def ns(seconds: float) -> int:
-    return max(0, round(seconds * 1e9))
-
-
-def _meta_strings(meta: Mapping[str, Any]) -> dict[str, str]:
-    """MCAP metadata holds strings: strings stay, everything else is JSON."""
-    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}
-
-
-def _meta_values(meta: Mapping[str, str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in meta.items():
-        try:
-            out[k] = json.loads(v)
-        except (json.JSONDecodeError, TypeError):
-            out[k] = v
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Writing
-
-
-class EpisodeWriter:
-    """Writes one episode to `path` (an `episode_NNNNNN.mcap` name) through `path.partial`.
-
-    `finish(end)` writes `episode_end` and the summary; a complete episode is then renamed
-    to `path`, an incomplete one (ended by an error) keeps the `.partial` name. `discard()`
-    deletes the file (a re-recorded episode). Never overwrites an existing file."""
-
-    def __init__(self, path: Path, meta: Mapping[str, Any], cameras: list[str],
-                 file: BinaryIO | None = None, masks: bool = False,
-                 extra: Mapping[str, Mapping[str, Any]] | None = None):  # fmt: skip
-        """`file`: the `.partial` file `claim_episode` created (opened here when None);
-        `extra`: topic -> JSON schema of further JSON topics (a rollout's policy chunk and
-        FO detections), written with `json()` like the others."""
-        self.path = Path(path)
-        self.partial = self.path.with_name(self.path.name + PARTIAL)
-        if self.path.exists():
-            if file is not None:
-                file.close()
-            raise FomtoolError(f"{self.path} exists: record-demo never overwrites an episode")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if file is None:
-            try:
-                file = open(self.partial, "xb")  # noqa: SIM115 - closed by finish/discard
-            except FileExistsError:
-                raise FomtoolError(
-                    f"{self.partial} exists: another recording holds this episode number"
-                ) from None
-        self._file = file
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
-                              compression=CompressionType.ZSTD)  # fmt: skip
-        self._writer.start(profile="", library=f"fomtool {__version__}")
-        self.channels: dict[str, int] = {}
-        image_schema = self._writer.register_schema(
-            CompressedImage.DESCRIPTOR.full_name,
-            "protobuf",
-            build_file_descriptor_set(CompressedImage).SerializeToString(),
-        )
-        for name in cameras:
-            topic = CAMERA_TOPIC.format(name)
-            self.channels[topic] = self._writer.register_channel(topic, "protobuf", image_schema)
-        for topic, schema in SCHEMAS.items():
-            sid = self._writer.register_schema(schema["title"], "jsonschema",
-                                               json.dumps(schema).encode())  # fmt: skip
-            self.channels[topic] = self._writer.register_channel(topic, "json", sid)
-        self.masks_enabled = masks
-        if masks:
-            sid = self._writer.register_schema(MASKS_SCHEMA["title"], "jsonschema",
-                                               json.dumps(MASKS_SCHEMA).encode())  # fmt: skip
-            for name in cameras:
-                topic = MASKS_TOPIC.format(name)
-                self.channels[topic] = self._writer.register_channel(topic, "json", sid)
-        for topic, schema in (extra or {}).items():
-            sid = self._writer.register_schema(schema["title"], "jsonschema",
-                                               json.dumps(schema).encode())  # fmt: skip
-            self.channels[topic] = self._writer.register_channel(topic, "json", sid)
-        self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
-        self._writer.add_metadata("episode", _meta_strings({**meta, "complete": False}))
-        self._file.flush()
-        self._closed = False
-
-    def _add(self, topic: str, data: bytes, log_ns: int, pub_ns: int, sequence: int) -> None:
-        with naming(self.partial):  # a full disk: the line names the episode file
-            self._writer.add_message(self.channels[topic], log_ns, data, pub_ns, sequence)
-        self.counts[topic] += 1
-
-    def image(self, camera: str, tick: int, jpeg: bytes, log_ns: int, pub_ns: int) -> None:
-        msg = CompressedImage(frame_id=camera, data=jpeg, format="jpeg")
-        msg.timestamp.FromNanoseconds(pub_ns)
-        self._add(CAMERA_TOPIC.format(camera), msg.SerializeToString(), log_ns, pub_ns, tick)
-
-    def json(self, topic: str, tick: int, obj: Mapping[str, Any], log_ns: int, pub_ns: int) -> None:
-        self._add(topic, json.dumps(obj, separators=(",", ":")).encode(), log_ns, pub_ns, tick)
-
-    def masks(self, camera: str, tick: int, objmap: np.ndarray, ids: list[str],
-              log_ns: int) -> None:  # fmt: skip
-        """Ground-truth instance masks of one frame: `objmap` holds an index into `ids` per
-        pixel (-1 none), stored as one PNG of labels index + 1."""
-        labels = objmap.astype(np.int32) + 1
-        if labels.max(initial=0) > 255:
-            raise FomtoolError("more than 255 objects in one scene: masks do not fit a uint8 map")
-        present = np.unique(labels[labels > 0])
-        png = encode_image(labels.astype(np.uint8), ".png")
-        body = {"tick": tick, "camera": camera, "png": base64.b64encode(png).decode("ascii"),
-                "labels": {ids[int(v) - 1]: int(v) for v in present}}  # fmt: skip
-        self.json(MASKS_TOPIC.format(camera), tick, body, log_ns, log_ns)
-
-    def can(self, arbitration_id: int, data: bytes, bus_time: float, log_ns: int,
-            pub_ns: int) -> None:  # fmt: skip
-        body = f'{{"id":{arbitration_id},"data":"{bytes(data).hex()}","t":{bus_time:.6f}}}'
-        self._add(CAN_TOPIC, body.encode(), log_ns, pub_ns, self.counts[CAN_TOPIC])
-
-    def flush(self) -> None:
-        """Close the chunk in progress and hand it to the OS: a kill after this keeps it."""
-        with naming(self.partial):
-            self._writer.flush()
-            os.fsync(self._file.fileno())
-
-    def finish(self, end: Mapping[str, Any]) -> Path:
-        """Write `episode_end` and the summary; returns the file's final path."""
-        complete = bool(end.get("complete", False))
-        try:
-            with naming(self.partial):
-                self._writer.add_metadata("episode_end",
-                                          _meta_strings({**end, "complete": complete}))
-                self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-        finally:  # a full disk: the partial file stays, closed, for a resume to run again
-            self._file.close()
-            self._closed = True
-        if complete:
-            os.replace(self.partial, self.path)
-            return self.path
-        return self.partial
-
-    def discard(self) -> None:
-        if not self._closed:
-            self._file.close()
-            self._closed = True
-        self.partial.unlink(missing_ok=True)
-
-    def abandon(self) -> None:
-        """Close without a summary (what a crash leaves), keeping the partial file."""
-        if not self._closed:
-            self._file.close()
-            self._closed = True
-
-
-def claim_episode(folder: Path, first: Path | None = None) -> tuple[Path, BinaryIO]:
-    """Take the first free episode number from `first` (default: `next_episode_path`) by
-    creating its `.partial` file exclusively (O_EXCL): two recordings on one folder that chose
-    the same number get different ones. Returns (final path, the open partial file)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    n = _episode_index(first or next_episode_path(folder)) or 0
-    for _ in range(100_000):
-        path = folder / f"episode_{n:06d}.mcap"
-        partial = path.with_name(path.name + PARTIAL)
-        try:
-            f = open(partial, "xb")  # noqa: SIM115 - handed to EpisodeWriter
-        except FileExistsError:  # another recording holds it
-            n += 1
-            continue
-        if path.exists():  # finished (renamed) by another recording meanwhile
-            f.close()
-            partial.unlink(missing_ok=True)
-            n += 1
-            continue
-        return path, f
-    raise FomtoolError(f"no free episode number in {folder}")
-
-
-def next_episode_path(folder: Path) -> Path:
-    """The first free `episode_NNNNNN.mcap` after every episode already there (partial too)."""
-    taken = [_episode_index(p) for p in Path(folder).glob(EPISODE_GLOB)]
-    n = max((i for i in taken if i is not None), default=-1) + 1
-    return Path(folder) / f"episode_{n:06d}.mcap"
-
-
-def _episode_index(path: Path) -> int | None:
-    stem = path.name.split(".")[0]
-    try:
-        return int(stem.removeprefix("episode_"))
-    except ValueError:
-        return None
-
-
-# ---------------------------------------------------------------------------------------------
-# Reading
 
 
 @dataclass
@@ -637,8 +352,8 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
     raw = read_mcap(path)
     if "episode" not in raw.metadata:
         raise FomtoolError(f"{path} is not a fomtool episode (no 'episode' metadata)")
-    meta = _meta_values(raw.metadata["episode"])
-    end = _meta_values(raw.metadata.get("episode_end", {}))
+    meta = meta_values(raw.metadata["episode"])
+    end = meta_values(raw.metadata.get("episode_end", {}))
     meta.update(end)
     complete = bool(end.get("complete")) and raw.finished and not raw.damaged
     meta["complete"] = complete
@@ -716,7 +431,7 @@ def read_episode_meta(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     metadata = _collect(records).metadata
     if "episode" not in metadata:
         return None
-    return {**_meta_values(metadata["episode"]), **_meta_values(metadata.get("episode_end", {}))}
+    return {**meta_values(metadata["episode"]), **meta_values(metadata.get("episode_end", {}))}
 
 
 def episode_paths(folder: str | os.PathLike[str]) -> list[Path]:
@@ -726,8 +441,8 @@ def episode_paths(folder: str | os.PathLike[str]) -> list[Path]:
         raise FomtoolError(f"no demonstrations folder {folder}")
     suffixes = (".mcap", ".mcap" + PARTIAL)
     paths = [p for p in folder.glob(EPISODE_GLOB)
-             if p.name.endswith(suffixes) and _episode_index(p) is not None]  # fmt: skip
-    return sorted(paths, key=lambda p: (_episode_index(p), p.name))
+             if p.name.endswith(suffixes) and episode_index(p) is not None]  # fmt: skip
+    return sorted(paths, key=lambda p: (episode_index(p), p.name))
 
 
 def iter_episodes(folder: str | os.PathLike[str], complete_only: bool = False) -> Iterator[Episode]:
@@ -741,231 +456,3 @@ def iter_samples(folder: str | os.PathLike[str], complete_only: bool = False) ->
     """Every aligned 10 Hz sample of every episode in `folder`, episode by episode."""
     for ep in iter_episodes(folder, complete_only):
         yield from ep
-
-
-# ---------------------------------------------------------------------------------------------
-# Summaries: `fomtool demos info|validate`
-
-
-def episode_end(ep: Episode) -> str | None:
-    """How the episode ended: its end reason, or "damaged" / "interrupted"."""
-    if ep.damaged:
-        return "damaged"
-    if not ep.finished:
-        return "interrupted"
-    return ep.meta.get("end_reason")
-
-
-def episode_row(ep: Episode) -> dict[str, Any]:
-    m = ep.meta
-    return {
-        "episode": ep.name,
-        "complete": ep.complete,
-        "ticks": len(ep),
-        "duration_s": round(ep.duration_s, 2),
-        "success": ep.success,
-        "active": m.get("active"),
-        "passive": m.get("passive"),
-        "setting": m.get("setting"),
-        "robot": m.get("robot"),
-        "end": episode_end(ep),
-        "can_frames": ep.topic_counts.get(CAN_TOPIC, 0),
-        "overruns": sum(1 for t in ep.tick_records if t.get("overrun")),
-    }
-
-
-def _unreadable_row(path: Path, error: FomtoolError) -> dict[str, Any]:
-    return {"episode": path.name, "complete": False, "ticks": 0, "duration_s": 0.0,
-            "success": None, "end": "unreadable", "error": str(error)}  # fmt: skip
-
-
-def demos_info(folder: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """(summary, one row per episode file) of a demos folder. The totals count complete
-    episodes only; partial (interrupted, damaged, ended by an error) ones are summed apart,
-    and files that cannot be read are listed under `unreadable`."""
-    rows, topics = [], {}
-    for path in episode_paths(folder):
-        try:
-            ep = read_episode(path)
-        except FomtoolError as e:
-            rows.append(_unreadable_row(path, e))
-            continue
-        rows.append(episode_row(ep))
-        if ep.complete:
-            for t, n in ep.topic_counts.items():
-                topics[t] = topics.get(t, 0) + n
-    if not rows:
-        raise FomtoolError(f"no episodes in {folder} (record some with `fomtool record-demo`)")
-    done = [r for r in rows if r["complete"]]
-    partial = [r for r in rows if not r["complete"] and r["end"] != "unreadable"]
-    successes = [r["success"] for r in done if r["success"] is not None]
-    summary = {
-        "folder": str(folder),
-        "episodes": len(done),
-        "complete": len(done),
-        "ticks": sum(r["ticks"] for r in done),
-        "duration_s": round(sum(r["duration_s"] for r in done), 2),
-        "success_rate": round(sum(successes) / len(successes), 3) if successes else None,
-        "topics": topics,
-        "partial": {"episodes": len(partial), "ticks": sum(r["ticks"] for r in partial),
-                    "duration_s": round(sum(r["duration_s"] for r in partial), 2)},
-        "unreadable": [r["episode"] for r in rows if r["end"] == "unreadable"],
-    }  # fmt: skip
-    return summary, rows
-
-
-PRUNE_HINT = "remove it, or run `fomtool demos validate --prune`"
-# A recording that is still running writes its partial file at least every FLUSH_EVERY_S;
-# one untouched this long is not being written (what --prune may delete).
-ORPHAN_AFTER_S = 60.0
-
-
-def _stale(path: Path) -> bool:
-    import time
-
-    return time.time() - path.stat().st_mtime > ORPHAN_AFTER_S
-
-
-def is_orphan(ep: Episode) -> bool:
-    """A partial file that holds no tick and is not being written: the recording died before
-    its first chunk."""
-    return ep.path.name.endswith(PARTIAL) and not ep.tick_records and _stale(ep.path)
-
-
-def validate_episode(ep: Episode, rate_hz: float = RATE_HZ) -> dict[str, Any]:
-    """Timing, counts and completeness of one episode: a row with `problems` (empty = valid)."""
-    problems: list[str] = [f"damaged: {d}" for d in ep.damaged]
-    if ep.damaged:
-        pass  # damage says more than "incomplete"
-    elif not ep.finished:
-        problems.append(f"incomplete: interrupted; read up to its last complete chunk"
-                        f" ({ep.read_error or 'no summary'})")  # fmt: skip
-    elif not ep.complete:
-        problems.append(f"incomplete: ended by {ep.meta.get('end_reason', 'an error')}")
-    period = 1.0 / float(ep.meta.get("rate_hz", rate_hz))
-    idx = np.array([t["index"] for t in ep.tick_records], dtype=np.int64)
-    sched = np.array([t["scheduled_s"] for t in ep.tick_records], dtype=np.float64)
-    actual = np.array([t["actual_s"] for t in ep.tick_records], dtype=np.float64)
-    if len(idx) == 0:
-        orphan = f": an orphan partial file; {PRUNE_HINT}" if is_orphan(ep) else ""
-        problems.append(f"no ticks recorded{orphan}")
-    else:
-        if np.any(np.diff(idx) <= 0):
-            problems.append("tick indices do not increase")
-        gaps = int((idx.max() - idx.min() + 1) - len(idx))
-        if gaps:
-            why = "in the damaged part" if ep.damaged else "the loop fell more than a period behind"
-            problems.append(f"{gaps} ticks missing ({why})")
-        off_grid = np.abs(sched - idx * period).max()
-        if off_grid > 1e-6:
-            problems.append(f"scheduled tick times off the {1 / period:g} Hz grid by "
-                            f"{off_grid * 1000:.3f} ms")  # fmt: skip
-    per_tick = [STATE_TOPIC, ACTION_TOPIC, *[CAMERA_TOPIC.format(c) for c in ep.cameras]]
-    for topic in per_tick:
-        n = ep.topic_counts.get(topic, 0)
-        if n != len(idx):
-            problems.append(f"{topic}: {n} messages for {len(idx)} ticks")
-    if len(ep) and not (np.isfinite(ep.joints).all() and np.isfinite(ep.action_joints).all()):
-        problems.append("state or action holds missing values")
-    if ep.topic_counts.get(CAN_TOPIC, 0) == 0 and len(idx):
-        problems.append("no raw CAN frames")
-    lag = actual - sched if len(idx) else np.zeros(0)
-    row = episode_row(ep)
-    row.update(
-        {
-            "rate_hz": round(float((len(idx) - 1) / (sched[-1] - sched[0])), 3)
-            if len(idx) > 1
-            else None,
-            "lag_max_ms": round(float(lag.max()) * 1000, 3) if len(lag) else None,
-            "lag_mean_ms": round(float(lag.mean()) * 1000, 3) if len(lag) else None,
-            "problems": problems,
-        }
-    )
-    return row
-
-
-def validate_demos(
-    folder: str | os.PathLike[str], prune: bool = False
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Validate every episode file of a folder; prune=True deletes orphan partial files (no
-    tick recorded, untouched for ORPHAN_AFTER_S) instead of reporting them."""
-    rows, pruned = [], []
-    if prune:  # it deletes: not through a link out of the workspace
-        check_links(Path(folder))
-    for p in episode_paths(folder):
-        if p.name.endswith(PARTIAL) and p.stat().st_size == 0 and _stale(p):  # never written
-            if prune:
-                p.unlink(missing_ok=True)
-                pruned.append(p.name)
-            else:
-                rows.append({"episode": p.name, "complete": False, "ticks": 0,
-                             "problems": [f"empty: an orphan partial file; {PRUNE_HINT}"]})
-            continue
-        try:
-            ep = read_episode(p)
-        except FomtoolError as e:
-            rows.append({"episode": p.name, "complete": False, "problems": [str(e)]})
-            continue
-        if prune and is_orphan(ep):
-            p.unlink(missing_ok=True)
-            pruned.append(p.name)
-            continue
-        rows.append(validate_episode(ep))
-    if not rows and not pruned:
-        raise FomtoolError(f"no episodes in {folder} (record some with `fomtool record-demo`)")
-    bad = [r["episode"] for r in rows if r["problems"]]
-    summary = {"folder": str(folder), "episodes": len(rows), "valid": len(rows) - len(bad),
-               "invalid": bad}  # fmt: skip
-    if prune:
-        summary["pruned"] = pruned
-    return summary, rows
-
-
-def demo_folders(demos_root: Path, target: str | None) -> list[Path]:
-    """The demos folders `target` names: a task (demos/<task>), a folder path, or None for
-    every task folder under demos_root that holds episodes."""
-    if target is None:
-        found = sorted(p for p in Path(demos_root).glob("*") if p.is_dir()
-                       and any(p.glob(EPISODE_GLOB)))  # fmt: skip
-        if not found:
-            raise FomtoolError(
-                f"no demonstrations in {demos_root} (record some with `fomtool record-demo`)"
-            )
-        return found
-    for candidate in (Path(demos_root) / target, Path(target)):
-        if candidate.is_dir():
-            return [candidate]
-    raise FomtoolError(
-        f"no demonstrations {target!r}: give a task name with episodes in {demos_root} or a "
-        "folder of episode files"
-    )
-
-
-def demos_report(
-    folders: list[Path], validate: bool = False, prune: bool = False
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """`demos info` (validate False) or `demos validate` (prune: delete orphan partial files)
-    over several folders: a summary and one row per episode (with its task folder)."""
-    rows: list[dict[str, Any]] = []
-    summaries = []
-    for folder in folders:
-        summary, items = validate_demos(folder, prune) if validate else demos_info(folder)
-        summaries.append(summary)
-        rows += [{"task": folder.name, **r} for r in items]
-    if len(summaries) == 1:
-        return summaries[0], rows
-    total: dict[str, Any] = {"folders": [str(f) for f in folders]}
-    if validate:
-        bad = [f"{r['task']}/{r['episode']}" for r in rows if r["problems"]]
-        total.update({"episodes": len(rows), "valid": len(rows) - len(bad), "invalid": bad})
-        if prune:
-            total["pruned"] = [f"{f.name}/{n}" for f, s in zip(folders, summaries, strict=True)
-                               for n in s["pruned"]]  # fmt: skip
-        return total, rows
-    for key in ("episodes", "complete", "ticks", "duration_s"):
-        total[key] = round(sum(s[key] for s in summaries), 2)
-    total["partial"] = {k: round(sum(s["partial"][k] for s in summaries), 2)
-                        for k in ("episodes", "ticks", "duration_s")}  # fmt: skip
-    total["unreadable"] = [f"{f.name}/{n}" for f, s in zip(folders, summaries, strict=True)
-                           for n in s["unreadable"]]  # fmt: skip
-    return total, rows
