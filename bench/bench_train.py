@@ -25,14 +25,13 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from fomtool.policies.factory import POLICIES  # noqa: E402
 from fomtool.progress import set_enabled  # noqa: E402
 from fomtool.robots.record import record_demos  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from policy_fixtures import ACTIVE, PASSIVE, TASK, write_memory  # noqa: E402
-
-POLICIES = ("dp", "act", "dp-scene", "act-scene", "dp-s2")
 
 
 def setup(root: Path, seconds: float) -> Workspace:
@@ -109,7 +108,7 @@ def bench_inference(ws: Workspace, runs: dict[str, str], repeats: int) -> None:
             if policy == "dp":
                 p.chunk(obs)
             else:
-                p.ensembler.update(p.model.predict_chunk(obs))
+                p.model.select_action(obs)
         dt = (time.perf_counter() - t) / repeats
         what = "35 DDIM steps" if policy == "dp" else "one pass + ensembling"
         print(f"inference {policy:3s} cpu preset: {dt * 1000:.1f} ms per chunk ({what}) + "
@@ -135,13 +134,14 @@ def bench_inference(ws: Workspace, runs: dict[str, str], repeats: int) -> None:
 def bench_paper_training(feature_dim: int, steps: int) -> None:
     """Paper-preset training steps/s on this CPU, batch 16 (inputs of the cached shapes; the
     time does not depend on their values)."""
-    from fomtool.policies.train import build_model, make_config
+    from fomtool.policies.factory import get_policy
 
     g = torch.Generator().manual_seed(0)
-    for family, name, t in (("diffusion", "dp", 24), ("act", "act", 30)):
-        cfg = make_config(family, "fsae", "paper", {})
+    for name, t in (("dp", 24), ("act", 30)):
+        spec = get_policy(name)
+        cfg = spec.make_config("paper", {})
         cfg.feature_dim = feature_dim
-        model = build_model(family, cfg)
+        model = spec.build_model(cfg)
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         batch = {"fsae": torch.randn(16, 4, feature_dim, 16, 16, generator=g).half(),
                  "boxes": torch.rand(16, 4, 4, generator=g),

@@ -23,7 +23,8 @@ import torch  # noqa: E402
 
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.policies.dataset import CacheBuilder, screen_demos, task_episodes  # noqa: E402
-from fomtool.policies.train import POLICIES, cache_spec, make_config  # noqa: E402
+from fomtool.policies.factory import POLICIES, get_policy  # noqa: E402
+from fomtool.policies.train import cache_spec  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 
@@ -40,15 +41,15 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     try:
         ws = Workspace.open(args.workspace)
-        family, vision = POLICIES[args.policy]
-        config = make_config(family, vision, args.preset, {})
+        spec = get_policy(args.policy)
+        config = spec.make_config(args.preset, {})
         masks = "fom" if args.masks == "segmenter" else "oracle"
         seg = None
-        if vision != "scene":
+        if spec.vision.segmenter:
             from fomtool.seg.sam3 import Segmenter
 
             seg = Segmenter.from_settings(ws.settings["segmenter"])
-        builder = CacheBuilder(ws, args.task, cache_spec(vision, masks, config), seg)
+        builder = CacheBuilder(ws, args.task, cache_spec(spec, masks, config), seg)
         paths = task_episodes(ws, args.task)
         left_out, read = screen_demos(paths, args.task)  # as a new train run: never cached
         paths = [p for p in paths if p.name not in left_out]

@@ -38,7 +38,7 @@ from policy_open_loop import load_run  # noqa: E402
 from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.policies.inference import Policy  # noqa: E402
-from fomtool.rollout.runner import run_fos  # noqa: E402
+from fomtool.policies.run import trained_fos  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
 from fomtool.sim.lab import SimLab  # noqa: E402
 from fomtool.sim.tasks import get_task  # noqa: E402
@@ -82,15 +82,18 @@ def main() -> int:
     args = ap.parse_args()
     ws, policy, oracle = load_run(args.workspace, args.run, args.threads)
     meta = policy.meta
-    if policy.vision != "scene" and not oracle:
+    if policy.vision.segmenter and not oracle:
         print("error: a --masks oracle run or a scene-level run (the masks are held fixed from "
               "the simulator)", file=sys.stderr)  # fmt: skip
         return 2
     task = get_task(meta["task"])
-    active, passive = run_fos(ws, meta)
+    first = read_episode(sorted(ws.demos_dir(meta["task"]).glob("episode_*.mcap"))[0])
+    active, passive = trained_fos(meta)
+    if active is None:  # a run trained before its policy.json named its FOs
+        active, passive = first.meta["active"], first.meta["passive"]
     fos = (active, passive)
     policy.fo_ids = fos
-    demo0 = read_episode(sorted(ws.demos_dir(meta["task"]).glob("episode_*.mcap"))[0])[0]
+    demo0 = first[0]
     pose, grip = demo0.end_pose, demo0.gripper_m  # the ready pose every episode starts in
     lab = SimLab.open(ws)
     rows, plans = [], []
@@ -99,13 +102,13 @@ def main() -> int:
             scenes = {s: scenario_for(task, lab.spec, active, passive, s, e, args.seed)
                       for s in ("demo", "similar")}  # fmt: skip
             (img_a, tr_a), (img_b, tr_b) = (render(lab, scenes[s], fos) for s in scenes)
-            if policy.vision == "scene":
+            if not policy.vision.segmenter:
                 tr_a = tr_b = None
             a = first_chunk(policy, img_a, pose, grip, tr_a)
             b = first_chunk(policy, img_b, pose, grip, tr_b)
             row = {"episode": e, "confusers": scenes["similar"].confusers,
                    "B_similar": float(np.abs(b - a)[:, :6].mean())}  # fmt: skip
-            if policy.vision != "scene":
+            if policy.vision.segmenter:
                 c = first_chunk(policy, img_b, pose, grip, tr_a)
                 d = first_chunk(policy, img_a, pose, grip, tr_b)
                 row["C_features_only"] = float(np.abs(c - a)[:, :6].mean())

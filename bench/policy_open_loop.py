@@ -41,7 +41,7 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
     """Mean |action - demonstrator's| of the policy and of holding still, over one episode."""
     ep = read_episode(path)
     active, passive = ep.meta["active"], ep.meta["passive"]
-    if policy.vision != "scene":
+    if policy.vision.told_fos:
         if oracle:
             policy.fo_ids = (active, passive)
         else:
@@ -63,7 +63,7 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
 
 def set_action_steps(policy: Policy, k: int) -> None:
     """Make a Diffusion Policy run execute `k` actions of each chunk before it replans."""
-    if policy.family != "diffusion":
+    if not hasattr(policy.model.config, "n_action_steps"):
         raise ValueError("--action-steps is for Diffusion Policy runs")
     if not 1 <= k <= policy.model.config.horizon:
         raise ValueError(f"--action-steps must be 1 to {policy.model.config.horizon}")
@@ -123,7 +123,7 @@ def main() -> int:
                                       "hold_joints_rad", "hold_gripper_m")}  # fmt: skip
     out = {"run": str(args.run), "policy": meta["policy"], "oracle": oracle,
            "steps": meta["config"]["steps"], "episodes": rows, "mean": means}  # fmt: skip
-    if policy.family == "diffusion":
+    if hasattr(policy.model.config, "n_action_steps"):
         out["action_steps"] = policy.model.config.n_action_steps
     if args.json:
         print(json.dumps(out))

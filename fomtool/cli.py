@@ -26,6 +26,7 @@ from rich.table import Table
 
 from fomtool import __version__, distributed, progress
 from fomtool.errors import FomtoolError, Terminated, error_line
+from fomtool.policies.factory import policy_names
 from fomtool.workspace import Workspace
 
 app = typer.Typer(
@@ -990,7 +991,7 @@ def _print_problems(rows: list[dict[str, Any]]) -> None:
 def train_cmd(
     policy: Annotated[
         str,
-        typer.Option("--policy", help="dp, act (FOM-SAM3 + FSAE), dp-scene, act-scene, dp-s2."),
+        typer.Option("--policy", help=f"{policy_names(notes=True)}."),
     ],
     task: Annotated[str, typer.Option("--task", help="The task of demos/<task>/.")],
     preset: Annotated[
@@ -1044,10 +1045,10 @@ def train_cmd(
     `demos validate` flags and those of another task, each with a warning, and names them
     under left_out. Multi-GPU: torchrun --nproc_per_node N -m fomtool.cli train ...
     """
-    from fomtool.policies.train import POLICIES, TrainOptions, parse_settings, train
+    from fomtool.policies.factory import get_policy
+    from fomtool.policies.train import TrainOptions, parse_settings, train
 
-    if policy not in POLICIES:
-        raise FomtoolError(f"unknown policy {policy!r}: use one of {', '.join(POLICIES)}")
+    get_policy(policy)
     overrides = parse_settings(settings or [])
     for key, value in (("steps", steps), ("batch_size", batch_size), ("lr", lr),
                        ("weight_decay", weight_decay)):  # fmt: skip
@@ -1078,7 +1079,7 @@ def _rollout(
     ctx: typer.Context,
     policy: Annotated[
         str | None,
-        typer.Option("--policy", help="dp, act, dp-scene, act-scene or dp-s2 (as trained)."),
+        typer.Option("--policy", help=f"{policy_names(last=' or ')} (as trained)."),
     ] = None,
     task: Annotated[str | None, typer.Option("--task", help="The task of the policy.")] = None,
     run: Annotated[

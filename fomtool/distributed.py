@@ -41,6 +41,19 @@ def rank_world() -> tuple[int, int]:
     return rank, world
 
 
+def local_rank() -> int:
+    """This process's GPU index on its node under torchrun, else 0."""
+    return int(os.environ.get("LOCAL_RANK", "0") or 0)
+
+
+def barrier() -> None:
+    """Wait for every rank (nothing to wait for outside torchrun)."""
+    if rank_world()[1] > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
 def exit_rank(code: object) -> NoReturn:
     """End this torchrun rank now with `code` (a SystemExit code), its output flushed.
 
@@ -69,7 +82,7 @@ def init(world: int) -> bool:
     if not dist.is_initialized():
         backend = "nccl" if torch.cuda.is_available() else "gloo"
         if backend == "nccl":
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(local_rank())
         dist.init_process_group(backend)
     return True
 

@@ -723,7 +723,8 @@ def test_a_full_disk_names_the_file_and_the_run_goes_on(at, templates, tmp_path,
     resume = [*TRAIN[:5], "--run", "full", "--resume", "--log-every", "1", "-q", "-w", ws]
     again = _cli(*resume) if at == ".last.pt." else _cli(*args)
     assert again.exit_code == 0, again.stderr
-    from fomtool.policies.train import load_checkpoint, read_log
+    from fomtool.policies.checkpoints import load_checkpoint
+    from fomtool.policies.train import read_log
 
     assert load_checkpoint(run / "last.pt")["step"] == 2
     assert [row["step"] for row in read_log(run / "train_log.jsonl")] == [1, 2]
@@ -787,7 +788,7 @@ def test_a_resume_counts_a_finished_episode_the_summary_missed(templates, tmp_pa
 
 def test_an_old_pickle_checkpoint_is_converted_once_and_rolls_out(templates, tmp_path,
                                                                    caplog):  # fmt: skip
-    from fomtool.policies.train import OLD_FORMAT, load_checkpoint
+    from fomtool.policies.checkpoints import OLD_FORMAT, load_checkpoint
 
     ws = _ws(templates, "policy", tmp_path)
     last = ws / RUN / "last.pt"

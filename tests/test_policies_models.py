@@ -14,7 +14,8 @@ from fomtool.policies.act.configuration_act import preset as act_preset
 from fomtool.policies.dataset import Normalizer
 from fomtool.policies.diffusion import DiffusionPolicy
 from fomtool.policies.diffusion.configuration_diffusion import preset as dp_preset
-from fomtool.policies.train import EMA, make_config
+from fomtool.policies.factory import FAMILIES
+from fomtool.policies.train import EMA
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -122,10 +123,10 @@ def test_ema_follows_the_weights():
 
 def test_settings_are_checked():
     with pytest.raises(FomtoolError, match="not a setting"):
-        make_config("diffusion", "fsae", "cpu", {"bogus": 1})
+        FAMILIES["diffusion"].make_config("fsae", "cpu", {"bogus": 1})
     with pytest.raises(FomtoolError, match="must be int"):
-        make_config("act", "fsae", "cpu", {"chunk_size": "long"})
+        FAMILIES["act"].make_config("fsae", "cpu", {"chunk_size": "long"})
     with pytest.raises(FomtoolError, match="must divide"):
-        make_config("diffusion", "fsae", "cpu", {"horizon": 25})
-    assert make_config("diffusion", "fsae", "cpu", {"down_dims": [8, 16, 32]}).down_dims == (
-        8, 16, 32)  # fmt: skip
+        FAMILIES["diffusion"].make_config("fsae", "cpu", {"horizon": 25})
+    dp = FAMILIES["diffusion"]
+    assert dp.make_config("fsae", "cpu", {"down_dims": [8, 16, 32]}).down_dims == (8, 16, 32)

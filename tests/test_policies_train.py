@@ -13,7 +13,8 @@ import pytest
 import torch
 from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, rewrite_meta, write_memory
 
-from fomtool.policies.train import TrainOptions, load_checkpoint, read_log, train
+from fomtool.policies.checkpoints import load_checkpoint
+from fomtool.policies.train import TrainOptions, read_log, train
 from fomtool.workspace import Workspace
 
 # narrow networks: the tests check behaviour, not capacity
@@ -211,7 +212,7 @@ def test_policy_api_steps_dp_and_act(ws, seg):
         a = np.stack(actions)
         assert a.shape == (3, 7) and np.isfinite(a).all()
         if policy == "dp":  # the first chunk's 16 actions are executed one per step
-            assert len(p._queue) == 16 - 3
+            assert len(p.model._queue) == 16 - 3
     # a policy refuses a segmenter other than its own
     from fomtool.errors import FomtoolError
     from fomtool.seg.config import tiny_segmenter

@@ -391,3 +391,56 @@ def test_the_rollout_segmenter_bench_finds_oracle_detections_on_target(ws, seg):
     for c in r["fo_views"].values():
         assert c["recall"] + c["missed"] <= c["visible"] and c["false_finds"] == 0
     assert approach["fo_views"]["active@static"]["ticks"] == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# The old layout
+
+
+def test_a_run_trained_before_policy_json_named_its_fos_still_loads(ws, seg, cli):
+    """train writes into policy.json (and every checkpoint) what a rollout needs: the task, the
+    trained FOs, the masks source; the rollout reads them there, never the demonstrations. A
+    run in the old layout (neither names its FOs) still loads, and rolls out with the FOs
+    named on the command line, or is refused in one line saying why."""
+    from fomtool.policies.checkpoints import load_checkpoint, save_checkpoint
+    from fomtool.policies.inference import Policy
+
+    w = Workspace.open(ws)
+    new = w.policy_dir(TASK, "dp") / "run1"
+    meta = json.loads((new / "policy.json").read_text())
+    assert meta["task"] == TASK and meta["masks"] == "fom"
+    assert meta["fos"] == {"active": ACTIVE, "passive": PASSIVE}
+    assert load_checkpoint(new / "last.pt")["fos"] == meta["fos"]
+    old = w.policy_dir(TASK, "dp") / "old"
+    out = w.rollout_dir(TASK, "dp", "similar")
+    try:
+        shutil.copytree(new, old)
+        ck = load_checkpoint(old / "last.pt")
+        for key in ("fos", "masks"):
+            ck.pop(key)
+            meta.pop(key)
+        save_checkpoint(old / "last.pt", ck)
+        (old / "policy.json").write_text(json.dumps(meta))
+        stamp = (new / "last.pt").stat().st_mtime - 60  # never the latest run of another test
+        os.utime(old / "last.pt", (stamp, stamp))
+        assert "fos" not in Policy.load(w, old, segmenter=seg).meta
+        base = ("rollout", "--policy", "dp", "--task", TASK, "--run", "old", "--setting",
+                "similar", "--episodes", "1", "--time-limit", "0.2", "-w", ws, "--json")
+        err = one_line_error(cli(*base))
+        assert "older fomtool" in err and "--active and --passive" in err
+        moved = w.demos_dir(TASK).with_name("moved")
+        w.demos_dir(TASK).rename(moved)  # the rollout does not need the demonstrations
+        try:
+            r = cli(*base[:6], "run1", *base[7:])  # the new run: its FOs from policy.json
+            assert r.exit_code == 0, r.stderr
+            assert (json.loads(r.stdout)["demo_fo"], json.loads(r.stdout)["n"]) == (ACTIVE, 1)
+            shutil.rmtree(out)
+            r = cli(*base, "--active", ACTIVE, "--passive", PASSIVE)  # the old one: named
+        finally:
+            moved.rename(w.demos_dir(TASK))
+        assert r.exit_code == 0, r.stderr
+        summary = json.loads(r.stdout)
+        assert (summary["run"], summary["demo_fo"], summary["n"]) == ("old", ACTIVE, 1)
+    finally:
+        shutil.rmtree(old, ignore_errors=True)
+        shutil.rmtree(out, ignore_errors=True)

@@ -39,6 +39,7 @@ from torch import Tensor
 from fomtool.data.episodes import Episode, episode_paths, read_episode, validate_episode
 from fomtool.errors import FomtoolError
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
+from fomtool.policies.vision import get_vision
 from fomtool.progress import bar
 from fomtool.workspace import Workspace, atomic_write_bytes, atomic_write_json, check_links
 
@@ -174,6 +175,8 @@ class CacheBuilder:
 
     def __init__(self, ws: Workspace, task: str, spec: CacheSpec, segmenter: Any = None):
         self.ws, self.task, self.spec, self.seg = ws, task, spec, segmenter
+        self.vision = get_vision(spec.kind)
+        self.episode_fos: list[tuple[str, str]] = []  # (active, passive) of each built episode
         self.memories: dict[str, Any] = {}
         self.memory_sha: dict[str, str] = {}
         self.stats = {"episodes": 0, "hits": 0, "built": 0, "frames": 0, "seconds": 0.0,
@@ -194,14 +197,14 @@ class CacheBuilder:
         return self.memories[fo]
 
     def key(self, fos: list[str]) -> dict[str, Any]:
-        s = self.spec
+        s, vision = self.spec, self.vision
         key: dict[str, Any] = {"version": CACHE_VERSION, "kind": s.kind}
-        if s.kind in ("scene", "s2"):
+        if "images" in vision.reads:
             key["scene_size"] = s.scene_size
-        if s.kind in ("fsae", "s2"):
+        if vision.segmenter:
             key.update(segmenter=self.seg.sha256, image_size=int(self.seg.image_size),
                        threshold=s.threshold)  # fmt: skip
-        if s.kind == "fsae":
+        if vision.fsae:
             key["masks"] = s.masks
             if s.masks == "fom":
                 key["memories"] = {fo: self.memory_sha[fo] for fo in sorted(set(fos))}
@@ -217,15 +220,16 @@ class CacheBuilder:
         `read`: episodes already read (by `screen_demos`), so no file is read twice."""
         t0 = time.perf_counter()
         episodes = [(read or {}).get(p) or read_episode(p) for p in paths]
-        fos = []
+        self.episode_fos = [_episode_fos(ep) for ep in episodes]
+        fos = [fo for pair in self.episode_fos for fo in pair]
+        fsae = self.vision.fsae
         for ep in episodes:
-            fos += _episode_fos(ep)
-            if self.spec.kind == "fsae" and self.spec.masks == "oracle" and not ep.has_masks:
+            if fsae and self.spec.masks == "oracle" and not ep.has_masks:
                 raise FomtoolError(
                     f"{ep.path} has no ground-truth masks: --masks oracle needs simulated "
                     "recordings made by this version of record-demo"
                 )
-        if self.spec.kind == "fsae" and self.spec.masks == "fom":
+        if fsae and self.spec.masks == "fom":
             for fo in fos:
                 self._memory(fo)
         key = self.key(fos)
@@ -275,14 +279,14 @@ class CacheBuilder:
         return {k: v.contiguous() for k, v in tensors.items()}
 
     def _frames(self, ep: Episode, idx: list[int]) -> dict[str, Tensor]:
-        kind = self.spec.kind
+        reads = self.vision.reads
         images = {v: [ep.image(v, i) for i in idx] for v in VIEWS}
         out: dict[str, Tensor] = {}
-        if kind in ("scene", "s2"):
+        if "images" in reads:
             out["images"] = scene_images(images, self.spec.scene_size)
-        if kind == "fsae":
+        if "fsae" in reads:
             out.update(self._fsae(ep, idx, images))
-        if kind == "s2":
+        if "s2mask" in reads:
             out["s2mask"] = self._s2(ep, images)
         return out
 

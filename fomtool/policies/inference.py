@@ -5,12 +5,14 @@
     policy.reset()                                               # a new episode
     action = policy.step({"static": rgb, "wrist": rgb}, end_pose, gripper_m)   # (7,)
 
-`step` returns the action to execute now (6 leader joint targets in rad, gripper in m):
-Diffusion Policy replans a chunk (DDIM, 35 steps) whenever its 16 executed actions run out;
-ACT predicts a 30-action chunk at every observation and executes the temporally ensembled
-current action. `chunk` returns a whole predicted chunk. The segmenter runs per frame here,
-exactly as the training cache ran it (`dataset.encode_fsae`); a policy trained with
-`--masks oracle` is fed the simulator's masks through `truth=`.
+`step` returns the action to execute now (6 leader joint targets in rad, gripper in m), as
+the model's own `select_action` runs it: Diffusion Policy replans a chunk (DDIM, 35 steps)
+whenever its 16 executed actions run out; ACT predicts a 30-action chunk at every
+observation and executes the temporally ensembled current action. `chunk` returns a whole
+predicted chunk. What the policy reads comes from the registry (fomtool/policies/factory.py).
+The segmenter runs per frame here, exactly as the training cache ran it
+(`dataset.encode_fsae`); a policy trained with `--masks oracle` is fed the simulator's masks
+through `truth=`.
 
 A rollout (fomtool/rollout/runner.py) adds `policy.hold = DetectionHold(ticks)`: a lost FO
 keeps its last detection for a few ticks, the segmenter then searches the whole frame again
@@ -21,7 +23,6 @@ so every tick's detections are current. `timings` holds the seconds of the last 
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from torch import Tensor
 
 from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
+from fomtool.policies.checkpoints import load_checkpoint
 from fomtool.policies.dataset import (
     DEFAULT_THRESHOLD,
     VIEWS,
@@ -41,7 +43,7 @@ from fomtool.policies.dataset import (
     scene_images,
     state_from,
 )
-from fomtool.policies.train import build_model, config_from_dict, load_checkpoint
+from fomtool.policies.factory import get_policy
 from fomtool.workspace import Workspace
 
 
@@ -153,15 +155,16 @@ class Policy:
     def __init__(self, ck: dict[str, Any], segmenter: Any = None, device: str = "cpu"):
         self.meta = {k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer",
                                                               "scheduler", "rng")}  # fmt: skip
-        self.family, self.vision = ck["family"], ck["vision"]
-        self.config = config_from_dict(self.family, ck["config"])
+        self.spec = get_policy(ck["policy"])
+        self.vision = self.spec.vision
+        self.config = self.spec.config_from_dict(ck["config"])
         self.device = resolve_device(device)
-        model = build_model(self.family, self.config)
+        model = self.spec.build_model(self.config)
         # deployment uses the EMA weights where there are some (Diffusion Policy)
         model.load_state_dict(ck["ema"]["module"] if ck.get("ema") else ck["model"])
         self.model = model.to(self.device).eval()
         self.seg = segmenter
-        if self.vision in ("fsae", "s2"):
+        if self.vision.segmenter:
             if segmenter is None:
                 raise FomtoolError(f"the {ck['policy']} policy needs the segmenter it was "
                                    "trained with")  # fmt: skip
@@ -191,7 +194,7 @@ class Policy:
         if ws is not None and not path.is_absolute() and not path.exists():
             path = ws.root / path
         ck = load_checkpoint(path / "last.pt" if path.is_dir() else path)
-        if segmenter is None and ws is not None and ck["vision"] in ("fsae", "s2"):
+        if segmenter is None and ws is not None and get_policy(ck["policy"]).vision.segmenter:
             from fomtool.seg.sam3 import Segmenter
 
             segmenter = Segmenter.from_settings(ws.settings["segmenter"])
@@ -206,17 +209,11 @@ class Policy:
 
     def reset(self) -> None:
         """A new episode: forget the previous state, the queued and the ensembled actions."""
-        from fomtool.policies.act.modeling_act import ACTTemporalEnsembler
-
         self._prev: np.ndarray | None = None
-        self._queue: deque[np.ndarray] = deque()
         self.last_chunk, self.replanned = None, False
         if self.hold is not None:
             self.hold.reset()
-        self.ensembler = None
-        if self.family == "act":
-            self.ensembler = ACTTemporalEnsembler(self.config.temporal_ensemble_coeff,
-                                                  self.config.chunk_size)  # fmt: skip
+        self.model.reset()
 
     # -- observations ---------------------------------------------------------------------------
 
@@ -232,15 +229,16 @@ class Policy:
         self._prev = now
         obs: dict[str, Tensor] = {"state": torch.from_numpy(np.concatenate([now, prev]))[None]}
         frames = {v: [images[v]] for v in VIEWS}
-        if self.vision == "fsae":
+        reads = self.vision.reads
+        if "fsae" in reads:
             if truth is None and self.memories is None:
                 raise FomtoolError("set the FOs' memories first (Policy.set_fos)")
             t = None if truth is None else {v: [truth[v]] for v in VIEWS}
             obs.update(encode_fsae(self.seg, frames, self.memories, self.fo_ids,
                                    self.threshold, t, self.hold, self.timings))  # fmt: skip
-        else:
+        if "images" in reads:
             obs["images"] = scene_images(frames, self.config.scene_size)
-            if self.vision == "s2":
+            if "s2mask" in reads:
                 if not self.phrases:
                     raise FomtoolError("set the FOs first (Policy.set_fos): dp-s2 prompts their "
                                        "category phrases")  # fmt: skip
@@ -258,36 +256,27 @@ class Policy:
     def chunk(self, obs: dict[str, Tensor]) -> np.ndarray:
         """The predicted chunk (n, 7) in robot units: DP its n_action_steps (16) executed
         actions by DDIM, ACT its chunk_size (30) with latent zero."""
-        if self.family == "diffusion":
-            out = self.model.predict_chunk(obs, generator=self.generator)
-        else:
-            out = self.model.predict_chunk(obs)
-        return out[0].cpu().numpy()
+        return self.model.predict_chunk(obs, generator=self.generator)[0].cpu().numpy()
 
     def step(self, images: dict[str, np.ndarray], end_pose: Any, gripper_m: float,
              truth: dict[str, dict[str, np.ndarray]] | None = None) -> np.ndarray:  # fmt: skip
         """The action (7,) to execute now, from this observation."""
         self.timings = {}
         self.replanned = False
-        if self.family == "diffusion" and self._queue:  # executing a chunk: no new plan
-            if self.hold is not None and self.vision == "fsae":
+        obs = None
+        if not self.model.plans_next:  # executing a chunk: no new plan
+            if self.hold is not None and self.vision.memories:
                 self.observation(images, end_pose, gripper_m, truth)  # keeps the hold current
             else:
                 self._prev = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
                 if self.hold is not None:
                     self.hold.prompted = {}  # dp-s2 prompts only when it plans
-            return self._queue.popleft()
-        obs = self.observation(images, end_pose, gripper_m, truth)
-        t0 = time.perf_counter()
-        self.replanned = True
-        if self.family == "act":
-            with torch.no_grad():
-                chunk = self.model.predict_chunk(obs)
-            self.last_chunk = chunk[0].cpu().numpy()
-            action = self.ensembler.update(chunk.cpu())[0].numpy()
         else:
-            self.last_chunk = self.chunk(obs)
-            self._queue.extend(self.last_chunk)
-            action = self._queue.popleft()
-        self.timings["policy_s"] = time.perf_counter() - t0
-        return action
+            obs = self.observation(images, end_pose, gripper_m, truth)
+        t0 = time.perf_counter()
+        action, chunk = self.model.select_action(obs, generator=self.generator)
+        if chunk is not None:
+            self.replanned = True
+            self.last_chunk = chunk[0].cpu().numpy()
+            self.timings["policy_s"] = time.perf_counter() - t0
+        return action[0].cpu().numpy()

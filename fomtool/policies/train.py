@@ -1,28 +1,19 @@
-"""`fomtool train`: one policy on the recorded demonstrations of one task.
-
-    policies/<task>/<policy>/<run>/
-        last.pt                     everything to resume exactly, and to deploy
-        checkpoints/step_NNNNNNN.pt every --checkpoint-every steps
-    (both safetensors files, kind fomtool-policy: `fomtool.checkpoint`, no pickle)
-        train_log.jsonl             one line per logged step (loss, lr, samples/s, val_loss)
-        loss_curve.png              train and validation loss
-        policy.json                 configuration, data, segmenter and memory checksums, summary
+"""`fomtool train`: one policy on the recorded demonstrations of one task, into a run folder
+(its layout: fomtool/policies/run.py; its checkpoints: fomtool/policies/checkpoints.py).
 
 The segmenter never runs in the training loop: `dataset.CacheBuilder` runs it once over
 every frame. Exact resume (`--resume`) restores model, EMA, optimizer, LR schedule, RNG and
 the position in the data order, so the resumed loss curve equals an uninterrupted one
 (single process; under torchrun the other ranks' RNG restarts from their seeds).
-Multi-GPU with `torchrun --nproc_per_node N -m fomtool.cli train ...` (DDP; gloo on CPU).
+Multi-GPU with `torchrun --nproc_per_node N -m fomtool.cli train ...` (DDP; gloo on CPU), in
+one process group per run (fomtool/distributed.py).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
-import os
-import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -32,14 +23,13 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import Tensor, nn
 
-from fomtool.checkpoint import load_state, read_state_header, save_state
+from fomtool import distributed
 from fomtool.data.images import encode_image
 from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
-from fomtool.policies.act.configuration_act import ACTConfig
+from fomtool.policies.checkpoints import TrainingState, load_checkpoint
 from fomtool.policies.dataset import (
     MASK_SOURCES,
     CacheBuilder,
@@ -49,7 +39,8 @@ from fomtool.policies.dataset import (
     split_episodes,
     task_episodes,
 )
-from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
+from fomtool.policies.factory import PolicySpec, get_policy, policy_names
+from fomtool.policies.run import Run
 from fomtool.progress import bar
 from fomtool.progress import set_enabled as set_progress
 from fomtool.workspace import (
@@ -63,19 +54,6 @@ from fomtool.workspace import (
 )
 
 log = logging.getLogger(__name__)
-
-# policy name -> (model family, vision)
-POLICIES: dict[str, tuple[str, str]] = {
-    "dp": ("diffusion", "fsae"),
-    "act": ("act", "fsae"),
-    "dp-scene": ("diffusion", "scene"),
-    "act-scene": ("act", "scene"),
-    "dp-s2": ("diffusion", "s2"),
-}
-PRESETS = ("paper", "cpu")
-KIND, VERSION = "fomtool-policy", 2
-OLD_FORMAT = "fomtool-policy-1"  # version 1: a torch.save pickle with this "format" key
-RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 @dataclass
@@ -96,78 +74,6 @@ class TrainOptions:
     overrides: dict[str, Any] = field(default_factory=dict)  # steps, batch_size, lr, ...
 
 
-# ---------------------------------------------------------------------------------------------
-# Configurations and models
-
-
-def make_config(family: str, vision: str, preset: str, overrides: dict[str, Any]) -> Any:
-    if preset not in PRESETS:
-        raise FomtoolError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
-    if family == "diffusion":
-        from fomtool.policies.diffusion.configuration_diffusion import preset as p
-
-        known = DiffusionConfig.__dataclass_fields__
-    else:
-        from fomtool.policies.act.configuration_act import preset as p
-
-        known = ACTConfig.__dataclass_fields__
-    bad = [k for k in overrides if k not in known or k in ("vision", "extra")]
-    if bad:
-        raise FomtoolError(f"{', '.join(bad)} is not a setting of {family} policies")
-    defaults = (DiffusionConfig if family == "diffusion" else ACTConfig)()
-    clean = {}
-    for key, value in overrides.items():
-        default = getattr(defaults, key)
-        if isinstance(default, tuple) and isinstance(value, list):
-            value = tuple(value)
-        ok = isinstance(value, type(default)) or (isinstance(default, float)
-                                                  and isinstance(value, int))  # fmt: skip
-        if not ok or isinstance(value, bool) != isinstance(default, bool):
-            raise FomtoolError(f"setting {key} must be {type(default).__name__}, got {value!r}")
-        _check_range(key, value)
-        clean[key] = float(value) if isinstance(default, float) else value
-    return p(preset, vision=vision, **clean)
-
-
-# Settings that may be 0 (every other number must be > 0), and those below 1: a value out of
-# range is one line here, not a ZeroDivisionError or an endless loop deep in the model.
-MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
-               "temporal_ensemble_coeff", "betas", "ema_max_decay"}  # fmt: skip
-BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
-
-
-def _check_range(key: str, value: Any) -> None:
-    for v in value if isinstance(value, tuple) else (value,):
-        if not isinstance(v, (int, float)) or isinstance(v, bool):
-            continue
-        low = v >= 0 if key in MAY_BE_ZERO else v > 0
-        high = {"< 1": v < 1, "<= 1": v <= 1}.get(BELOW_ONE.get(key, ""), True)
-        if not (math.isfinite(v) and low and high):
-            want = ">= 0" if key in MAY_BE_ZERO else "> 0"
-            want += f" and {BELOW_ONE[key]}" if key in BELOW_ONE else ""
-            raise FomtoolError(f"setting {key} must be {want}, got {value!r}")
-
-
-def build_model(family: str, config: Any) -> nn.Module:
-    if family == "diffusion":
-        from fomtool.policies.diffusion.modeling_diffusion import DiffusionPolicy
-
-        return DiffusionPolicy(config)
-    from fomtool.policies.act.modeling_act import ACTPolicy
-
-    return ACTPolicy(config)
-
-
-def config_from_dict(family: str, d: dict[str, Any]) -> Any:
-    if family == "diffusion":
-        from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
-
-        return DiffusionConfig.from_dict(d)
-    from fomtool.policies.act.configuration_act import ACTConfig
-
-    return ACTConfig.from_dict(d)
-
-
 def parse_settings(items: list[str]) -> dict[str, Any]:
     """`--set KEY=VALUE` items; values are JSON (numbers, lists...) or plain strings."""
     out: dict[str, Any] = {}
@@ -180,10 +86,6 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[key.strip()] = value
     return out
-
-
-def horizon(config: Any) -> int:
-    return config.horizon if hasattr(config, "horizon") else config.chunk_size
 
 
 class EMA:
@@ -224,33 +126,12 @@ class _Loss(nn.Module):
         return self.policy.loss(batch)
 
 
-def _lr_lambda(family: str, config: Any) -> Any:
-    if family == "act":
-        return lambda step: 1.0
-    warm, total = max(1, config.warmup_steps), max(1, config.steps)
-
-    def cosine(step: int) -> float:  # the reference DP: linear warm-up, cosine decay
-        if step < warm:
-            return (step + 1) / warm
-        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
-
-    return cosine
-
-
-def _optimizer(family: str, model: nn.Module, config: Any) -> torch.optim.Optimizer:
-    params = [p for p in model.parameters() if p.requires_grad]
-    if family == "diffusion":
-        return torch.optim.Adam(params, lr=config.lr, betas=config.betas,
-                                weight_decay=config.weight_decay)  # fmt: skip
-    return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-
-
 # ---------------------------------------------------------------------------------------------
 # Data
 
 
-def cache_spec(vision: str, masks: str, config: Any) -> CacheSpec:
-    return CacheSpec(kind=vision, masks=masks, scene_size=int(config.scene_size))
+def cache_spec(spec: PolicySpec, masks: str, config: Any) -> CacheSpec:
+    return CacheSpec(kind=spec.vision.name, masks=masks, scene_size=int(config.scene_size))
 
 
 def collate(items: list[dict[str, Tensor]], device: torch.device) -> dict[str, Tensor]:
@@ -299,34 +180,6 @@ def validation_loss(model: nn.Module, data: Windows, batch: int, device: torch.d
 
 # ---------------------------------------------------------------------------------------------
 # Files
-
-
-def save_checkpoint(path: Path, ck: dict[str, Any]) -> None:
-    save_state(path, ck, KIND, VERSION)
-
-
-def _old_checkpoint(old: Any) -> dict[str, Any] | None:
-    """Version 1 (torch.save, read by the restricted unpickler) holds the same dict."""
-    if not isinstance(old, dict) or old.get("format") != OLD_FORMAT:
-        return None
-    return {k: v for k, v in old.items() if k != "format"}
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """A policy checkpoint (last.pt, checkpoints/step_N.pt): safetensors, kind and version
-    checked first; an older fomtool's pickle is converted once."""
-    ck = load_state(path, KIND, VERSION, "fomtool policy checkpoint", _old_checkpoint)
-    if not isinstance(ck, dict) or not {"policy", "family", "task", "config", "model"} <= set(ck):
-        raise FomtoolError(f"{path} is a damaged fomtool policy checkpoint (keys missing)")
-    return ck
-
-
-def checkpoint_header(path: Path) -> dict[str, Any]:
-    """A checkpoint's settings (task, policy, config, ...) without its tensors: fast."""
-    ck = read_state_header(path, KIND, VERSION, "fomtool policy checkpoint", _old_checkpoint)
-    if not isinstance(ck, dict) or not {"policy", "task"} <= set(ck):
-        raise FomtoolError(f"{path} is a damaged fomtool policy checkpoint (keys missing)")
-    return ck
 
 
 def read_log(path: Path) -> list[dict[str, Any]]:
@@ -378,137 +231,108 @@ def loss_curve_png(rows: list[dict[str, Any]], title: str, size: tuple[int, int]
 
 
 # ---------------------------------------------------------------------------------------------
-# Distributed
-
-
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    def barrier(self) -> None:
-        if self.world > 1:
-            dist.barrier()
-
-
-def init_distributed() -> Dist:
-    """From torchrun's environment (WORLD_SIZE, RANK, LOCAL_RANK); one process otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist()
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-
-
-# ---------------------------------------------------------------------------------------------
 # Training
 
 
-def run_dir(ws: Workspace, task: str, policy: str, run: str) -> Path:
-    if not RUN_NAME.match(run or ""):
-        raise FomtoolError(f"invalid run name {run!r}: use letters, digits, '_', '-' and '.'")
-    return ws.policy_dir(task, policy) / run
+@dataclass
+class _Data:
+    """What a run trains on: the demonstrations and their cached observations."""
+
+    paths: list[Path]
+    left_out: dict[str, str]
+    builder: CacheBuilder
+    episodes: list[dict[str, Tensor]]
+    train_idx: list[int]
+    val_idx: list[int]
+    seg_info: dict[str, Any] | None
 
 
+@distributed.collective
 def train(ws: Workspace, opts: TrainOptions, stop_after: int | None = None,
           segmenter: Any = None) -> dict[str, Any]:  # fmt: skip
     """Train (or resume) one policy; returns the summary. `stop_after` ends the run after that
     many steps of this call as an interruption would (last.pt saved), for tests of resume.
     `segmenter`: an already loaded one (default: the workspace's, loaded here)."""
-    d = init_distributed()
-    if not d.main:
+    rank, world = distributed.rank_world()
+    if rank:
         set_progress(False)  # one bar, from rank 0
-    try:
-        return _train(ws, opts, d, stop_after, segmenter)
-    finally:
-        if d.world > 1 and dist.is_initialized():
-            with contextlib.suppress(Exception):
-                dist.barrier()
-            dist.destroy_process_group()
-
-
-def _check_run(folder: Path, resume: bool) -> Path | None:
-    """The checkpoint --resume continues from: last.pt, else the newest of checkpoints/ (a
-    full disk can fail last.pt after its step file). None for a new run. A folder without any
-    checkpoint holds nothing a run could continue (it stopped before its first one, a full
-    disk say): a new run starts over in it rather than wedge on it."""
-    saved = sorted((folder / "checkpoints").glob("step_*.pt")) if folder.is_dir() else []
-    point = folder / "last.pt" if (folder / "last.pt").is_file() else (saved or [None])[-1]
-    if resume and point is None:
-        raise FomtoolError(f"nothing to resume: {folder} has no last.pt (the run stopped before "
-                           "its first checkpoint); start it again without --resume")  # fmt: skip
-    if point is not None and not resume:
-        raise FomtoolError(
-            f"run {folder} exists: continue it with --resume or give a new --run name"
-        )
-    return point
-
-
-def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
-           seg: Any) -> dict[str, Any]:  # fmt: skip
-    if opts.policy not in POLICIES:
-        raise FomtoolError(f"unknown policy {opts.policy!r}: use one of {', '.join(POLICIES)}")
-    family, vision = POLICIES[opts.policy]
+    spec = get_policy(opts.policy)
     if opts.masks == "segmenter":  # rollout's name for it; a run records FOM-SAM3 masks as "fom"
         opts.masks = "fom"
     if opts.masks not in MASK_SOURCES:
         raise FomtoolError(f"unknown --masks {opts.masks!r}: use segmenter (fom) or oracle")
-    if opts.masks == "oracle" and vision != "fsae":
-        raise FomtoolError(f"--masks oracle builds FSAE: it applies to dp and act, not "
+    if opts.masks == "oracle" and not spec.vision.fsae:
+        raise FomtoolError(f"--masks oracle builds FSAE: it applies to "
+                           f"{policy_names(lambda p: p.vision.fsae, ' and ')}, not "
                            f"{opts.policy}")  # fmt: skip
-    device = resolve_device(opts.device, "--device", d.local_rank)
-    folder = run_dir(ws, opts.task, opts.policy, opts.run)
-    resume_from = _check_run(folder, opts.resume)
+    device = resolve_device(opts.device, "--device", distributed.local_rank())
+    run = Run.named(ws, opts.task, opts.policy, opts.run)
+    resume_from = run.resume_point(opts.resume)
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    if d.main:
-        check_writable(folder, "run folder")  # before the cache's minutes, not after
+    if rank == 0:
+        check_writable(run.folder, "run folder")  # before the cache's minutes, not after
     paths = task_episodes(ws, opts.task)
     ck = load_checkpoint(resume_from) if resume_from is not None else None
-    left_out: dict[str, str] = {}
-    read: dict[Path, Any] = {}
-    if ck is None:  # a resumed run keeps the demonstrations it started with
-        left_out, read = screen_demos(paths, opts.task)
-        if len(left_out) == len(paths):
-            raise FomtoolError(f"all {len(paths)} demonstrations of {opts.task} are left out "
-                               f"(cut short, invalid or of another task; see the warnings): "
-                               f"record others with `fomtool record-demo`")  # fmt: skip
-        for name, why in left_out.items():
-            log.warning("train: %s left out: %s", name, why)
-        paths = [p for p in paths if p.name not in left_out]
-    if ck is not None:
-        changed = sorted(set(opts.overrides) - {"steps"})
-        if changed:
-            raise FomtoolError(f"--resume continues the run with its own settings; only --steps "
-                               f"may change (not {', '.join(changed)})")  # fmt: skip
-        config = config_from_dict(family, ck["config"])
-        left_out = ck.get("left_out", {})
-        if "steps" in opts.overrides:
-            if int(opts.overrides["steps"]) < ck["step"]:
-                raise FomtoolError(f"{folder} is at step {ck['step']}: --steps "
-                                   f"{opts.overrides['steps']} would end it before that; give "
-                                   f"--steps {ck['step']} or more")  # fmt: skip
-            config.steps = int(opts.overrides["steps"])
-        saved = ck["options"]
-        opts.seed, opts.masks, opts.preset = saved["seed"], saved["masks"], saved["preset"]
-        opts.val_episodes = saved["val_episodes"]
-        paths = [p for p in paths if p.name in ck["episodes"]]
-        if [p.name for p in paths] != ck["episodes"]:
-            raise FomtoolError(f"the episodes of {folder} changed since it started: resume needs "
-                               "the same demonstrations")  # fmt: skip
-    else:
-        config = make_config(family, vision, opts.preset, opts.overrides)
+    if ck is None:  # a new run: the demonstrations screened first
+        paths, left_out, read = _demonstrations(paths, opts, ck, run)
+        config = _config(spec, opts, ck, run)
+    else:  # a resumed one: its own settings first
+        config = _config(spec, opts, ck, run)
+        paths, left_out, read = _demonstrations(paths, opts, ck, run)
+    data = _cache(ws, spec, opts, config, (paths, left_out, read), segmenter)
+    return _fit(spec, opts, config, data, run, ck, device, stop_after)
 
-    # -- the cache: the segmenter runs here, once per frame, never in the loop ------------------
-    if vision == "scene":
+
+def _demonstrations(paths: list[Path], opts: TrainOptions, ck: dict[str, Any] | None,
+                    run: Run) -> tuple[list[Path], dict[str, str], dict[Path, Any]]:  # fmt: skip
+    """(the episodes to train on, those left out by name with why, those already read). A
+    resumed run keeps the demonstrations it started with."""
+    if ck is not None:
+        kept = [p for p in paths if p.name in ck["episodes"]]
+        if [p.name for p in kept] != ck["episodes"]:
+            raise FomtoolError(f"the episodes of {run.folder} changed since it started: resume "
+                               "needs the same demonstrations")  # fmt: skip
+        return kept, ck.get("left_out", {}), {}
+    left_out, read = screen_demos(paths, opts.task)
+    if len(left_out) == len(paths):
+        raise FomtoolError(f"all {len(paths)} demonstrations of {opts.task} are left out "
+                           f"(cut short, invalid or of another task; see the warnings): "
+                           f"record others with `fomtool record-demo`")  # fmt: skip
+    for name, why in left_out.items():
+        log.warning("train: %s left out: %s", name, why)
+    return [p for p in paths if p.name not in left_out], left_out, read
+
+
+def _config(spec: PolicySpec, opts: TrainOptions, ck: dict[str, Any] | None, run: Run) -> Any:
+    """A new run's configuration (the preset with the overrides), or a resumed one's own, its
+    options back in `opts`; only --steps may change."""
+    if ck is None:
+        return spec.make_config(opts.preset, opts.overrides)
+    changed = sorted(set(opts.overrides) - {"steps"})
+    if changed:
+        raise FomtoolError(f"--resume continues the run with its own settings; only --steps "
+                           f"may change (not {', '.join(changed)})")  # fmt: skip
+    config = spec.config_from_dict(ck["config"])
+    if "steps" in opts.overrides:
+        if int(opts.overrides["steps"]) < ck["step"]:
+            raise FomtoolError(f"{run.folder} is at step {ck['step']}: --steps "
+                               f"{opts.overrides['steps']} would end it before that; give "
+                               f"--steps {ck['step']} or more")  # fmt: skip
+        config.steps = int(opts.overrides["steps"])
+    saved = ck["options"]
+    opts.seed, opts.masks, opts.preset = saved["seed"], saved["masks"], saved["preset"]
+    opts.val_episodes = saved["val_episodes"]
+    return config
+
+
+def _cache(ws: Workspace, spec: PolicySpec, opts: TrainOptions, config: Any,
+           demos: tuple[list[Path], dict[str, str], dict[Path, Any]],
+           seg: Any) -> _Data:  # fmt: skip
+    """The cached observations of every episode: the segmenter runs here, once per frame,
+    never in the loop (rank 0 builds, the other ranks then read)."""
+    paths, left_out, read = demos
+    if not spec.vision.segmenter:
         seg = None
     elif seg is None:
         from fomtool.seg.sam3 import Segmenter
@@ -516,157 +340,186 @@ def _train(ws: Workspace, opts: TrainOptions, d: Dist, stop_after: int | None,
         seg = Segmenter.from_settings(ws.settings["segmenter"])
     seg_info = None if seg is None else {"sha256": seg.sha256, "image_size": seg.image_size,
                                          "checkpoint": seg.checkpoint}  # fmt: skip
-    builder = CacheBuilder(ws, opts.task, cache_spec(vision, opts.masks, config), seg)
-    if d.main:
+    builder = CacheBuilder(ws, opts.task, cache_spec(spec, opts.masks, config), seg)
+    rank = distributed.rank_world()[0]
+    if rank == 0:
         episodes = builder.build(paths, read)
-    d.barrier()
-    if not d.main:
+    distributed.barrier()
+    if rank != 0:
         episodes = builder.build(paths, read)
-    del seg
-    if vision == "fsae":
+    if spec.vision.fsae:
         config.feature_dim = int(episodes[0]["fsae"].shape[2])
-    absent = None
-    if vision == "fsae":
-        present = torch.cat([e["present"].flatten() for e in episodes]).float()
-        absent = round(1 - float(present.mean()), 4)
     train_idx, val_idx = split_episodes(len(episodes), opts.val_episodes)
-    h = horizon(config)
-    train_data = Windows([episodes[i] for i in train_idx], h)
-    val_data = Windows([episodes[i] for i in val_idx], h)
+    return _Data(paths, left_out, builder, episodes, train_idx, val_idx, seg_info)
 
-    # -- model, optimiser, schedule, EMA ---------------------------------------------------------
-    torch.manual_seed(opts.seed + d.rank)
-    model = build_model(family, config)
+
+def _run_meta(spec: PolicySpec, opts: TrainOptions, config: Any, data: _Data) -> dict[str, Any]:
+    """The run's settings and data, in every checkpoint and in policy.json: with the task, the
+    trained FOs and the masks source, everything a rollout needs."""
+    paths, builder = data.paths, data.builder
+    active, passive = builder.episode_fos[data.train_idx[0]]
+    return {
+        "policy": opts.policy, "family": spec.family.name, "vision": spec.vision.name,
+        "task": opts.task, "run": opts.run, "config": config.to_dict(),
+        "options": {"seed": opts.seed, "masks": opts.masks, "preset": opts.preset,
+                    "val_episodes": opts.val_episodes},
+        "episodes": [p.name for p in paths], "left_out": data.left_out,
+        "train_episodes": [paths[i].name for i in data.train_idx],
+        "val_episodes": [paths[i].name for i in data.val_idx],
+        "cache_key": builder.key(list(builder.memory_sha)), "segmenter": data.seg_info,
+        "memories": dict(builder.memory_sha), "cameras": ["static", "wrist"],
+        "fos": {"active": active, "passive": passive},
+        "masks": opts.masks if spec.vision.fsae else None,
+    }  # fmt: skip
+
+
+def _fit(spec: PolicySpec, opts: TrainOptions, config: Any, data: _Data, run: Run,
+         ck: dict[str, Any] | None, device: torch.device, stop_after: int | None
+         ) -> dict[str, Any]:  # fmt: skip
+    """The model, its optimiser, schedule and EMA; the training loop; the summary."""
+    rank, world = distributed.rank_world()
+    episodes, train_idx = data.episodes, data.train_idx
+    h = spec.family.horizon(config)
+    train_data = Windows([episodes[i] for i in train_idx], h)
+    val_data = Windows([episodes[i] for i in data.val_idx], h)
+    torch.manual_seed(opts.seed + rank)
+    model = spec.build_model(config)
     model.state_norm.fit(torch.cat([episodes[i]["state"] for i in train_idx]))
     model.action_norm.fit(torch.cat([episodes[i]["action"] for i in train_idx]))
     model.to(device)
-    ema = EMA(model, config.ema_power, config.ema_max_decay) if family == "diffusion" else None
-    optim = _optimizer(family, model, config)
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, _lr_lambda(family, config))
+    ema = EMA(model, config.ema_power, config.ema_max_decay) if spec.family.ema else None
+    optim = spec.family.optimizer(model, config)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, spec.family.lr_lambda(config))
+    state = TrainingState(_run_meta(spec, opts, config, data), model, ema, optim, sched)
     step, epoch, pos = 0, 0, 0
-    log_path = folder / "train_log.jsonl"
     if ck is not None:
-        model.load_state_dict(ck["model"])
-        if ema is not None:
-            ema.load_state_dict(ck["ema"])
-        optim.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        step, epoch, pos = ck["step"], ck["data"]["epoch"], ck["data"]["pos"]
-        torch.set_rng_state(ck["rng"]["torch"])
-        if torch.cuda.is_available() and ck["rng"].get("cuda") is not None:
-            torch.cuda.set_rng_state_all(ck["rng"]["cuda"])
-        if d.main:  # lines past the checkpoint are re-run: drop them
-            kept = [r for r in read_log(log_path) if r["step"] <= step]
-            atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in kept))
-    elif d.main and log_path.exists():  # a run that never reached a checkpoint: begun again
-        atomic_write_text(log_path, "")
+        step, epoch, pos = state.restore(ck)
+        if rank == 0:  # lines past the checkpoint are re-run: drop them
+            kept = [r for r in read_log(run.log) if r["step"] <= step]
+            atomic_write_text(run.log, "".join(json.dumps(r) + "\n" for r in kept))
+    elif rank == 0 and run.log.exists():  # a run that never reached a checkpoint: begun again
+        atomic_write_text(run.log, "")
     if ema is not None:
         ema.module.to(device)
     wrapped: nn.Module = _Loss(model)
-    if d.world > 1:
+    if world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
         wrapped = DistributedDataParallel(wrapped, device_ids=[device.index]
                                           if device.type == "cuda" else None)  # fmt: skip
-
-    meta = {
-        "policy": opts.policy, "family": family, "vision": vision,
-        "task": opts.task, "run": opts.run, "config": config.to_dict(),
-        "options": {"seed": opts.seed, "masks": opts.masks, "preset": opts.preset,
-                    "val_episodes": opts.val_episodes},
-        "episodes": [p.name for p in paths], "left_out": left_out,
-        "train_episodes": [paths[i].name for i in train_idx],
-        "val_episodes": [paths[i].name for i in val_idx],
-        "cache_key": builder.key(list(builder.memory_sha)), "segmenter": seg_info,
-        "memories": dict(builder.memory_sha), "cameras": ["static", "wrist"],
-    }  # fmt: skip
-
-    def checkpoint() -> dict[str, Any]:
-        return {
-            **meta, "step": step, "data": {"epoch": epoch, "pos": pos},
-            "model": model.state_dict(), "ema": None if ema is None else ema.state_dict(),
-            "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
-            "rng": {"torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
-        }  # fmt: skip
-
-    every = opts.checkpoint_every or max(1, config.steps // 10)
-    val_every = opts.val_every or every
-    if d.main:
-        folder.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        run.folder.mkdir(parents=True, exist_ok=True)
     model.train()
-    order = batches(train_data, config.batch_size, opts.seed, epoch, pos, d.rank, d.world)
-    t0, done_here, samples = time.perf_counter(), 0, 0
-    first_loss, last_loss, val = None, None, None
-    window: list[float] = []
-    try:
-        with bar(f"train {opts.policy}", total=config.steps) as b:
-            b.advance(step)
-            while step < config.steps:
-                if stop_after is not None and done_here >= stop_after:
-                    break
-                idx, epoch, pos = next(order)
-                batch = collate([train_data[i] for i in idx], device)
-                loss = wrapped(batch)
-                optim.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                optim.step()
-                sched.step()
-                if ema is not None:
-                    ema.update(model)
-                step += 1
-                done_here += 1
-                samples += len(idx) * d.world
-                value = float(loss.detach())
-                window.append(value)
-                first_loss = value if first_loss is None else first_loss
-                last_loss = value
-                rate = samples / max(1e-9, time.perf_counter() - t0)
-                lr = sched.get_last_lr()[0]
-                b.advance(1, loss=value, lr=lr, samples_s=rate)
-                if not d.main:
-                    continue
-                row: dict[str, Any] | None = None
-                if step % opts.log_every == 0 or step == config.steps:
-                    row = {"step": step, "loss": round(sum(window) / len(window), 6),
-                           "lr": lr, "samples_per_s": round(rate, 2)}  # fmt: skip
-                    window = []
-                if step % val_every == 0 or step == config.steps:
-                    net = ema.module if ema is not None else model
-                    val = validation_loss(net, val_data, config.batch_size, device, opts.seed)
-                    row = row or {"step": step}
-                    row["val_loss"] = None if val is None else round(val, 6)
-                if row is not None:  # appended: check the path as the atomic writers do
-                    with naming(log_path), open(check_links(log_path), "a") as f:
-                        f.write(json.dumps(row) + "\n")
-                if step % every == 0:
-                    save_checkpoint(folder / "checkpoints" / f"step_{step:07d}.pt", checkpoint())
-                    save_checkpoint(folder / "last.pt", checkpoint())
-    except KeyboardInterrupt:
-        if d.main:
-            save_checkpoint(folder / "last.pt", checkpoint())
-        raise
-    wall = time.perf_counter() - t0
+    loop = _Loop(opts, config, state, wrapped, (train_data, val_data), run, device)
+    loop.run((step, epoch, pos), stop_after)
+    return _finish(spec, opts, config, data, run, state, loop, len(train_data))
+
+
+class _Loop:
+    """The training steps of one call: batches, loss, optimiser and EMA steps, the log, the
+    validation loss, the checkpoints (last.pt also on Ctrl-C)."""
+
+    def __init__(self, opts: TrainOptions, config: Any, state: TrainingState,
+                 wrapped: nn.Module, data: tuple[Windows, Windows], run: Run,
+                 device: torch.device):  # fmt: skip
+        self.opts, self.config, self.state, self.wrapped, self.run_ = (opts, config, state,
+                                                                       wrapped, run)
+        self.train_data, self.val_data = data
+        self.device = device
+        self.done_here, self.samples, self.wall = 0, 0, 0.0
+        self.first_loss: float | None = None
+        self.last_loss: float | None = None
+        self.val: float | None = None
+
+    def run(self, at: tuple[int, int, int], stop_after: int | None) -> None:
+        opts, config, state, run = self.opts, self.config, self.state, self.run_
+        model, ema, optim, sched = state.model, state.ema, state.optim, state.sched
+        rank, world = distributed.rank_world()
+        step, epoch, pos = at
+        every = opts.checkpoint_every or max(1, config.steps // 10)
+        val_every = opts.val_every or every
+        order = batches(self.train_data, config.batch_size, opts.seed, epoch, pos, rank, world)
+        t0 = time.perf_counter()
+        window: list[float] = []
+        try:
+            with bar(f"train {opts.policy}", total=config.steps) as b:
+                b.advance(step)
+                while step < config.steps:
+                    if stop_after is not None and self.done_here >= stop_after:
+                        break
+                    idx, epoch, pos = next(order)
+                    batch = collate([self.train_data[i] for i in idx], self.device)
+                    loss = self.wrapped(batch)
+                    optim.zero_grad(set_to_none=True)
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+                    optim.step()
+                    sched.step()
+                    if ema is not None:
+                        ema.update(model)
+                    step += 1
+                    self.done_here += 1
+                    self.samples += len(idx) * world
+                    value = float(loss.detach())
+                    window.append(value)
+                    self.first_loss = value if self.first_loss is None else self.first_loss
+                    self.last_loss = value
+                    rate = self.samples / max(1e-9, time.perf_counter() - t0)
+                    lr = sched.get_last_lr()[0]
+                    b.advance(1, loss=value, lr=lr, samples_s=rate)
+                    if rank != 0:
+                        continue
+                    row: dict[str, Any] | None = None
+                    if step % opts.log_every == 0 or step == config.steps:
+                        row = {"step": step, "loss": round(sum(window) / len(window), 6),
+                               "lr": lr, "samples_per_s": round(rate, 2)}  # fmt: skip
+                        window = []
+                    if step % val_every == 0 or step == config.steps:
+                        net = ema.module if ema is not None else model
+                        self.val = validation_loss(net, self.val_data, config.batch_size,
+                                                   self.device, opts.seed)  # fmt: skip
+                        row = row or {"step": step}
+                        row["val_loss"] = None if self.val is None else round(self.val, 6)
+                    if row is not None:  # appended: check the path as the atomic writers do
+                        with naming(run.log), open(check_links(run.log), "a") as f:
+                            f.write(json.dumps(row) + "\n")
+                    if step % every == 0:
+                        state.save([run.step_file(step), run.last], step, epoch, pos)
+        except KeyboardInterrupt:
+            state.save([run.last], step, epoch, pos)
+            raise
+        self.wall = time.perf_counter() - t0
+        self.at = (step, epoch, pos)
+
+
+def _finish(spec: PolicySpec, opts: TrainOptions, config: Any, data: _Data, run: Run,
+            state: TrainingState, loop: _Loop, train_samples: int) -> dict[str, Any]:  # fmt: skip
+    """The summary; rank 0 writes last.pt, the loss curve and policy.json."""
+    step = loop.at[0]
+    wall, builder = loop.wall, data.builder
+    absent = None
+    if spec.vision.fsae:
+        present = torch.cat([e["present"].flatten() for e in data.episodes]).float()
+        absent = round(1 - float(present.mean()), 4)
     summary: dict[str, Any] = {
         "task": opts.task, "policy": opts.policy, "run": opts.run, "preset": opts.preset,
-        "masks": opts.masks if vision == "fsae" else None, "step": step, "steps": config.steps,
-        "complete": step >= config.steps, "train_episodes": len(train_idx),
-        "val_episodes": len(val_idx), "left_out": left_out, "train_samples": len(train_data),
-        "first_loss": first_loss, "last_loss": last_loss, "val_loss": val,
-        "steps_per_s": round(done_here / wall, 3) if wall > 0 else None,
-        "samples_per_s": round(samples / wall, 2) if wall > 0 else None,
+        "masks": opts.masks if spec.vision.fsae else None, "step": step, "steps": config.steps,
+        "complete": step >= config.steps, "train_episodes": len(data.train_idx),
+        "val_episodes": len(data.val_idx), "left_out": data.left_out,
+        "train_samples": train_samples,
+        "first_loss": loop.first_loss, "last_loss": loop.last_loss, "val_loss": loop.val,
+        "steps_per_s": round(loop.done_here / wall, 3) if wall > 0 else None,
+        "samples_per_s": round(loop.samples / wall, 2) if wall > 0 else None,
         "absent_rate": absent, "cache": {k: builder.stats[k] for k in
                                          ("episodes", "hits", "built", "frames", "seconds")},
-        "run_dir": str(folder),
+        "run_dir": str(run.folder),
     }  # fmt: skip
     if builder.stats["built"] and builder.stats.get("compute_s"):
         summary["cache"]["frames_per_s"] = round(
             builder.stats["frames"] / builder.stats["compute_s"], 2)
-    if d.main:
-        save_checkpoint(folder / "last.pt", checkpoint())
-        rows = read_log(log_path)
-        atomic_write_bytes(folder / "loss_curve.png",
-                           loss_curve_png(rows, f"{opts.task} {opts.policy} {opts.run}"))
-        atomic_write_json(folder / "policy.json", {**meta, "summary": summary})
+    if distributed.rank_world()[0] == 0:
+        state.save([run.last], *loop.at)
+        atomic_write_bytes(run.curve, loss_curve_png(read_log(run.log),
+                                                     f"{opts.task} {opts.policy} {opts.run}"))
+        atomic_write_json(run.info, {**state.meta, "summary": summary})
     return summary

@@ -5,11 +5,12 @@ A rollout writes `rollouts/<task>/<label>/<setting>/summary.json`: `label` is th
 demo_fo, target, seed, the episodes ([{index, success, reason, seconds, ticks}]), successes
 and n. The episodes are the truth: a file whose successes/n disagree with them is skipped.
 
-Rows follow the paper: Ours-DP (policy dp), Ours-ACT (act), DP (dp-scene), ACT (act-scene),
-S2-style DP (dp-s2), always shown; then the oracle-mask rows (the upper bound) and any other
-label found, only when they have a summary. Columns: task x setting (demo, distractors,
-similar), cells "k/n"; a method's total sums its cells ("out of 90" with 10 episodes in each
-of the 9). A cell with no summary is "—" (null in JSON), never a number.
+Rows follow the paper (the registry's order and names, fomtool/policies/factory.py): Ours-DP
+(policy dp), Ours-ACT (act), DP (dp-scene), ACT (act-scene), S2-style DP (dp-s2), always
+shown; then the oracle-mask rows (the upper bound) and any other label found, only when they
+have a summary. Columns: task x setting (demo, distractors, similar), cells "k/n"; a method's
+total sums its cells ("out of 90" with 10 episodes in each of the 9). A cell with no summary
+is "—" (null in JSON), never a number.
 
 A third table says how each cell's episodes ended (the outcome reasons) and, in simulation,
 how many touched the target (moved it more than `MOVED_M`) or moved a confuser: a policy that
@@ -27,6 +28,7 @@ from rich import box
 from rich.table import Table
 
 from fomtool.errors import FomtoolError
+from fomtool.policies.factory import POLICIES
 from fomtool.rollout.scenario import MOVED_M
 from fomtool.sim.tasks import TASKS
 
@@ -34,14 +36,10 @@ log = logging.getLogger(__name__)
 
 MAIN_SETTINGS = ("demo", "distractors", "similar")
 REUSE = "reuse"
-METHODS = (  # (row label, policy label): the paper's rows, in its order
-    ("Ours-DP", "dp"),
-    ("Ours-ACT", "act"),
-    ("DP", "dp-scene"),
-    ("ACT", "act-scene"),
-    ("S2-style DP", "dp-s2"),
-)
-REUSE_METHODS = METHODS[:2]
+# (row label, policy label): the paper's rows, in its order, from the registry; the reuse
+# table holds the policies whose FO memory is swapped in
+METHODS = tuple((p.row, p.name) for p in POLICIES.values())
+REUSE_METHODS = tuple((p.row, p.name) for p in POLICIES.values() if p.vision.memories)
 ORACLE = "-oracle"
 ORACLE_NOTE = "(oracle masks, upper bound)"
 MISSING = "—"

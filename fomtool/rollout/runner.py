@@ -51,6 +51,8 @@ from fomtool.data.episodes import (
 from fomtool.data.images import write_image
 from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
+from fomtool.policies.factory import get_policy, policy_names
+from fomtool.policies.run import find_run, trained_fos
 from fomtool.progress import bar
 from fomtool.robots.controls import Controls
 from fomtool.robots.interpolate import COMMAND_HZ
@@ -103,48 +105,6 @@ class RolloutOptions:
 # Inputs: the run, the FOs, the memories
 
 
-def find_run(ws: Workspace, task: str, policy: str, run: str | None) -> Path:
-    """The run folder: `run` (a run name, as train takes it), or the one whose last.pt is
-    newest; its checkpoint must say it is a run of `policy` on `task`."""
-    from fomtool.policies.train import checkpoint_header, run_dir
-
-    folder = ws.policy_dir(task, policy)
-    hint = f"train one with `fomtool train --policy {policy} --task {task}`"
-    if run is not None:
-        path = run_dir(ws, task, policy, run)
-        if not (path / "last.pt").is_file():
-            raise FomtoolError(f"no trained run {path} (no last.pt): {hint}")
-    else:
-        runs = [p for p in folder.iterdir() if (p / "last.pt").is_file()] if folder.is_dir() else []
-        if not runs:
-            raise FomtoolError(f"no trained run of {policy} for {task} in {folder}: {hint}")
-        path = max(runs, key=lambda p: (p / "last.pt").stat().st_mtime)
-    head = checkpoint_header(path / "last.pt")  # the header only: no tensor is read
-    if (head["policy"], head["task"]) != (policy, task):
-        raise FomtoolError(
-            f"{path / 'last.pt'} is a {head['policy']} run on {head['task']}, not {policy} on "
-            f"{task} (copied or moved?): roll it out with --policy {head['policy']} --task "
-            f"{head['task']}, or train {policy} on {task}"
-        )
-    return path
-
-
-def run_fos(ws: Workspace, meta: dict[str, Any]) -> tuple[str | None, str | None]:
-    """(active, passive) FO of the run's demonstrations (its first training episode)."""
-    from mcap.reader import make_reader
-
-    names = meta.get("train_episodes") or meta.get("episodes") or []
-    for name in names:
-        path = ws.demos_dir(meta["task"]) / name
-        if not path.is_file():
-            continue
-        with open(path, "rb") as f, contextlib.suppress(Exception):
-            for record in make_reader(f).iter_metadata():
-                if record.name == "episode":
-                    return record.metadata.get("active"), record.metadata.get("passive")
-    return None, None
-
-
 def _fo_handle(ws: Workspace, fo: str, world: Any) -> Any:
     """What dp-s2 needs of an FO without a memory: its id and category phrase."""
     phrase = ws.load_card(fo).phrase if ws.card_path(fo).exists() else ""
@@ -159,32 +119,28 @@ def output_dir(ws: Workspace, task: str, policy: str, masks: str, setting: str) 
     return ws.rollout_dir(task, f"{policy}-oracle" if masks == "oracle" else policy, setting)
 
 
-# ---------------------------------------------------------------------------------------------
-# A run of episodes
-
-
 def _prepare(ws: Workspace, opts: RolloutOptions) -> dict[str, Any]:
     """Every check that needs no model, cheapest first; returns what the run needs."""
-    from fomtool.policies.train import POLICIES
     from fomtool.rollout.scenario import SETTINGS
     from fomtool.sim.tasks import get_task
 
     task = get_task(opts.task)
-    if opts.policy not in POLICIES:
-        raise FomtoolError(f"unknown policy {opts.policy!r}: use one of {', '.join(POLICIES)}")
+    spec = get_policy(opts.policy)
     if opts.setting not in SETTINGS:
         raise FomtoolError(f"unknown setting {opts.setting!r}: use one of {', '.join(SETTINGS)}")
     if opts.robot not in ROBOTS:
         raise FomtoolError(f"unknown robot {opts.robot!r}: use one of {', '.join(ROBOTS)}")
     if opts.masks not in MASKS:
         raise FomtoolError(f"unknown --masks {opts.masks!r}: use one of {', '.join(MASKS)}")
-    vision = POLICIES[opts.policy][1]
-    if opts.masks == "oracle" and (opts.robot != "sim" or vision != "fsae"):
+    vision = spec.vision
+    if opts.masks == "oracle" and (opts.robot != "sim" or not vision.fsae):
         raise FomtoolError("--masks oracle feeds FSAE the simulator's masks: it needs --robot "
-                           f"sim and an FSAE policy (dp, act), not {opts.robot} {opts.policy}")
-    if opts.setting == "reuse" and vision == "scene":
+                           f"sim and an FSAE policy ({policy_names(lambda p: p.vision.fsae)}), "
+                           f"not {opts.robot} {opts.policy}")  # fmt: skip
+    if opts.setting == "reuse" and not vision.told_fos:
         raise FomtoolError(f"{opts.policy} sees the whole scene and cannot be told which FO to "
-                           "handle: the reuse setting needs dp, act or dp-s2")  # fmt: skip
+                           "handle: the reuse setting needs "
+                           f"{policy_names(lambda p: p.vision.told_fos, ' or ')}")  # fmt: skip
     if opts.episodes < 1:
         raise FomtoolError("--episodes must be at least 1")
     if opts.hold_ticks < 0:
@@ -203,11 +159,11 @@ def _prepare(ws: Workspace, opts: RolloutOptions) -> dict[str, Any]:
         if opts.active is not None and opts.setting != "reuse":
             task.check(world, opts.active, opts.passive or _default_passive(task, world))
     resolve_device(opts.device)
-    run_dir = find_run(ws, opts.task, opts.policy, opts.run)
+    run = find_run(ws, opts.task, opts.policy, opts.run)
     # before the segmenter and the policy load: a folder that cannot be written fails now
     check_writable(output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting),
                    "rollouts folder")  # fmt: skip
-    return {"task": task, "vision": vision, "world": world, "run_dir": run_dir,
+    return {"task": task, "vision": vision, "world": world, "run_dir": run.folder,
             "time_limit_s": float(limit)}  # fmt: skip
 
 
@@ -215,84 +171,108 @@ def _default_passive(task: Any, world: Any) -> str:
     return next(o.id for o in world.objects if o.category == task.passive_category)
 
 
-def run_rollouts(
-    ws: Workspace,
-    opts: RolloutOptions,
-    segmenter: Any = None,
-    keys: bool | None = None,
-    arm: Any = None,
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Run `opts.episodes` episodes; returns (summary, one row per episode). The summary is
-    also `rollouts/<task>/<policy>/<setting>/summary.json`, rewritten after every episode."""
-    import torch
-
-    from fomtool.memory import bank
-    from fomtool.policies.inference import DetectionHold, Policy
+def _fos(ws: Workspace, opts: RolloutOptions, p: dict[str, Any], meta: dict[str, Any]
+         ) -> tuple[tuple[str, str, str], list[Any]]:  # fmt: skip
+    """((DemoFO, target, passive), the scenarios of every episode): the FOs the run was
+    trained on (its policy.json), those --active / --passive name instead, the setting's
+    target; in simulation the scenes first, so a setting that cannot be placed fails now."""
     from fomtool.rollout.scenario import scenario_for
 
-    p = _prepare(ws, opts)
-    task, world, run_dir = p["task"], p["world"], p["run_dir"]
-    if opts.threads:
-        torch.set_num_threads(opts.threads)
-    if segmenter is None and p["vision"] != "scene":
-        from fomtool.seg.sam3 import Segmenter
-
-        segmenter = Segmenter.from_settings(ws.settings["segmenter"])
-    policy = Policy.load(ws, run_dir, segmenter if p["vision"] != "scene" else None, opts.device)
-    demo_active, demo_passive = run_fos(ws, policy.meta)
+    task, world = p["task"], p["world"]
+    demo_active, demo_passive = trained_fos(meta)
     passive = opts.passive or demo_passive
     if opts.setting == "reuse":
         demo_fo, reuse_target = demo_active, opts.active
     else:
         demo_fo, reuse_target = opts.active or demo_active, None
     if demo_fo is None or passive is None:
-        raise FomtoolError(f"the demonstrations of {run_dir} are not in {ws.demos_dir(opts.task)}"
-                           ": name the FOs with --active and --passive")  # fmt: skip
-    scenarios = []
-    if world is not None:  # the scenes first: a setting that cannot be placed fails now
+        raise FomtoolError(f"{p['run_dir']} was trained by an older fomtool: its policy.json "
+                           "does not name the FOs it was trained on; name them with --active "
+                           "and --passive (or train it again)")  # fmt: skip
+    if world is not None:
         scenarios = [scenario_for(task, world, demo_fo, passive, opts.setting, i, opts.seed,
                                   reuse_target) for i in range(opts.episodes)]  # fmt: skip
-        target = scenarios[0].target
-    else:
-        target = reuse_target or demo_fo
-        if opts.setting == "reuse" and reuse_target is None:
-            raise FomtoolError("--setting reuse on the real arm: name the SimilarFO with --active")
-        for role, fo in (("active", target), ("passive", passive)):
-            if ws.card_path(fo).exists():
-                card = ws.load_card(fo)
-                want = task.active_category if role == "active" else task.passive_category
-                if card.category != want:
-                    raise FomtoolError(f"{task.name} needs a {want} as the {role} object, but "
-                                       f"{fo!r} is a {card.category}")  # fmt: skip
-    oracle = opts.masks == "oracle"
-    if p["vision"] == "fsae" and not oracle:  # the target's own memory: nothing retrained
-        policy.set_fos(bank.load(ws, target, policy.seg), bank.load(ws, passive, policy.seg))
-    elif p["vision"] == "s2":
+        return (demo_fo, scenarios[0].target, passive), scenarios
+    target = reuse_target or demo_fo
+    if opts.setting == "reuse" and reuse_target is None:
+        raise FomtoolError("--setting reuse on the real arm: name the SimilarFO with --active")
+    for role, fo in (("active", target), ("passive", passive)):
+        if ws.card_path(fo).exists():
+            card = ws.load_card(fo)
+            want = task.active_category if role == "active" else task.passive_category
+            if card.category != want:
+                raise FomtoolError(f"{task.name} needs a {want} as the {role} object, but "
+                                   f"{fo!r} is a {card.category}")  # fmt: skip
+    return (demo_fo, target, passive), []
+
+
+def _load_policy(ws: Workspace, opts: RolloutOptions, p: dict[str, Any], segmenter: Any) -> Any:
+    """The trained policy (and the workspace's segmenter where it reads one)."""
+    from fomtool.policies.inference import Policy
+
+    if opts.threads:
+        import torch
+
+        torch.set_num_threads(opts.threads)
+    if segmenter is None and p["vision"].segmenter:
+        from fomtool.seg.sam3 import Segmenter
+
+        segmenter = Segmenter.from_settings(ws.settings["segmenter"])
+    return Policy.load(ws, p["run_dir"], segmenter if p["vision"].segmenter else None,
+                       opts.device)  # fmt: skip
+
+
+def _tell_fos(ws: Workspace, policy: Any, p: dict[str, Any], fos: tuple[str, str],
+              oracle: bool, hold_ticks: int) -> None:  # fmt: skip
+    """Give the policy this rollout's FOs (target, passive): their memories (the target's own:
+    nothing retrained), or their category phrases; and the detection hold."""
+    from fomtool.memory import bank
+    from fomtool.policies.inference import DetectionHold
+
+    vision = p["vision"]
+    if vision.memories and not oracle:
+        policy.set_fos(*(bank.load(ws, fo, policy.seg) for fo in fos))
+    elif vision.phrases:
         policy.set_fos(*(bank.load(ws, fo, policy.seg) if bank.exists(ws, fo)
-                         else _fo_handle(ws, fo, world) for fo in (target, passive)))  # fmt: skip
-    if p["vision"] != "scene":
-        policy.hold = DetectionHold(opts.hold_ticks)
+                         else _fo_handle(ws, fo, p["world"]) for fo in fos))  # fmt: skip
+    if vision.segmenter:
+        policy.hold = DetectionHold(hold_ticks)
+
+
+def run_rollouts(
+    ws: Workspace,
+    opts: RolloutOptions,
+    segmenter: Any = None,
+    keys: bool | None = None,
+    arm: Robot | None = None,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Run `opts.episodes` episodes; returns (summary, one row per episode). The summary is
+    also `rollouts/<task>/<policy>/<setting>/summary.json`, rewritten after every episode.
+    `arm`: an unconnected robot to use instead of the one `opts.robot` names."""
+    p = _prepare(ws, opts)
+    policy = _load_policy(ws, opts, p, segmenter)
+    (demo_fo, target, passive), scenarios = _fos(ws, opts, p, policy.meta)
+    oracle = opts.masks == "oracle"
+    _tell_fos(ws, policy, p, (target, passive), oracle, opts.hold_ticks)
     labels = dict(zip(policy.fo_ids, (("active", target), ("passive", passive)), strict=True))
     folder = output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting)
-    summary = _start_summary(folder, opts, run_dir, (demo_fo, target, passive),
-                             p["time_limit_s"], opts.masks if p["vision"] == "fsae" else None)
-    done = {e["index"] for e in summary["episodes"]}
+    summary = _start_summary(folder, opts, p["run_dir"], (demo_fo, target, passive),
+                             p["time_limit_s"], opts.masks if p["vision"].fsae else None)
     arm = arm or open_robot(ws, opts.robot, drive=True, paced=opts.paced, segmented=oracle)
+    keys = os.isatty(0) if keys is None else keys
     wall0 = time.monotonic()
     rows: list[dict[str, Any]] = []
     lags: list[float] = []
     timing: dict[str, list[float]] = {}
+    done = {e["index"] for e in summary["episodes"]}
     try:
         arm.connect()
         with Controls(keys=False) as controls, bar(f"rollout {opts.policy} {opts.setting}",
                                              total=opts.episodes) as b:  # fmt: skip
             b.advance(len(done))
-            for i in range(opts.episodes):
-                if i in done:
-                    continue
-                scene = (SimScene(arm, task, scenarios[i]) if arm.simulated else
-                         OperatorScene(task, target, passive, os.isatty(0) if keys is None
-                                       else keys))  # fmt: skip
+            for i in (i for i in range(opts.episodes) if i not in done):
+                scene = (SimScene(arm, p["task"], scenarios[i]) if arm.simulated
+                         else OperatorScene(p["task"], target, passive, keys))  # fmt: skip
                 res, row = _one_episode(arm, policy, scene, folder, i, opts, summary,
                                         (p["time_limit_s"], controls, oracle, labels))
                 lags += res.command_lags

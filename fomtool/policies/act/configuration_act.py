@@ -8,8 +8,9 @@ from typing import Any
 
 from fomtool.errors import FomtoolError
 from fomtool.policies.scene import STRIDE
+from fomtool.policies.vision import get_vision
 
-VISIONS = ("fsae", "scene")
+VISIONS = ("fsae", "scene")  # of the registry's (fomtool/policies/vision.py), those ACT reads
 
 
 @dataclass
@@ -43,7 +44,7 @@ class ACTConfig:
 
     @property
     def visual_tokens(self) -> int:
-        if self.vision == "fsae":
+        if get_vision(self.vision).fsae:
             return self.fo_views * self.pool**2  # 4 x 64 = 256
         return 2 * (self.scene_size // STRIDE) ** 2
 
@@ -52,11 +53,10 @@ class ACTConfig:
         return self.visual_tokens + 2  # + latent + state = 258
 
     def validate(self) -> ACTConfig:
-        if self.vision not in VISIONS:
-            raise FomtoolError(f"unknown vision {self.vision!r}: use one of {VISIONS}")
+        vision = get_vision(self.vision, VISIONS)
         if self.dim_model % self.n_heads:
             raise FomtoolError("dim_model must divide by n_heads")
-        if self.vision == "scene" and self.scene_size % STRIDE:
+        if "images" in vision.reads and self.scene_size % STRIDE:
             raise FomtoolError(f"scene_size must divide by {STRIDE}")
         return self
 

@@ -15,6 +15,7 @@ from fomtool.policies.act.configuration_act import ACTConfig
 from fomtool.policies.dataset import Normalizer
 from fomtool.policies.fsae import FSAEACT
 from fomtool.policies.scene import STRIDE, SceneTokens
+from fomtool.policies.vision import get_vision
 
 
 def sine_1d(n: int, d: int) -> Tensor:
@@ -86,11 +87,12 @@ class ACTPolicy(nn.Module):
         self.vae_out = nn.Linear(d, 2 * cfg.latent_dim)
         self.register_buffer("vae_pos", sine_1d(cfg.chunk_size + 2, d)[None], persistent=False)
         # observation encoder
-        if cfg.vision == "fsae":
+        self.vision = get_vision(cfg.vision)
+        if self.vision.fsae:
             self.visual: nn.Module = FSAEACT(cfg.feature_dim, d, cfg.pool)
             cells, slots = cfg.pool, cfg.fo_views  # positions per FO-view and per cell
         else:
-            self.visual = SceneTokens(False, cfg.scene_width, d)
+            self.visual = SceneTokens("s2mask" in self.vision.reads, cfg.scene_width, d)
             cells, slots = cfg.scene_size // STRIDE, 2  # positions per view and per cell
         self.register_buffer("cell_pos", sine_2d(cells, cells, d), persistent=False)
         self.slot_pos = nn.Parameter(torch.randn(slots, 1, d) * 0.02)
@@ -102,9 +104,10 @@ class ACTPolicy(nn.Module):
         self.decoder = nn.ModuleList([DecoderLayer(cfg) for _ in range(cfg.n_decoder_layers)])
         self.decoder_norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, cfg.action_dim)
+        self.reset()
 
     def _visual_tokens(self, batch: dict[str, Tensor]) -> Tensor:
-        if self.config.vision == "fsae":
+        if self.vision.fsae:
             tok = self.visual(batch["fsae"], batch["boxes"], batch["present"].bool())
             return tok.reshape(len(tok), self.config.fo_views, -1, tok.shape[-1])
         return self.visual(batch)  # (B, 2, cells, d)
@@ -152,9 +155,28 @@ class ACTPolicy(nn.Module):
         return l1 + self.config.kl_weight * kld
 
     @torch.no_grad()
-    def predict_chunk(self, batch: dict[str, Tensor]) -> Tensor:
-        """(B, chunk, A) in robot units, latent zero."""
+    def predict_chunk(self, batch: dict[str, Tensor],
+                      generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
+        """(B, chunk, A) in robot units, latent zero (deterministic: no generator needed)."""
         return self.action_norm.inverse(self(batch)[0])
+
+    # -- running actions (a rollout) --------------------------------------------------------
+
+    def reset(self) -> None:
+        """A new episode: the ensembled chunks are forgotten."""
+        self.ensembler = ACTTemporalEnsembler(self.config.temporal_ensemble_coeff,
+                                              self.config.chunk_size)  # fmt: skip
+
+    plans_next = True  # a chunk at every observation
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor],
+                      generator: torch.Generator | None = None
+                      ) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """The action (B, A) to execute now, in robot units: the temporal ensemble of every
+        chunk predicted so far for this step; and this observation's chunk (B, chunk, A)."""
+        chunk = self.predict_chunk(batch)
+        return self.ensembler.update(chunk.cpu()), chunk
 
 
 class ACTTemporalEnsembler:

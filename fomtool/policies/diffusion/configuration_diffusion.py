@@ -7,8 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-
-VISIONS = ("fsae", "scene", "s2")
+from fomtool.policies.vision import get_vision
 
 
 @dataclass
@@ -48,7 +47,7 @@ class DiffusionConfig:
 
     @property
     def visual_dim(self) -> int:
-        if self.vision == "fsae":
+        if get_vision(self.vision).fsae:
             return self.fo_views * (2 * self.keypoints + 4)  # 4 x 36 = 144
         return 2 * 2 * self.scene_keypoints  # two views, (x, y) per keypoint
 
@@ -61,8 +60,7 @@ class DiffusionConfig:
         return self.global_cond_dim + self.diffusion_step_embed_dim  # 164 + 128 = 292
 
     def validate(self) -> DiffusionConfig:
-        if self.vision not in VISIONS:
-            raise FomtoolError(f"unknown vision {self.vision!r}: use one of {VISIONS}")
+        get_vision(self.vision)
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise FomtoolError(f"horizon {self.horizon} must divide by "
                                f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "

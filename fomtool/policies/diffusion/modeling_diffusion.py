@@ -7,6 +7,7 @@ embedding (128) = 292 (paper preset). DDPM noising in training, DDIM sampling at
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import torch
 import torch.nn.functional as F
@@ -17,6 +18,7 @@ from fomtool.policies.dataset import Normalizer
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.policies.fsae import FSAEDiffusion
 from fomtool.policies.scene import SceneKeypoints
+from fomtool.policies.vision import get_vision
 
 
 def _schedulers(cfg: DiffusionConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
@@ -110,19 +112,21 @@ class DiffusionPolicy(nn.Module):
     def __init__(self, cfg: DiffusionConfig):
         super().__init__()
         self.config = cfg.validate()
-        if cfg.vision == "fsae":
+        self.vision = get_vision(cfg.vision)
+        if self.vision.fsae:
             self.encoder: nn.Module = FSAEDiffusion(cfg.feature_dim, cfg.keypoints)
         else:
-            self.encoder = SceneKeypoints(cfg.vision == "s2", cfg.scene_width,
+            self.encoder = SceneKeypoints("s2mask" in self.vision.reads, cfg.scene_width,
                                           cfg.scene_keypoints)  # fmt: skip
         self.unet = ConditionalUnet1D(cfg)
         self.state_norm = Normalizer(cfg.state_dim)
         self.action_norm = Normalizer(cfg.action_dim)
         self.ddpm, self.ddim = _schedulers(cfg)
+        self.reset()
 
     def global_condition(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, 164) in the paper preset: the visual condition and the normalised state."""
-        if self.config.vision == "fsae":
+        if self.vision.fsae:
             vis = self.encoder(batch["fsae"], batch["boxes"], batch["present"].bool())
         else:
             vis = self.encoder(batch)
@@ -158,3 +162,27 @@ class DiffusionPolicy(nn.Module):
         """(B, n_action_steps, action_dim) actions in robot units: what a rollout executes."""
         x = self.sample(batch, steps, generator)[:, : self.config.n_action_steps]
         return self.action_norm.inverse(x)
+
+    # -- running actions (a rollout) --------------------------------------------------------
+
+    def reset(self) -> None:
+        """A new episode: the queued actions of the last chunk are forgotten."""
+        self._queue: deque[Tensor] = deque()
+
+    @property
+    def plans_next(self) -> bool:
+        """Whether the next `select_action` predicts a chunk (and so reads its observation)."""
+        return not self._queue
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor] | None,
+                      generator: torch.Generator | None = None
+                      ) -> tuple[Tensor, Tensor | None]:  # fmt: skip
+        """The action (B, action_dim) to execute now, in robot units, and the chunk
+        (B, n_action_steps, action_dim) when this call predicted one: a new chunk by DDIM once
+        the executed actions of the last one ran out (`batch` is read only then)."""
+        chunk = None
+        if not self._queue:
+            chunk = self.predict_chunk(batch, generator=generator)
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft(), chunk

@@ -1,0 +1,226 @@
+"""The policy registry: a policy's name -> its model family (configuration, model, training
+recipe; the model owns how its actions run: `select_action`, `reset`) and its vision (what it
+reads, fomtool/policies/vision.py), as LeRobot's `get_policy_class`. Adding a policy is one
+entry here; train, rollout, the CLI help and `rollout report` read the names from it.
+
+    spec = get_policy("dp")
+    config = spec.make_config("cpu", {"steps": 100})
+    model = spec.build_model(config)          # DiffusionPolicy
+    spec.vision.segmenter, spec.vision.reads  # True, ("fsae", "boxes", "present")
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from fomtool.errors import FomtoolError
+from fomtool.policies.vision import FSAE, S2, SCENE, Vision
+
+if TYPE_CHECKING:  # the registry itself imports no torch: the CLI's help reads it
+    import torch
+    from torch import nn
+
+PRESETS = ("paper", "cpu")
+# Settings that may be 0 (every other number must be > 0), and those below 1: a value out of
+# range is one line here, not a ZeroDivisionError or an endless loop deep in the model.
+MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
+               "temporal_ensemble_coeff", "betas", "ema_max_decay"}  # fmt: skip
+BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Model families
+
+
+class Family:
+    """A model family: its configuration, model and training recipe."""
+
+    name: str
+    ema = False  # training keeps an exponential moving average of the weights for deployment
+
+    def config_class(self) -> type:
+        raise NotImplementedError
+
+    def preset(self, preset: str, **settings: Any) -> Any:
+        raise NotImplementedError
+
+    def model_class(self) -> type[nn.Module]:
+        raise NotImplementedError
+
+    def optimizer(self, model: nn.Module, config: Any) -> torch.optim.Optimizer:
+        raise NotImplementedError
+
+    def lr_lambda(self, config: Any) -> Any:
+        """The learning-rate factor of each step."""
+        return lambda step: 1.0
+
+    def horizon(self, config: Any) -> int:
+        """How many future actions a training window holds."""
+        raise NotImplementedError
+
+    def make_config(self, vision: str, preset: str, overrides: dict[str, Any]) -> Any:
+        """A preset with `overrides` (--steps, --set ...), each checked by type and range."""
+        if preset not in PRESETS:
+            raise FomtoolError(f"unknown preset {preset!r}: use one of {', '.join(PRESETS)}")
+        known = self.config_class().__dataclass_fields__
+        bad = [k for k in overrides if k not in known or k in ("vision", "extra")]
+        if bad:
+            raise FomtoolError(f"{', '.join(bad)} is not a setting of {self.name} policies")
+        defaults = self.config_class()()
+        clean = {}
+        for key, value in overrides.items():
+            default = getattr(defaults, key)
+            if isinstance(default, tuple) and isinstance(value, list):
+                value = tuple(value)
+            ok = isinstance(value, type(default)) or (isinstance(default, float)
+                                                      and isinstance(value, int))  # fmt: skip
+            if not ok or isinstance(value, bool) != isinstance(default, bool):
+                raise FomtoolError(f"setting {key} must be {type(default).__name__}, got {value!r}")
+            _check_range(key, value)
+            clean[key] = float(value) if isinstance(default, float) else value
+        return self.preset(preset, vision=vision, **clean)
+
+    def config_from_dict(self, d: dict[str, Any]) -> Any:
+        return self.config_class().from_dict(d)
+
+    def build_model(self, config: Any) -> nn.Module:
+        return self.model_class()(config)
+
+
+def _check_range(key: str, value: Any) -> None:
+    for v in value if isinstance(value, tuple) else (value,):
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            continue
+        low = v >= 0 if key in MAY_BE_ZERO else v > 0
+        high = {"< 1": v < 1, "<= 1": v <= 1}.get(BELOW_ONE.get(key, ""), True)
+        if not (math.isfinite(v) and low and high):
+            want = ">= 0" if key in MAY_BE_ZERO else "> 0"
+            want += f" and {BELOW_ONE[key]}" if key in BELOW_ONE else ""
+            raise FomtoolError(f"setting {key} must be {want}, got {value!r}")
+
+
+class Diffusion(Family):
+    """Diffusion Policy: Adam, linear warm-up and cosine decay, EMA weights deployed; a chunk
+    of `n_action_steps` executed before it replans."""
+
+    name = "diffusion"
+    ema = True
+
+    def config_class(self) -> type:
+        from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+        return DiffusionConfig
+
+    def preset(self, preset: str, **settings: Any) -> Any:
+        from fomtool.policies.diffusion.configuration_diffusion import preset as make
+
+        return make(preset, **settings)
+
+    def model_class(self) -> type[nn.Module]:
+        from fomtool.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+        return DiffusionPolicy
+
+    def optimizer(self, model: nn.Module, config: Any) -> torch.optim.Optimizer:
+        import torch
+
+        params = [p for p in model.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=config.lr, betas=config.betas,
+                                weight_decay=config.weight_decay)  # fmt: skip
+
+    def lr_lambda(self, config: Any) -> Any:
+        warm, total = max(1, config.warmup_steps), max(1, config.steps)
+
+        def cosine(step: int) -> float:  # the reference DP: linear warm-up, cosine decay
+            if step < warm:
+                return (step + 1) / warm
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+
+        return cosine
+
+    def horizon(self, config: Any) -> int:
+        return config.horizon
+
+
+class ACT(Family):
+    """ACT: AdamW at a constant rate; a chunk at every step, temporally ensembled."""
+
+    name = "act"
+
+    def config_class(self) -> type:
+        from fomtool.policies.act.configuration_act import ACTConfig
+
+        return ACTConfig
+
+    def preset(self, preset: str, **settings: Any) -> Any:
+        from fomtool.policies.act.configuration_act import preset as make
+
+        return make(preset, **settings)
+
+    def model_class(self) -> type[nn.Module]:
+        from fomtool.policies.act.modeling_act import ACTPolicy
+
+        return ACTPolicy
+
+    def optimizer(self, model: nn.Module, config: Any) -> torch.optim.Optimizer:
+        import torch
+
+        params = [p for p in model.parameters() if p.requires_grad]
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+
+    def horizon(self, config: Any) -> int:
+        return config.chunk_size
+
+
+FAMILIES: dict[str, Family] = {f.name: f for f in (Diffusion(), ACT())}
+
+
+# ---------------------------------------------------------------------------------------------
+# Policies
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    name: str  # --policy
+    family: Family
+    vision: Vision
+    row: str  # its row in `rollout report` (the paper's name)
+
+    def make_config(self, preset: str, overrides: dict[str, Any]) -> Any:
+        return self.family.make_config(self.vision.name, preset, overrides)
+
+    def config_from_dict(self, d: dict[str, Any]) -> Any:
+        return self.family.config_from_dict(d)
+
+    def build_model(self, config: Any) -> nn.Module:
+        return self.family.build_model(config)
+
+
+POLICIES: dict[str, PolicySpec] = {p.name: p for p in (  # the paper's rows, in its order
+    PolicySpec("dp", FAMILIES["diffusion"], FSAE, "Ours-DP"),
+    PolicySpec("act", FAMILIES["act"], FSAE, "Ours-ACT"),
+    PolicySpec("dp-scene", FAMILIES["diffusion"], SCENE, "DP"),
+    PolicySpec("act-scene", FAMILIES["act"], SCENE, "ACT"),
+    PolicySpec("dp-s2", FAMILIES["diffusion"], S2, "S2-style DP"),
+)}  # fmt: skip
+
+
+def get_policy(name: str) -> PolicySpec:
+    """The registry's entry of `name` (FomtoolError naming the known ones)."""
+    if name not in POLICIES:
+        raise FomtoolError(f"unknown policy {name!r}: use one of {', '.join(POLICIES)}")
+    return POLICIES[name]
+
+
+def policy_names(which: Any = None, last: str = ", ", notes: bool = False) -> str:
+    """The policies (`which(spec)` true, default all) as text: "dp, act or dp-s2" with
+    last=" or "; `notes` adds each vision's note after the last policy of a run sharing it
+    ("dp, act (FOM-SAM3 + FSAE), dp-scene, ...")."""
+    specs = [p for p in POLICIES.values() if which is None or which(p)]
+    words = []
+    for i, p in enumerate(specs):
+        end = i + 1 == len(specs) or specs[i + 1].vision != p.vision
+        words.append(f"{p.name} ({p.vision.note})" if notes and end and p.vision.note else p.name)
+    return ", ".join(words[:-1]) + last + words[-1] if len(words) > 1 else "".join(words)
