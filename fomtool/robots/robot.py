@@ -82,6 +82,8 @@ class Robot(abc.ABC):
         self.drive = drive
         self.cameras = {}
         self.tap = CanTap()
+        self.client: Any = None  # PiperDriver (driving) or LeaderSniffer (listening)
+        self._bus: Any = None
 
     @abc.abstractmethod
     def connect(self) -> None:
@@ -140,6 +142,16 @@ class Robot(abc.ABC):
     @abc.abstractmethod
     def disconnect(self) -> None:
         """Release the bus and the cameras. Sends nothing (never a power cut)."""
+
+    def _leave_bus(self) -> None:
+        """Stop the bus client and shut the bus (once; a second call does nothing)."""
+        client, bus, self.client, self._bus = self.client, self._bus, None, None
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            if bus is not None:
+                bus.shutdown()
 
     def _driver(self) -> Any:
         if not self.drive:

@@ -43,8 +43,6 @@ class SimRobot(Robot):
         super().__init__(drive)
         self.ws, self.camera_size, self.paced, self.segmented = ws, camera_size, paced, segmented
         self.lab: Any = None
-        self.client: Any = None
-        self._bus: Any = None
         self._connected = False
         self._objmaps: dict[str, np.ndarray] = {}
 
@@ -137,13 +135,8 @@ class SimRobot(Robot):
                 "after_s": STOP_SETTLE_S}  # fmt: skip
 
     def disconnect(self) -> None:
-        if self.client is not None:
-            with contextlib.suppress(Exception):
-                self.client.close()
-            self.client = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
+        with contextlib.suppress(Exception):
+            self._leave_bus()
         if self.lab is not None:
             self.lab.close()
             self.lab = None

@@ -47,8 +47,6 @@ class PiperRobot(Robot):
         super().__init__(drive)
         self.ws, self.camera_size = ws, camera_size
         self.clock = WallClock()
-        self.client: Any = None
-        self._bus: Any = None
 
     def connect(self) -> None:
         try:
@@ -79,12 +77,7 @@ class PiperRobot(Robot):
         return self.cameras[name].latest()  # type: ignore[attr-defined]
 
     def disconnect(self) -> None:
-        if self.client is not None:
-            self.client.close()
-            self.client = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
+        self._leave_bus()
         for cam in self.cameras.values():
             cam.close()
         self.cameras = {}
