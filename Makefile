@@ -7,7 +7,7 @@ DEMO ?= demo-ws
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint man bench reproduce clean-demo pretrain pretrain-gen1 pretrain-cnn-only
+.PHONY: demo test lint man bench reproduce clean-demo pretrain pretrain-gen1 pretrain-cnn-only pretrain-gen3
 
 # On a machine without CUDA, the CPU build of torch goes in first, so nothing pulls a CUDA build.
 $(VENV)/.installed: pyproject.toml
@@ -74,7 +74,7 @@ demo: $(VENV)/.installed
 	$(FOMTOOL) demos validate -w $(DEMO) $(DEMO)/rollouts/Collect_Can/act-oracle/similar
 	$(FOMTOOL) rollout report -w $(DEMO)
 
-# --- segmenter: pretrain the embedded default (fomtool/seg/pretrain.py) ------------------------
+# --- segmenter: pretrain the embedded default (fomtool/seg/pretrain/) ------------------------
 # The shipped checkpoint, the second generation (the Recipe defaults): SAM3's heads over the
 # first generation's ViT (frozen) fused with the frozen EfficientNet-Lite0 from its package,
 # warm-started from the first generation (docs/pretrain/gen1, what `pretrain-gen1` made);
@@ -101,3 +101,12 @@ pretrain-gen1: $(VENV)/.installed
 # FPN neck and SAM3's heads from scratch at 336 px.
 pretrain-cnn-only: $(VENV)/.installed
 	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --cnn-only --run runs/pretrain-v2 --no-export
+
+# The third generation (docs/pretrain/third-generation.md, in progress, not yet shipped): SAM3's
+# heads on a 32 x 32 grid of the CNN's stride 16 (448 px), concept, artwork and visual exemplar
+# prompts; an 8-hour budget, warm-started from the first generation. Resumable: run it again
+# (STOP=M pauses once the run has trained M minutes in all) until it reports done.
+STOP ?=
+pretrain-gen3: $(VENV)/.installed
+	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --generation 3 --run runs/pretrain-gen3 \
+	  --no-export $(if $(STOP),--stop-after $(STOP))

@@ -54,7 +54,7 @@ def random_builtin_sized(path: Path) -> Path:
     from transformers import Sam3Model
 
     from fomtool.seg.config import small_config
-    from fomtool.seg.pretrain import Recipe
+    from fomtool.seg.pretrain.recipes import Recipe
     from fomtool.seg.sam3 import ConceptTokenizer
     from fomtool.seg.vocabulary import concept_words
 

@@ -43,7 +43,8 @@ def load(checkpoint: str, size: int | None):
     from transformers import Sam3Model
 
     from fomtool.seg.config import small_config
-    from fomtool.seg.pretrain import Recipe, build_segmenter
+    from fomtool.seg.pretrain.recipes import Recipe
+    from fomtool.seg.pretrain.training import build_segmenter
     from fomtool.seg.sam3 import Segmenter as S
 
     r = Recipe()

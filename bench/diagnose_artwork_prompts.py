@@ -18,18 +18,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fomtool.seg import pretrain
+from fomtool.seg.pretrain.evaluation import artwork_prompts
+from fomtool.seg.pretrain.recipes import Recipe
+from fomtool.seg.pretrain.scenes import SceneSet, attach_patterns
 from fomtool.seg.sam3 import Segmenter
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 @torch.no_grad()
-def artwork_presence(seg: Segmenter, data: pretrain.SceneSet, scenes: int) -> np.ndarray:
+def artwork_presence(seg: Segmenter, data: SceneSet, scenes: int) -> np.ndarray:
     """(n, 3) presence of the worn artwork's phrase, another artwork's, the plain phrase."""
     seg.model.eval()
     rows = []
-    for i, worn, other, plain in pretrain.artwork_prompts(data, scenes):
+    for i, worn, other, plain in artwork_prompts(data, scenes):
         tokens, valid = seg.concept_tokens([worn, other, plain])
         vis = seg.vision(seg.preprocess([data.images[i]])).select([0, 0, 0])
         rows.append(seg.forward(vis, tokens, valid).presence.tolist())
@@ -43,9 +45,9 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=80)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    r = pretrain.Recipe()
-    data = pretrain.SceneSet.load(sorted(a.cache.glob("eval_*.npz")))
-    pretrain.attach_patterns(data, r.eval_worlds, r.eval_scenes_per_world)
+    r = Recipe()
+    data = SceneSet.load(sorted(a.cache.glob("eval_*.npz")))
+    attach_patterns(data, r.eval_worlds, r.eval_scenes_per_world)
     for ck in a.checkpoints:
         p = artwork_presence(Segmenter.load(ck, device="cpu"), data, a.scenes)
         worn, other, plain = p.mean(0)

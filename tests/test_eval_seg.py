@@ -102,7 +102,7 @@ def _builtin_recall() -> float | None:
 
 
 def _builtin_below_bar() -> bool:
-    from fomtool.seg.pretrain import QUALITY_BAR
+    from fomtool.seg.pretrain.evaluation import QUALITY_BAR
 
     metrics = json.loads((BUILTIN_DIR / "fomtool.json").read_text()).get("metrics", {})
     return any(metrics.get(k, 0.0) < bar for k, bar in QUALITY_BAR.items())

@@ -38,7 +38,8 @@ def test_builtin_quick_quality_bar():
     """A few scenes of unseen worlds: the builtin measures what its card says (within the noise
     of a small set), and the quick version of the issue's bar holds where the card says the
     200-scene bar is met (otherwise the shortfall is reported as an expected failure)."""
-    from fomtool.seg.pretrain import QUALITY_BAR, SceneSet, evaluate, render_world_scenes
+    from fomtool.seg.pretrain.evaluation import QUALITY_BAR, evaluate
+    from fomtool.seg.pretrain.scenes import SceneSet, render_world_scenes
 
     seg = Segmenter.load("builtin", device="cpu")
     scenes = []

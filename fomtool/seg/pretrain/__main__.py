@@ -1,0 +1,5 @@
+"""`python -m fomtool.seg.pretrain`: render, train, export."""
+
+from fomtool.seg.pretrain.cli import main
+
+main()
