@@ -3,7 +3,8 @@ the vision pass vs the heads, throughput for N prompts sharing one vision pass, 
 pass against the first-generation embedded model (a 96-d x 4 ViT at 168 px, timed with random
 weights: its speed does not depend on them).
 
-    .venv/bin/python bench/bench_seg.py [--checkpoint builtin|DIR] [--size PX] [--reps N]
+    .venv/bin/python bench/bench_seg.py [--checkpoint builtin|DIR] [--size PX] [--reps N] \
+        [--third-generation]
 
 The paper (RTX 5090, real SAM3 at 504): text prompt 48.2 ms, preloaded memory 43.3 ms.
 Without the builtin checkpoint (before `make pretrain`) a random model of the builtin's
@@ -76,6 +77,9 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=None)
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--threads", type=int, default=int(os.environ.get("FOMTOOL_THREADS", "2")))
+    ap.add_argument("--third-generation", action="store_true",
+                    help="also time the third generation's architecture (random weights: the "
+                    "heads on a 32 x 32 grid) against this model, in the same run")  # fmt: skip
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     seg, what = load(a.checkpoint, a.size)
@@ -123,6 +127,24 @@ def main() -> None:
         f"vision pass of the first-generation builtin (ViT 96-d x 4, 168 px): {o_ms:.1f} +- "
         f"{o_sd:.1f} ms; this model's / it: {v_ms / o_ms:.2f}"
     )
+
+    if a.third_generation:
+        from fomtool.seg.pretrain.recipes import THIRD_GENERATION, Recipe
+        from fomtool.seg.pretrain.training import build_segmenter
+
+        g3 = build_segmenter(Recipe(**THIRD_GENERATION))  # random weights, in eval mode
+        gpx = g3.preprocess([image])
+        gvis = g3.vision(gpx)
+        gmem = g3.concept_tokens([phrase])
+        gv, gv_sd = timed(lambda: g3.vision(gpx), a.reps)
+        gh, gh_sd = timed(lambda: g3.forward(gvis, *gmem), a.reps)
+        gt, _ = timed(lambda: g3.forward(gvis, *g3.concept_tokens([phrase])), a.reps)
+        print(
+            f"third generation (heads on {g3.image_size // 14} x {g3.image_size // 14}, "
+            f"{g3.pixel_size} px CNN): vision {gv:.1f} +- {gv_sd:.1f} ms ({gv / v_ms:.2f}x this "
+            f"model's), heads {gh:.1f} +- {gh_sd:.1f} ms ({gh / h_ms:.2f}x), text prompt + "
+            f"heads {gt:.1f} ms vs memory {gh:.1f} ms (ratio {gt / gh:.3f})"
+        )
 
     for n in (1, 4, 16):
         tokens = memory[0].expand(n, -1, -1)
