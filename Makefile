@@ -77,7 +77,7 @@ demo: $(VENV)/.installed
 # --- segmenter: pretrain the embedded default (fomtool/seg/pretrain/) ------------------------
 # The shipped checkpoint, the second generation (the Recipe defaults): SAM3's heads over the
 # first generation's ViT (frozen) fused with the frozen EfficientNet-Lite0 from its package,
-# warm-started from the first generation (docs/pretrain/gen1, what `pretrain-gen1` made);
+# warm-started from the first generation (results/pretrain/gen1, what `pretrain-gen1` made);
 # concept + artwork prompts on 1,500 scenes rendered at 384 px; the frozen parts' maps are
 # computed once (resumable), then a 60-minute budget; then the held-out evaluation and the
 # export into fomtool/seg/builtin/ with MODEL_CARD.md. Time-budgeted: on another machine the
@@ -85,10 +85,10 @@ demo: $(VENV)/.installed
 pretrain: $(VENV)/.installed
 	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --run runs/pretrain-v3
 
-# The first generation (docs/pretrain/gen1, the second's warm start): a ViT from scratch at
+# The first generation (results/pretrain/gen1, the second's warm start): a ViT from scratch at
 # 168 px, three runs (each resumes from its own last.pt): 1. focal query scores, a 78-minute
 # cosine; 2. the same run resumed with a 108-minute budget; 3. a warm start from 2's result
-# with the official weighted-BCE query scores, 95 minutes. Its best/ is docs/pretrain/gen1.
+# with the official weighted-BCE query scores, 95 minutes. Its best/ is results/pretrain/gen1.
 pretrain-gen1: $(VENV)/.installed
 	$(PY) -m fomtool.seg.pretrain --generation 1 --run runs/pretrain --minutes 78 --class-loss focal --no-export
 	$(PY) -m fomtool.seg.pretrain --generation 1 --run runs/pretrain --minutes 108 --class-loss focal --no-export
@@ -96,7 +96,7 @@ pretrain-gen1: $(VENV)/.installed
 	$(PY) -m fomtool.seg.pretrain --generation 1 --run runs/pretrain-warm --init-from runs/pretrain/best \
 	  --minutes 95 --class-loss bce --no-export
 
-# The second generation's first attempt, run 6 (docs/pretrain/run6, not shipped: presence at
+# The second generation's first attempt, run 6 (results/pretrain/run6, not shipped: presence at
 # chance after 68 minutes, docs/pretrain/second-generation.md): the CNN alone under a trained
 # FPN neck and SAM3's heads from scratch at 336 px.
 pretrain-cnn-only: $(VENV)/.installed

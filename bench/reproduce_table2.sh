@@ -52,7 +52,7 @@
 # t2-cpu-d<DEMOS>[-s<STEPS>][-oracle], so a rerun with the same knobs finds them.
 #
 #   bench/reproduce_table2.sh                      # the paper's recipe (days on a 2-core CPU)
-#   WS=/tmp/t2 TASKS=Collect_Can DEMOS=2 STEPS=10 EPISODES=1 METHODS="dp act-scene" \
+#   WS=t2-ws TASKS=Collect_Can DEMOS=2 STEPS=10 EPISODES=1 METHODS="dp act-scene" \
 #     TIME_LIMIT=4 POOL=needed CAPTURES=4 EPOCHS=1 PRESENT=8 ABSENT=2 VAL_PRESENT=2 \
 #     VAL_ABSENT=1 THREADS=1 bench/reproduce_table2.sh   # a check of the script, not a result
 set -euo pipefail

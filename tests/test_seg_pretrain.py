@@ -340,7 +340,7 @@ def test_generation_flags_pick_the_recipe_and_given_flags_override_it():
 
     second = recipe_from_args(args())
     assert second.tower == "vit+efficientnet-lite0" and second.image_size == 168
-    assert render_size(second) == 384 and second.init_from == "docs/pretrain/gen1"
+    assert render_size(second) == 384 and second.init_from == "results/pretrain/gen1"
     run6 = recipe_from_args(args(cnn_only=True))
     assert run6.tower == "efficientnet-lite0" and run6.image_size == 336 and not run6.init_from
     assert render_size(run6) == 384
@@ -562,7 +562,7 @@ def test_a_runs_last_checkpoint_is_safetensors_and_an_old_pickle_converts_once(t
     seg.model.text_projection.weight.sum().backward()
     opt.step()
     state = {"step": 7, "elapsed": 12.5, "evals": [{"step": 5, "eval": {"recall": 0.25}}],
-             "prior": {"from": "docs/pretrain/gen1", "steps": 3}, "phases": []}  # fmt: skip
+             "prior": {"from": "results/pretrain/gen1", "steps": 3}, "phases": []}  # fmt: skip
     last = tmp_path / "last.pt"
     save_last(seg, opt, state, last)
     assert last.read_bytes()[8:9] == b"{"  # a safetensors header, not a pickle

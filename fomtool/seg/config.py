@@ -2,7 +2,7 @@
 
 Same class as the real SAM3, only narrower and shallower, so every line of the adapter and the
 FO memory runs unchanged on both. Sizes measured on 2 CPU cores: see
-/work/shared/notes/sam3-transformers.md and the builtin MODEL_CARD.md.
+the builtin MODEL_CARD.md (fomtool/seg/builtin/).
 """
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ class Recipe:
     seed: int = 1000
     # warm start: initial weights from an exported checkpoint (a fresh optimiser and schedule);
     # its own history (steps, minutes) is recorded and counted in the card
-    init_from: str | None = "docs/pretrain/gen1"  # the first generation, as it shipped
+    init_from: str | None = "results/pretrain/gen1"  # the first generation, as it shipped
     # bookkeeping
     ckpt_every_min: float = 5.0
     eval_every_min: float = 10.0
@@ -134,7 +134,7 @@ THIRD_GENERATION: dict[str, Any] = {
     "image_size": 448, "vit_size": 168, "tower": "vit+efficientnet-lite0",
     "train_worlds": (1000, 1400), "world_groups": 4, "eval_scenes_per_world": 4,
     "exemplar_frac": 0.3, "exemplar_negative": 0.5, "minutes": 480.0,
-    "eval_every_min": 20.0, "init_from": "docs/pretrain/gen1",
+    "eval_every_min": 20.0, "init_from": "results/pretrain/gen1",
 }  # fmt: skip
 
 
