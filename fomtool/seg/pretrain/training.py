@@ -204,7 +204,8 @@ def train(
     ck = load_last(last) if resume and last.exists() else None
     # the weights first: a frozen ViT's cached maps are those of the weights it starts from
     if ck is not None:
-        seg.model.load_state_dict(ck["model"])
+        # a last.pt holds no packaged backbone (tower_state): it comes from its package
+        seg.model.load_state_dict({**seg.model.state_dict(), **ck["model"]})
     elif r.init_from:
         warm_start(seg, Path(r.init_from))
     maps = map_cache(seg, train_shards) if seg.tower is not None else None
@@ -347,8 +348,9 @@ def save_last(
     seg: Segmenter, opt: torch.optim.Optimizer, state: dict, path: Path, extra: dict | None = None
 ) -> None:
     from fomtool.checkpoint import save_state
+    from fomtool.seg.tower import tower_state
 
-    ck = {"model": seg.model.state_dict(), "opt": opt.state_dict(), "state": state}
+    ck = {"model": tower_state(seg.model), "opt": opt.state_dict(), "state": state}
     save_state(path, {**ck, **(extra or {})}, LAST_KIND, LAST_VERSION)
 
 
