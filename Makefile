@@ -97,7 +97,7 @@ pretrain-gen1: $(VENV)/.installed
 	  --minutes 95 --class-loss bce --no-export
 
 # The second generation's first attempt, run 6 (results/pretrain/run6, not shipped: presence at
-# chance after 68 minutes, docs/pretrain/second-generation.md): the CNN alone under a trained
+# chance after 68 minutes, journal/2026-12-17_segmenter-second-generation.md): the CNN alone under a trained
 # FPN neck and SAM3's heads from scratch at 336 px.
 pretrain-cnn-only: $(VENV)/.installed
 	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --cnn-only --run runs/pretrain-v2 --no-export
@@ -105,8 +105,14 @@ pretrain-cnn-only: $(VENV)/.installed
 # The third generation (docs/pretrain/third-generation.md, in progress, not yet shipped): SAM3's
 # heads on a 32 x 32 grid of the CNN's stride 16 (448 px), concept, artwork and visual exemplar
 # prompts; an 8-hour budget, warm-started from the first generation. Resumable: run it again
-# (STOP=M pauses once the run has trained M minutes in all) until it reports done.
+# (STOP=M pauses once the run has trained M minutes in all) until it reports done. A sitting's
+# end state is committed in results/pretrain/gen3/ (last.pt: weights, optimiser and schedule;
+# curve.jsonl); a fresh checkout resumes from it (the scene cache is rendered again, ~25 min).
 STOP ?=
+GEN3 := runs/pretrain-gen3
 pretrain-gen3: $(VENV)/.installed
-	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --generation 3 --run runs/pretrain-gen3 \
+	mkdir -p $(GEN3)
+	if [ ! -f $(GEN3)/last.pt ] && [ -f results/pretrain/gen3/last.pt ]; then \
+	  cp results/pretrain/gen3/last.pt results/pretrain/gen3/curve.jsonl $(GEN3)/; fi
+	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --generation 3 --run $(GEN3) \
 	  --no-export $(if $(STOP),--stop-after $(STOP))

@@ -5,8 +5,8 @@ the same with an artwork no instance there wears, and of the plain "<colour> <ca
 
     .venv/bin/python bench/diagnose_artwork_prompts.py runs/pretrain-v3/best [more checkpoints]
 
-One line per checkpoint (docs/pretrain/second-generation.md, "Why the artwork AUC stays at
-chance").
+One line per checkpoint (journal/2026-12-17_segmenter-second-generation.md, "Why the artwork
+AUC stays at chance").
 """
 
 from __future__ import annotations

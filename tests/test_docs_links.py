@@ -1,6 +1,7 @@
-"""Every relative link in the README, docs/, journal/ and results/ leads somewhere: the file exists and, for a
-Markdown target, the #anchor is one of its headings (GitHub's slugs). Headings get renamed
-when a command's options change; a link left behind fails here rather than for a reader."""
+"""Every relative link in the README, docs/, journal/ and results/ leads somewhere: the file
+exists and, for a Markdown target, the #anchor is one of its headings (GitHub's slugs).
+Headings get renamed when a command's options change; a link left behind fails here rather
+than for a reader."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PAGES = [ROOT / "README.md", *(p for d in ("docs", "journal", "results") for p in sorted((ROOT / d).rglob("*.md")))]
+PAGES = [ROOT / "README.md"]
+PAGES += [p for d in ("docs", "journal", "results") for p in sorted((ROOT / d).rglob("*.md"))]
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 

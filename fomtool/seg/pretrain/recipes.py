@@ -103,7 +103,7 @@ class Recipe:
 
 
 # The first embedded model (shipped in fomtool/seg/builtin/): a ViT trained from scratch. Its
-# features do not tell look-alikes apart (docs/pretrain/first-generation.md).
+# features do not tell look-alikes apart (journal/2026-12-13_segmenter-first-generation.md).
 FIRST_GENERATION: dict[str, Any] = {
     "image_size": 168, "tower": "", "train_worlds": (1000, 1300), "minutes": 78.0,
     "model": {"vit_dim": 96, "vit_layers": 4, "dim": 96, "encoder_layers": 2,
@@ -113,9 +113,10 @@ FIRST_GENERATION: dict[str, Any] = {
 }  # fmt: skip
 
 
-# The second generation's first attempt (run 6, docs/pretrain/second-generation.md): the CNN
-# alone under a trained FPN neck and SAM3's heads from scratch, at 336 px. Presence stayed at
-# chance after 68 minutes; kept to reproduce that measurement (`--cnn-only`).
+# The second generation's first attempt (run 6,
+# journal/2026-12-17_segmenter-second-generation.md): the CNN alone under a trained FPN neck
+# and SAM3's heads from scratch, at 336 px. Presence stayed at chance after 68 minutes; kept
+# to reproduce that measurement (`--cnn-only`).
 CNN_ONLY: dict[str, Any] = {
     "image_size": 336, "tower": "efficientnet-lite0", "minutes": 68.0, "lr": 4e-4,
     "init_from": None,
