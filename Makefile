@@ -97,8 +97,8 @@ pretrain-gen1: $(VENV)/.installed
 	  --minutes 95 --class-loss bce --no-export
 
 # The second generation's first attempt, run 6 (results/pretrain/run6, not shipped: presence at
-# chance after 68 minutes, journal/2026-12-17_segmenter-second-generation.md): the CNN alone under a trained
-# FPN neck and SAM3's heads from scratch at 336 px.
+# chance after 68 minutes, journal/2026-12-17_segmenter-second-generation.md): the CNN alone
+# under a trained FPN neck and SAM3's heads from scratch at 336 px.
 pretrain-cnn-only: $(VENV)/.installed
 	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --cnn-only --run runs/pretrain-v2 --no-export
 
