@@ -102,9 +102,9 @@ pretrain-gen1: $(VENV)/.installed
 pretrain-cnn-only: $(VENV)/.installed
 	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --cnn-only --run runs/pretrain-v2 --no-export
 
-# The third generation (docs/pretrain/third-generation.md, in progress, not yet shipped): SAM3's
-# heads on a 32 x 32 grid of the CNN's stride 16 (448 px), concept, artwork and visual exemplar
-# prompts; an 8-hour budget, warm-started from the first generation. Resumable: run it again
+# The third generation (in progress, not yet shipped; its journal:
+# journal/2026-12-23_segmenter-third-generation.md): SAM3's heads on a 32 x 32 grid of the
+# CNN's stride 16 (448 px), concept, artwork and visual exemplar prompts; an 8-hour budget, warm-started from the first generation. Resumable: run it again
 # (STOP=M pauses once the run has trained M minutes in all) until it reports done. A sitting's
 # end state is committed in results/pretrain/gen3/ (last.pt: weights, optimiser and schedule;
 # curve.jsonl); a fresh checkout resumes from it (the scene cache is rendered again, ~25 min).

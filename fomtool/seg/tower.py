@@ -141,8 +141,8 @@ class FusedTower(CnnTower):
     generation (its concept quality) and learns what the CNN adds (the label artwork that
     tells look-alikes apart). Why not a CNN alone: a CNN + neck trained from scratch under
     SAM3's heads at 336 px stayed at chance presence after 68 CPU minutes (run 6,
-    docs/pretrain/second-generation.md), while the first generation's heads already find
-    concepts; and at 12 cells the heads cost a quarter of what they cost at 24."""
+    journal/2026-12-17_segmenter-second-generation.md), while the first generation's heads
+    already find concepts; and at 12 cells the heads cost a quarter of what they cost at 24."""
 
     px_per_cell = FUSED_PX_PER_CELL
     map_names = ("s4", "s8", "s16", "s32", "vit4", "vit2", "vit1", "vit05")

@@ -256,7 +256,7 @@ def _history_lines(info: dict) -> list[str]:
         f"itself trained for {prior['steps']} steps in {prior['minutes']:.1f} min; with this "
         f"run's {info['step']} steps: {prior['steps'] + info['step']} steps in "
         f"{prior['minutes'] + info['minutes']:.1f} min of training in all. The curve below is "
-        "this run's; the earlier runs' curves and recipes are in `docs/pretrain/`.",
+        "this run's; the earlier runs' curves and recipes are in `results/pretrain/`.",
     ]
 
 

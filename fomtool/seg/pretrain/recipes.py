@@ -125,8 +125,8 @@ CNN_ONLY: dict[str, Any] = {
 }  # fmt: skip
 
 
-# The third generation (docs/pretrain/third-generation.md): SAM3's heads on a 32 x 32 grid of
-# the CNN's stride 16 (448 px; the CNN reads 512), the first generation's ViT fused in on that
+# The third generation (journal/2026-12-23_segmenter-third-generation.md): SAM3's heads on a
+# 32 x 32 grid of the CNN's stride 16 (448 px; the CNN reads 512), the first generation's ViT fused in on that
 # grid; concept, artwork and exemplar prompts from the first step, look-alike near misses in
 # each; worlds of four similar groups so objects recur across scenes with their look-alikes;
 # warm-started from the first generation (the fusion starts at zero). An 8-hour budget, run
