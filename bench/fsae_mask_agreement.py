@@ -37,6 +37,7 @@ from safetensors import safe_open  # noqa: E402
 from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.policies.dataset import VIEWS, CacheBuilder, CacheSpec  # noqa: E402
 from fomtool.policies.fsae import mask_box  # noqa: E402
+from fomtool.policies.run import Run  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 FO_VIEWS = ("active@static", "passive@static", "active@wrist", "passive@wrist")
@@ -57,7 +58,7 @@ def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def cache_folder(ws: Workspace, run: Path) -> Path:
-    meta = json.loads((run / "policy.json").read_text())
+    meta = json.loads(Run(run).info.read_text())
     key = meta["cache_key"]
     return CacheBuilder(ws, meta["task"], CacheSpec(kind=key["kind"])).folder(key)
 
@@ -118,7 +119,7 @@ def main() -> int:
     ws = Workspace.open(args.workspace)
     seg_dir = cache_folder(ws, ws.root / args.segmenter_run)
     ora_dir = None if args.recorded else cache_folder(ws, ws.root / args.oracle_run)
-    task = json.loads((ws.root / args.segmenter_run / "policy.json").read_text())["task"]
+    task = json.loads(Run(ws.root / args.segmenter_run).info.read_text())["task"]
     found, visible, ious, episodes = [], [], [], 0
     for f in sorted(seg_dir.glob("*.safetensors")):
         # named by episode and file checksum: the same recording

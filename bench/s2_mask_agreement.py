@@ -29,6 +29,7 @@ from safetensors import safe_open  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.policies.dataset import VIEWS, _resize, task_episodes  # noqa: E402
+from fomtool.policies.run import Run  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -69,7 +70,7 @@ def main() -> int:
     if (run / "key.json").is_file():  # the cache folder itself: cache/policies/<task>/s2-*
         folder, task = run, run.parent.name
     else:
-        folder, task = cache_folder(ws, run), json.loads((run / "policy.json").read_text())["task"]
+        folder, task = cache_folder(ws, run), json.loads(Run(run).info.read_text())["task"]
     recordings = {p.name.split(".")[0]: p for p in task_episodes(ws, task)}
     files = sorted(folder.glob("*.safetensors"))
     if args.episodes:

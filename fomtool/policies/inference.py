@@ -44,6 +44,7 @@ from fomtool.policies.dataset import (
     state_from,
 )
 from fomtool.policies.factory import get_policy
+from fomtool.policies.run import Run
 from fomtool.workspace import Workspace
 
 
@@ -193,7 +194,7 @@ class Policy:
         path = Path(run)
         if ws is not None and not path.is_absolute() and not path.exists():
             path = ws.root / path
-        ck = load_checkpoint(path / "last.pt" if path.is_dir() else path)
+        ck = load_checkpoint(Run(path).last if path.is_dir() else path)
         if segmenter is None and ws is not None and get_policy(ck["policy"]).vision.segmenter:
             from fomtool.seg.sam3 import Segmenter
 
