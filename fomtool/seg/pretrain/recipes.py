@@ -126,11 +126,11 @@ CNN_ONLY: dict[str, Any] = {
 
 
 # The third generation (journal/2026-12-23_segmenter-third-generation.md): SAM3's heads on a
-# 32 x 32 grid of the CNN's stride 16 (448 px; the CNN reads 512), the first generation's ViT fused in on that
-# grid; concept, artwork and exemplar prompts from the first step, look-alike near misses in
-# each; worlds of four similar groups so objects recur across scenes with their look-alikes;
-# warm-started from the first generation (the fusion starts at zero). An 8-hour budget, run
-# in sittings (`--stop-after`); the lr's cosine spans the whole budget.
+# 32 x 32 grid of the CNN's stride 16 (448 px; the CNN reads 512), the first generation's ViT
+# fused in on that grid; concept, artwork and exemplar prompts from the first step, look-alike
+# near misses in each; worlds of four similar groups so objects recur across scenes with their
+# look-alikes; warm-started from the first generation (the fusion starts at zero). An 8-hour
+# budget, run in sittings (`--stop-after`); the lr's cosine spans the whole budget.
 THIRD_GENERATION: dict[str, Any] = {
     "image_size": 448, "vit_size": 168, "tower": "vit+efficientnet-lite0",
     "train_worlds": (1000, 1400), "world_groups": 4, "eval_scenes_per_world": 4,
