@@ -311,7 +311,7 @@ def test_cached_frozen_maps_train_the_neck_and_heads_like_pixels_do(tmp_path, to
     assert map_cache(seg, [shard]) == maps  # kept: resumable
     assert [p.stat().st_mtime_ns for p in maps[0]] == mtimes
     data = SceneSet.load([shard], maps)
-    cached = vision_of(seg, tuple(torch.from_numpy(m[:1].astype(np.float32))
+    cached = vision_of(seg, tuple(torch.from_numpy(m[0][None].astype(np.float32))
                                            for m in data.maps))  # fmt: skip
     direct = seg.vision(seg.preprocess([images[0]]))
     for a, b in zip(cached.fpn, direct.fpn, strict=True):
@@ -619,3 +619,15 @@ def test_export_writes_the_weights_and_a_model_card_from_the_template(tmp_path, 
     assert ("FineTower" in card) == (generation == 3)
     assert ("Visual exemplars" in card) == (generation == 3)
     assert json.loads((dest / "fomtool.json").read_text())["history"]["steps"] == 40
+
+
+def test_sharded_maps_read_each_scene_from_its_shard():
+    import numpy as np
+
+    from fomtool.seg.pretrain.scenes import ShardedMaps
+
+    a, b = np.arange(6).reshape(3, 2), np.arange(6, 10).reshape(2, 2)
+    maps = ShardedMaps([a, b])
+    assert len(maps) == 5
+    assert [maps[i].tolist() for i in range(5)] == np.concatenate([a, b]).tolist()
+    assert maps[np.int64(3)].tolist() == [6, 7]

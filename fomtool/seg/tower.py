@@ -153,20 +153,21 @@ class FusedTower(CnnTower):
         del self.neck, self.position_encoding
         self.vit = vit
         c4, c8, c16, c32 = BACKBONES[backbone].channels
-        self.fuse = nn.ModuleList(
+        self.fuse = _zero_convs(
             [nn.Conv2d(c8 + 4 * c4, dim, 1), nn.Conv2d(c16 + 4 * c8, dim, 1),
              nn.Conv2d(c32 + 4 * c16 + 16 * c8, dim, 1)]
         )  # fmt: skip
-        for conv in self.fuse:
-            nn.init.zeros_(conv.weight)
-            nn.init.zeros_(conv.bias)
 
     def frozen(self) -> list[nn.Module]:
         return [self.backbone, self.vit]
 
+    def vit_side(self, pixel_values: Tensor) -> int:
+        """The ViT's input side: 14 px per cell of the heads' grid."""
+        return pixel_values.shape[-1] // self.px_per_cell * 14
+
     @torch.no_grad()
     def frozen_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
-        side = pixel_values.shape[-1] // self.px_per_cell * 14
+        side = self.vit_side(pixel_values)
         # in fp32: antialiased resampling has no bf16 kernel
         small = F.interpolate(pixel_values.float(), size=(side, side), mode="bilinear",
                               align_corners=False, antialias=True)  # fmt: skip
@@ -200,7 +201,7 @@ class FusedTower(CnnTower):
                 "fused_with_vit": True}  # fmt: skip
 
 
-class FineTower(CnnTower):
+class FineTower(FusedTower):
     """The third generation's tower: SAM3's heads read a grid as fine as the CNN's stride 16.
 
     The second generation's heads read a 12 x 12 grid, where a small object covers 1-2 cells
@@ -220,34 +221,20 @@ class FineTower(CnnTower):
     would cost more than all the rest of a training step (bench/bench_seg.py)."""
 
     px_per_cell = PX_PER_CELL
-    map_names = ("s4", "s8", "s16", "s32", "vit4", "vit2", "vit1", "vit05")
     mask_from = 1
 
     def __init__(self, vit: nn.Module, backbone: str = "efficientnet-lite0", dim: int = 96,
                  pretrained: bool = True, vit_size: int = 168):  # fmt: skip
-        super().__init__(backbone, dim, pretrained)
-        del self.neck, self.position_encoding
-        self.vit = vit
+        super().__init__(vit, backbone, dim, pretrained)
         self.vit_size = int(vit_size)
         c4, c8, c16, c32 = BACKBONES[backbone].channels
-        self.fuse = nn.ModuleList(
+        self.fuse = _zero_convs(
             [nn.Conv2d(c4, dim, 1), nn.Conv2d(c8 + 4 * c4, dim, 1),
              nn.Conv2d(c16 + 4 * c8, dim, 3, padding=1), nn.Conv2d(c32 + 4 * c16, dim, 1)]
         )  # fmt: skip
-        for conv in self.fuse:
-            nn.init.zeros_(conv.weight)
-            nn.init.zeros_(conv.bias)
 
-    def frozen(self) -> list[nn.Module]:
-        return [self.backbone, self.vit]
-
-    @torch.no_grad()
-    def frozen_maps(self, pixel_values: Tensor) -> tuple[Tensor, ...]:
-        s = self.vit_size
-        small = F.interpolate(pixel_values.float(), size=(s, s), mode="bilinear",
-                              align_corners=False, antialias=True)  # fmt: skip
-        vit = self.vit(small.to(next(self.vit.parameters()).dtype))
-        return (*self.backbone_maps(pixel_values), *vit.fpn_hidden_states)
+    def vit_side(self, pixel_values: Tensor) -> int:
+        return self.vit_size
 
     def from_maps(self, maps: tuple[Tensor, ...]) -> Any:
         from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
@@ -266,12 +253,17 @@ class FineTower(CnnTower):
             last_hidden_state=fpn[2], fpn_hidden_states=fpn, fpn_position_encoding=pos
         )
 
-    def forward(self, pixel_values: Tensor, **_: Any) -> Any:
-        return self.from_maps(self.frozen_maps(pixel_values))
-
     def spec(self) -> dict[str, Any]:
         return {"backbone": self.backbone_name, "dim": int(self.fuse[0].out_channels),
                 "fused_with_vit": True, "vit_size": self.vit_size}  # fmt: skip
+
+
+def _zero_convs(convs: list[nn.Conv2d]) -> nn.ModuleList:
+    """Fusion convolutions that start at zero: the fused model starts as its ViT alone."""
+    for conv in convs:
+        nn.init.zeros_(conv.weight)
+        nn.init.zeros_(conv.bias)
+    return nn.ModuleList(convs)
 
 
 def _fold(x: Tensor, side: int) -> Tensor:

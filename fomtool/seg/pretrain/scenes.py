@@ -115,12 +115,30 @@ def render_caches(r: Recipe, cache: Path) -> tuple[list[Path], list[Path]]:
     return train, held_out
 
 
+class ShardedMaps:
+    """One level's maps of every scene, as the shards' memory-mapped arrays: `maps[i]` reads
+    scene i from its shard's file (a concatenation would read them all into memory)."""
+
+    def __init__(self, shards: list[np.ndarray]):
+        self.shards = shards
+        self.starts = np.cumsum([0, *(len(a) for a in shards)])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        k = int(np.searchsorted(self.starts, i, side="right")) - 1
+        return self.shards[k][int(i) - int(self.starts[k])]
+
+
 @dataclass
 class SceneSet:
     images: np.ndarray  # (N, S, S, 3) uint8
     ids: np.ndarray  # (N, S, S) uint8, 0 background, k = instance k
     instances: list[list[dict]]
-    maps: tuple[np.ndarray, ...] | None = None  # the frozen backbone's maps, fp16 per level
+    # the frozen parts' maps, fp16, one per level: memory-mapped from the cache, never read in
+    # whole (4,000 scenes of the third generation hold 8.4 GB of them)
+    maps: tuple[ShardedMaps, ...] | None = None
 
     @classmethod
     def load(cls, shards: list[Path], maps: list[list[Path]] | None = None) -> SceneSet:
@@ -133,7 +151,7 @@ class SceneSet:
         levels = None
         if maps:
             levels = tuple(
-                np.concatenate([np.load(m[k], mmap_mode="r") for m in maps])
+                ShardedMaps([np.load(m[k], mmap_mode="r") for m in maps])
                 for k in range(len(maps[0]))
             )
         return cls(np.concatenate(ims), np.concatenate(ids), inst, levels)
