@@ -26,17 +26,17 @@ lint: $(VENV)/.installed
 man: $(VENV)/.installed
 	$(PY) -m fomtool.manpages man
 
-# `make bench`: the measurements of bench/bench_*.py (minutes). `make reproduce`: the paper's
+# `make bench`: the measurements of bench/benchmarks/bench_*.py (minutes). `make reproduce`: the paper's
 # two tables in simulation with the scripts' defaults, the paper's recipes (days on a 2-core
-# CPU; resumable, so rerun it after an interruption): Table I (bench/reproduce_syn30.sh,
-# docs/reproduction-syn30.md), then Table II (bench/reproduce_table2.sh, docs/rollout.md) in
+# CPU; resumable, so rerun it after an interruption): Table I (bench/reproduce/reproduce_syn30.sh,
+# docs/reproduction-syn30.md), then Table II (bench/reproduce/reproduce_table2.sh, docs/rollout.md) in
 # the same workspace (WS=syn30-ws), which reuses Table I's FO memories. Knobs: their headers.
 bench: $(VENV)/.installed
-	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+	for b in bench/benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
 
 reproduce: $(VENV)/.installed
-	FOMTOOL=$(FOMTOOL) bash bench/reproduce_syn30.sh
-	FOMTOOL=$(FOMTOOL) bash bench/reproduce_table2.sh
+	FOMTOOL=$(FOMTOOL) bash bench/reproduce/reproduce_syn30.sh
+	FOMTOOL=$(FOMTOOL) bash bench/reproduce/reproduce_table2.sh
 
 clean-demo:
 	rm -rf $(DEMO)

@@ -1,13 +1,12 @@
-"""bench/demonstrator_on_rollout_scenes.py: the scripted demonstrator on rollout's own scenes
-does the task, and reports the confusers of the scene it was given."""
+"""fomtool/diagnostics/demonstrator_on_rollout_scenes.py: the scripted demonstrator on
+rollout's own scenes does the task, and reports the confusers of the scene it was given."""
 
 from __future__ import annotations
 
 import json
 import sys
 
-from bench_scripts import load
-
+from fomtool.diagnostics import demonstrator_on_rollout_scenes
 from fomtool.rollout.scenario import scenario_for
 from fomtool.sim.tasks import get_task
 from fomtool.sim.world import generate_world, write_world
@@ -18,7 +17,7 @@ def test_the_demonstrator_pushes_the_box_in_rollouts_similar_scene(tmp_path, mon
     ws = Workspace.create(tmp_path / "ws")
     spec = generate_world(0)
     write_world(ws, spec)
-    bench = load("demonstrator_on_rollout_scenes")
+    bench = demonstrator_on_rollout_scenes
     argv = ["demonstrator_on_rollout_scenes.py", "-w", str(ws.root), "--task", "Push_Box",
             "--active", "blue_box_1", "--passive", "goal_pad", "--settings", "similar",
             "--episodes", "1", "--json"]  # fmt: skip

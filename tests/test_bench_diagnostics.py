@@ -7,9 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from bench_scripts import load
 
-rollout_grasps = load("rollout_grasps")
+from fomtool.diagnostics import (
+    fill_policy_cache,
+    fsae_mask_agreement,
+    rollout_grasps,
+    segmenter_in_rollouts,
+    segmenter_on_scenes,
+)
 
 OPEN, CAN, EMPTY = 0.070, 0.053, 0.010  # m: open, stopped by a can, closed on nothing
 
@@ -59,7 +64,7 @@ def test_the_thresholds_are_the_tasks_so_a_lid_grasp_is_not_read_as_never():
 
 
 def test_a_detection_is_named_by_the_object_it_covers_most():
-    classify = load("segmenter_on_scenes").classify
+    classify = segmenter_on_scenes.classify
     ids = ["target", "mate", "cup"]
     objmap = np.full((10, 10), -1)
     objmap[0:4, 0:4] = 0  # the target
@@ -82,7 +87,7 @@ def test_a_detection_is_named_by_the_object_it_covers_most():
 
 
 def test_mask_agreement_counts_recall_false_finds_and_box_overlap():
-    m = load("fsae_mask_agreement")
+    m = fsae_mask_agreement
     a = torch.tensor([[0.5, 0.5, 0.2, 0.2]])
     assert abs(float(m.box_iou(a, a)) - 1.0) < 1e-6
     shifted = torch.tensor([[0.6, 0.5, 0.2, 0.2]])  # half the width over: 1/3
@@ -110,9 +115,9 @@ def test_the_truth_read_from_the_recordings_is_what_an_oracle_cache_holds(
     root = make_policy_ws(tmp_path / "ws")
     monkeypatch.setattr(sys, "argv", ["fill_policy_cache.py", "-w", str(root), "--task", TASK,
                                       "--policy", "dp", "--masks", "oracle"])  # fmt: skip
-    assert load("fill_policy_cache").main() == 0
+    assert fill_policy_cache.main() == 0
     folder = Path(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["folder"])
-    m = load("fsae_mask_agreement")
+    m = fsae_mask_agreement
     files = sorted(folder.glob("*.safetensors"))
     assert len(files) == 3
     for f in files:
@@ -125,7 +130,7 @@ def test_the_truth_read_from_the_recordings_is_what_an_oracle_cache_holds(
 
 
 def test_a_recorded_outline_fills_back_to_its_mask():
-    m = load("segmenter_in_rollouts")
+    m = segmenter_in_rollouts
     square = [[0.2, 0.2], [0.6, 0.2], [0.6, 0.6], [0.2, 0.6]]
     mask = m.outline_mask(square, (10, 20))
     ys, xs = np.nonzero(mask)

@@ -1,5 +1,6 @@
-"""bench/fill_policy_cache.py: the cache it fills from the last demonstration backwards is the
-one `train` reads (same key and files), so a run started after it builds nothing."""
+"""fomtool/diagnostics/fill_policy_cache.py: the cache it fills from the last
+demonstration backwards is the one `train` reads (same key and files), so a run started after
+it builds nothing."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from bench_scripts import load
 from policy_fixtures import TASK, make_policy_ws
 
+from fomtool.diagnostics import fill_policy_cache
 from fomtool.policies.train import TrainOptions, train
 from fomtool.workspace import Workspace
 
@@ -19,7 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def test_the_backwards_fill_is_the_cache_train_reads(tmp_path, monkeypatch, capsys):
     root = make_policy_ws(tmp_path / "ws")
-    fill = load("fill_policy_cache")
+    fill = fill_policy_cache
     argv = ["fill_policy_cache.py", "-w", str(root), "--task", TASK, "--policy", "dp",
             "--masks", "oracle"]  # fmt: skip
     monkeypatch.setattr(sys, "argv", argv)

@@ -1,11 +1,11 @@
-"""bench/probe_lookalikes.py's probe: within-group accuracy on features of known content."""
+"""fomtool/diagnostics/probe_lookalikes.py's probe: within-group accuracy on features of known
+content."""
 
 from __future__ import annotations
 
 import torch
-from bench_scripts import load
 
-probe_lookalikes = load("probe_lookalikes")
+from fomtool.diagnostics import probe_lookalikes
 
 GROUPS = ["a", "a", "b", "b", "b", None]  # two groups and an FO without look-alikes
 

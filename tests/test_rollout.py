@@ -22,6 +22,7 @@ from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
 
 from fomtool.data import episodes as R
 from fomtool.data.images import read_image
+from fomtool.diagnostics import policy_open_loop, segmenter_in_rollouts
 from fomtool.errors import FomtoolError
 from fomtool.policies.inference import DetectionHold
 from fomtool.policies.train import TrainOptions, train
@@ -348,9 +349,8 @@ def test_sigint_stops_the_arm_and_leaves_a_readable_episode(ws):
 
 
 def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
-    from bench_scripts import load
 
-    open_loop = load("policy_open_loop")
+    open_loop = policy_open_loop
     runs = {p: next((ws / "policies" / TASK / p).glob("*/policy.json")).parent
             for p in ("dp", "act")}  # fmt: skip
     w, policy, oracle = open_loop.load_run(str(ws), str(runs["dp"]), 1)
@@ -368,11 +368,10 @@ def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
 
 
 def test_the_rollout_segmenter_bench_finds_oracle_detections_on_target(ws, seg):
-    from bench_scripts import load
 
     from fomtool.sim.lab import SimLab
 
-    bench = load("segmenter_in_rollouts")
+    bench = segmenter_in_rollouts
     # resume: the CLI test above may have run this cell already (the same one episode)
     rollout(ws, seg, policy="act", setting="similar", masks="oracle", episodes=1,
             time_limit_s=0.5, resume=True)  # fmt: skip

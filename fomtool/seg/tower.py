@@ -9,9 +9,9 @@ sees 384 px; levels 96, 48, 24, 12). The real SAM3 keeps its own tower; this one
 replaces `Sam3Model.vision_encoder` in fomtool's own checkpoints, so `Sam3Model.forward`,
 `get_vision_features` and the adapter run unchanged over it.
 
-Why the neck looks like this: the look-alike probe (bench/probe_lookalikes.py) finds label
-artwork best in the CNN's stride-8 map, but SAM3's fusion encoder and decoder only read the x1
-(stride-16) level; so the x1 level also receives the stride-8 map folded losslessly into
+Why the neck looks like this: the look-alike probe (fomtool/diagnostics/probe_lookalikes.py)
+finds label artwork best in the CNN's stride-8 map, but SAM3's fusion encoder and decoder only
+read the x1 (stride-16) level; so the x1 level also receives the stride-8 map folded losslessly into
 channels (pixel-unshuffle), not only a blurred down-sample of it.
 """
 
@@ -218,7 +218,7 @@ class FineTower(FusedTower):
 
     `mask_from = 1`: the mask decoder reads the x2 and x1 levels only, so masks come at twice
     the grid (64 x 64) instead of four times: at 128 x 128 the mask decoder's convolutions
-    would cost more than all the rest of a training step (bench/bench_seg.py)."""
+    would cost more than all the rest of a training step (bench/benchmarks/bench_seg.py)."""
 
     px_per_cell = PX_PER_CELL
     mask_from = 1

@@ -65,7 +65,7 @@ READY_Q = np.array([0.0, 1.2045, -1.0135, 0.0, 0.9434, 0.0])
 
 # Position-servo gains per joint (N m/rad) and torque limits (N m). With gravity compensated
 # (gravcomp) and critical damping, 10 Hz targets interpolated at 50 Hz are tracked with ~5 mm
-# TCP lag at 0.19 m/s, settling to < 0.1 mm within 0.2 s (bench/bench_sim_arm.py).
+# TCP lag at 0.19 m/s, settling to < 0.1 mm within 0.2 s (bench/benchmarks/bench_sim_arm.py).
 JOINT_KP = (800.0, 1000.0, 800.0, 150.0, 150.0, 60.0)
 JOINT_FORCE = (60.0, 60.0, 40.0, 10.0, 10.0, 6.0)
 JOINT_ARMATURE = (0.1, 0.1, 0.1, 0.02, 0.02, 0.01)

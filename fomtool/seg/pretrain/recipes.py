@@ -41,8 +41,8 @@ class Recipe:
     colour_near_miss: float = 0.4  # of absent prompts: a colour in the scene, another category
     # Label artwork: the vision features must keep it for a memory to tell look-alikes apart
     # (a probe on the shipped builtin's features tells group mates apart no better than their
-    # mean colour: bench/probe_lookalikes.py). With either share > 0 the tokenizer gains the
-    # artwork adjectives (PATTERN_WORDS) and prompts may name an instance's artwork.
+    # mean colour: fomtool/diagnostics/probe_lookalikes.py). With either share > 0 the tokenizer
+    # gains the artwork adjectives (PATTERN_WORDS) and prompts may name an instance's artwork.
     pattern_frac: float = 0.5  # of colour + category prompts: "<artwork> <colour> <category>"
     pattern_near_miss: float = 0.5  # of absent prompts: a present colour + category, other artwork
     # Instance contrast: each step also pools the features under every instance of

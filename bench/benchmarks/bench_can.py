@@ -3,7 +3,7 @@
 The real arm puts about 3000 frames/s on the bus; the ratio printed says how much headroom
 one core has.
 
-    .venv/bin/python bench/bench_can.py
+    .venv/bin/python bench/benchmarks/bench_can.py
 """
 
 from __future__ import annotations

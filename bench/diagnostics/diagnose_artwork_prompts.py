@@ -3,7 +3,8 @@ second generation's scene cache, runs/pretrain-v2/cache: the recipe's eval world
 instance that wears artwork per scene: the presence of "<its artwork> <colour> <category>", of
 the same with an artwork no instance there wears, and of the plain "<colour> <category>".
 
-    .venv/bin/python bench/diagnose_artwork_prompts.py runs/pretrain-v3/best [more checkpoints]
+    .venv/bin/python bench/diagnostics/diagnose_artwork_prompts.py runs/pretrain-v3/best \
+        [more checkpoints]
 
 One line per checkpoint (journal/2026-12-17_segmenter-second-generation.md, "Why the artwork
 AUC stays at chance").

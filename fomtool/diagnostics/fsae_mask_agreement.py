@@ -12,9 +12,10 @@ simulator's "visible". Per FO-view this prints:
 
 A policy trained on segmenter masks learns from exactly these detections.
 
-    .venv/bin/python bench/fsae_mask_agreement.py -w WS policies/Collect_Can/dp/RUN \\
+    .venv/bin/python bench/diagnostics/fsae_mask_agreement.py -w WS policies/Collect_Can/dp/RUN \\
         policies/Collect_Can/dp/RUN-oracle [--json]
-    .venv/bin/python bench/fsae_mask_agreement.py -w WS policies/Lid_Cup/act/RUN --recorded
+    .venv/bin/python bench/diagnostics/fsae_mask_agreement.py -w WS policies/Lid_Cup/act/RUN \
+        --recorded
 
 `--until T` counts only each episode's first T frames (20: the first 2 s, the approach).
 `--recorded` takes the truth from the demonstrations' own `/sim/masks` (what an oracle cache

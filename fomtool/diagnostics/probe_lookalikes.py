@@ -12,7 +12,7 @@ the test image at its own resolution and from the image resized to the segmenter
 (what the pixels the model sees hold). The pooled features are also probed one FPN level at a
 time (x4, x2, x1).
 
-    .venv/bin/python bench/probe_lookalikes.py -w syn30-ws SYN-30-DEV SYN-30-DEV-C \
+    .venv/bin/python bench/diagnostics/probe_lookalikes.py -w syn30-ws SYN-30-DEV SYN-30-DEV-C \
         [--checkpoint builtin|DIR] [--size PX] [--raw-cnn PX ...] [--json]
 
 `features_read` is the level SAM3's fusion encoder, decoder and presence read (x1: a grid of

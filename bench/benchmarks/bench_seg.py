@@ -3,8 +3,8 @@ the vision pass vs the heads, throughput for N prompts sharing one vision pass, 
 pass against the first-generation embedded model (a 96-d x 4 ViT at 168 px, timed with random
 weights: its speed does not depend on them).
 
-    .venv/bin/python bench/bench_seg.py [--checkpoint builtin|DIR] [--size PX] [--reps N] \
-        [--third-generation]
+    .venv/bin/python bench/benchmarks/bench_seg.py [--checkpoint builtin|DIR] [--size PX] \
+        [--reps N] [--third-generation]
 
 The paper (RTX 5090, real SAM3 at 504): text prompt 48.2 ms, preloaded memory 43.3 ms.
 Without the builtin checkpoint (before `make pretrain`) a random model of the builtin's

@@ -4,7 +4,7 @@ the `cpu` preset, and inference latency per action chunk against the 100 ms of a
 (DP: 35 DDIM steps; ACT: one pass plus temporal ensembling; the per-frame segmenter pass of
 the policy API separately). Everything printed is measured in this run.
 
-    MUJOCO_GL=egl .venv/bin/python bench/bench_train.py [--steps 30] [--threads 1]
+    MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_train.py [--steps 30] [--threads 1]
 
 The FO memories are random tokens of the segmenter's width: the segmenter's cost does not
 depend on their values, so the timing is that of registered memories.
@@ -30,7 +30,7 @@ from fomtool.progress import set_enabled  # noqa: E402
 from fomtool.robots.record import record_demos  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 from policy_fixtures import ACTIVE, PASSIVE, TASK, write_memory  # noqa: E402
 
 

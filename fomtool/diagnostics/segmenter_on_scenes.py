@@ -11,7 +11,8 @@ with the target also reported), `lookalike` when it covers a group mate of the t
 counts the scenes where the target shows in that view at all. An FSAE policy
 sees the FO through this detection, so a `lookalike` row is a policy steered to the wrong can.
 
-    MUJOCO_GL=egl .venv/bin/python bench/segmenter_on_scenes.py -w WS --task Collect_Can \\
+    MUJOCO_GL=egl .venv/bin/python bench/diagnostics/segmenter_on_scenes.py -w WS \\
+        --task Collect_Can \\
         [--active black_can_1 --passive basket] [--episodes 10] [--seed 0] [--threads 1] [--json]
 """
 

@@ -12,7 +12,8 @@ demonstrator closes once and always grasps). A policy that closes at the demonst
 time a few centimetres off misses by positioning error; one that misses and never opens
 again stalls in a state no demonstration shows (a closed, empty gripper).
 
-    .venv/bin/python bench/rollout_grasps.py -w WS rollouts/Collect_Can/act-oracle/similar \\
+    .venv/bin/python bench/diagnostics/rollout_grasps.py -w WS \\
+        rollouts/Collect_Can/act-oracle/similar \\
         [more folders] [--demos 20] [--json]
 """
 

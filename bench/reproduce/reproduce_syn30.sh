@@ -17,9 +17,9 @@
 #   FOMTOOL=.venv/bin/fomtool   TORCHRUN=""  (e.g. "torchrun --nproc-per-node 4" on a GPU box,
 #   or "torchrun --nproc-per-node 2" with OMP_NUM_THREADS=1 on a 2-core CPU)
 #
-#   bench/reproduce_syn30.sh                       # the paper's recipe
+#   bench/reproduce/reproduce_syn30.sh                       # the paper's recipe
 #   EPOCHS=3 PRESENT=64 ABSENT=16 LR=1e-3 CAPTURES=20 LIMIT_S=200 LIMIT_C=100 \
-#     TORCHRUN=".venv/bin/torchrun --nproc-per-node 2" OMP_NUM_THREADS=1 bench/reproduce_syn30.sh
+#     TORCHRUN=".venv/bin/torchrun --nproc-per-node 2" OMP_NUM_THREADS=1 bench/reproduce/reproduce_syn30.sh
 #                                                  # a reduced CPU run (see README)
 set -euo pipefail
 

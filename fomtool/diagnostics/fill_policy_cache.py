@@ -4,7 +4,8 @@ and files, so the two meet in the middle and train reads the rest as hits. On a 
 this halves the segmenter pass before a long run (the second-generation builtin's vision pass
 is 172 ms a frame: an hour for 120 demonstrations).
 
-    .venv/bin/python bench/fill_policy_cache.py -w WS --task Push_Box --policy dp --masks oracle
+    .venv/bin/python bench/reproduce/fill_policy_cache.py -w WS --task Push_Box --policy dp \
+        --masks oracle
     [--forward]
 
 It needs the FO memories that train needs (`--masks segmenter`, the default for dp and act).

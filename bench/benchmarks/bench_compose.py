@@ -4,7 +4,7 @@
 Cutouts are synthetic photos (fomtool.data.synthetic) cut out with their exact masks: 10 FOs
 in 5 similar groups, 6 cutouts each. One registration epoch in the paper is 320 scenes.
 
-    .venv/bin/python bench/bench_compose.py [--scenes 200]
+    .venv/bin/python bench/benchmarks/bench_compose.py [--scenes 200]
 """
 
 from __future__ import annotations

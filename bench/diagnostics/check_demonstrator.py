@@ -2,7 +2,7 @@
 its CAN bus (no cameras): success, episode duration (simulated s), the follower's peak joint
 speed and the leader's peak commanded joint speed. Everything printed is measured in this run.
 
-    MUJOCO_GL=egl .venv/bin/python bench/check_demonstrator.py [--seeds 5] [--json]
+    MUJOCO_GL=egl .venv/bin/python bench/diagnostics/check_demonstrator.py [--seeds 5] [--json]
 """
 
 from __future__ import annotations

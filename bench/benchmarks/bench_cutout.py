@@ -3,7 +3,7 @@ generated plain-background photos, with the mean IoU against their exact masks. 
 printed is measured in this run (single process; OpenCV and onnxruntime use their default
 threads).
 
-    .venv/bin/python bench/bench_cutout.py [--images N]
+    .venv/bin/python bench/benchmarks/bench_cutout.py [--images N]
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Simulated arm: physics steps/s, render ms/frame per camera at 336 and 504, IK solves/s,
 servo tracking error. Everything printed is measured in this run.
 
-    MUJOCO_GL=egl .venv/bin/python bench/bench_sim_arm.py
+    MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_sim_arm.py
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ segmenter (both views, FO memories), FSAE (mask boxes + ROIAlign) and the policy
 (`--paced`, as a real arm would be); and rollouts per hour. Everything printed is measured in
 this run, from the episodes' own recordings (`/policy/chunk` timings, `/robot/commands` lags).
 
-    MUJOCO_GL=egl .venv/bin/python bench/bench_rollout.py [--seconds 5] [--threads 1]
+    MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_rollout.py [--seconds 5] [--threads 1]
 
 The policies are trained for a few steps only (their speed does not depend on their quality)
 with the `cpu` preset on FOM-SAM3 masks of the workspace's default segmenter (the embedded
@@ -32,7 +32,7 @@ from fomtool.progress import set_enabled  # noqa: E402
 from fomtool.robots.record import record_demos  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 from policy_fixtures import ACTIVE, PASSIVE, TASK, write_memory  # noqa: E402
 
 TICK_MS = 100.0

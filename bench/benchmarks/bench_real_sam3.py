@@ -5,7 +5,8 @@ same stages a user runs on the real one: `fomtool locate` on one 1008 px image a
 `fomtool register` epoch on two composed scenes. Wall time and peak memory of each stage, as
 separate processes (peak resident set from the kernel's accounting of each child).
 
-    .venv/bin/python bench/bench_real_sam3.py [--dir runs/real-sam3] [--threads 1] [--json]
+    .venv/bin/python bench/benchmarks/bench_real_sam3.py [--dir runs/real-sam3] [--threads 1] \
+        [--json]
 
 Random weights say nothing of quality; they prove the adapter, the FO memory and the
 registration loop at the real shapes, which the tiny configs of the tests cannot. The text
@@ -23,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SIZE = 1008  # transformers' Sam3Config default: the released model's input
 
 

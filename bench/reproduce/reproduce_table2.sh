@@ -18,7 +18,7 @@
 #   black_lid_2.
 #   Override per task: DEMOFO_<task>=ID PASSIVE_<task>=ID (e.g. DEMOFO_Collect_Can=red_can_1).
 # Memories: DemoFO, reuse target and passive need one (memory/<fo>.safetensors). SYN-30's FOs
-# have theirs once bench/reproduce_syn30.sh has run in the same WS; basket and goal_pad are
+# have theirs once bench/reproduce/reproduce_syn30.sh has run in the same WS; basket and goal_pad are
 # task props, not SYN-30 FOs: they get an FO card here (phrase and category from the world),
 # simulated photos, cutouts and a memory of their own. A missing memory is registered with
 # reproduce_syn30.sh's recipe knobs (one-vs-rest against every FO with cutouts in WS); with
@@ -51,10 +51,10 @@
 # a last.pt is continued with train --resume, a rollout with rollout --resume. Runs are named
 # t2-cpu-d<DEMOS>[-s<STEPS>][-oracle], so a rerun with the same knobs finds them.
 #
-#   bench/reproduce_table2.sh                      # the paper's recipe (days on a 2-core CPU)
+#   bench/reproduce/reproduce_table2.sh                      # the paper's recipe (days on a 2-core CPU)
 #   WS=t2-ws TASKS=Collect_Can DEMOS=2 STEPS=10 EPISODES=1 METHODS="dp act-scene" \
 #     TIME_LIMIT=4 POOL=needed CAPTURES=4 EPOCHS=1 PRESENT=8 ABSENT=2 VAL_PRESENT=2 \
-#     VAL_ABSENT=1 THREADS=1 bench/reproduce_table2.sh   # a check of the script, not a result
+#     VAL_ABSENT=1 THREADS=1 bench/reproduce/reproduce_table2.sh   # a check of the script, not a result
 set -euo pipefail
 
 WS=${WS:-syn30-ws}
@@ -194,7 +194,7 @@ for fo in $needed; do
   fi
 done
 if [ -n "$missing" ]; then
-  [ "$REGISTER" = 1 ] || die "no FO memory of$missing in $WS: run bench/reproduce_syn30.sh with WS=$WS first, or REGISTER=1"
+  [ "$REGISTER" = 1 ] || die "no FO memory of$missing in $WS: run bench/reproduce/reproduce_syn30.sh with WS=$WS first, or REGISTER=1"
   echo "no FO memory of$missing: registering (EPOCHS=$EPOCHS PRESENT=$PRESENT ABSENT=$ABSENT)" >&2
   pool=$needed
   if [ "$POOL" = world ]; then  # the world's 30 FOs, then the task props

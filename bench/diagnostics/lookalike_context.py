@@ -18,7 +18,7 @@ It prints mean |chunk - A| over the six joints (rad) for B, C, D, the same for A
 different episodes (how much the target's position moves the plan: the signal), and the IoU of
 the target's mask between the two scenes per view. A scene-level run gets B only.
 
-    MUJOCO_GL=egl .venv/bin/python bench/lookalike_context.py -w WS \\
+    MUJOCO_GL=egl .venv/bin/python bench/diagnostics/lookalike_context.py -w WS \\
         policies/Collect_Can/act/RUN [--episodes 10] [--seed 0] [--threads 1] [--json]
 """
 
@@ -33,9 +33,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-from policy_open_loop import load_run  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
+from fomtool.diagnostics.policy_open_loop import load_run  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.policies.inference import Policy  # noqa: E402
 from fomtool.policies.run import trained_fos  # noqa: E402

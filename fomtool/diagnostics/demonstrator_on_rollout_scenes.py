@@ -10,7 +10,7 @@ so a failure here is a scene the task cannot be done in by the demonstrations' m
 confuser it moves is moved by the right motion, not by a wrong choice: the reference for a
 policy's "moved a confuser" column.
 
-    MUJOCO_GL=egl .venv/bin/python bench/demonstrator_on_rollout_scenes.py -w WS \\
+    MUJOCO_GL=egl .venv/bin/python bench/diagnostics/demonstrator_on_rollout_scenes.py -w WS \\
         --task Push_Box --active blue_box_1 --passive goal_pad [--settings demo similar] \\
         [--episodes 10] [--seed 0] [--json]
 """

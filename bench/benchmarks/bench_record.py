@@ -2,7 +2,7 @@
 frames decoded/s and written to MCAP/s, and the tick jitter of the wall-clock loop.
 Everything printed is measured in this run.
 
-    MUJOCO_GL=egl .venv/bin/python bench/bench_record.py [--seconds 6]
+    MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_record.py [--seconds 6]
 
 The wall-clock jitter run records from the simulated PiPER running live (its follower thread
 at 200 Hz real time), a 50 Hz leader thread and two cheap synthetic cameras, so what is

@@ -9,7 +9,8 @@ The FOs are synthetic (flat cutouts, several look-alike groups); the segmenter i
 checkpoint when it exists, else a random model of the builtin's size (speed does not depend
 on the weights).
 
-    .venv/bin/python bench/bench_register.py [--fos 8] [--epochs 2] [--present 32] [--absent 8]
+    .venv/bin/python bench/benchmarks/bench_register.py [--fos 8] [--epochs 2] [--present 32] \
+        [--absent 8]
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 
 import torch  # noqa: E402
 from fom_world import make_world, write_testset  # noqa: E402

@@ -19,7 +19,7 @@ replayed exactly. Per FO role and view:
 A policy whose wrist view has no lid in it is off course (policy error); one whose wrist
 view has the lid and no detection of it is blind (segmenter error).
 
-    MUJOCO_GL=egl .venv/bin/python bench/segmenter_in_rollouts.py -w WS \\
+    MUJOCO_GL=egl .venv/bin/python bench/diagnostics/segmenter_in_rollouts.py -w WS \\
         rollouts/Lid_Cup/act/demo [rollouts/Lid_Cup/act/similar ...] [--every 5] [--until T]
         [--json]
 """
@@ -41,15 +41,13 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fomtool.data.episodes import STATE_TOPIC, read_mcap  # noqa: E402
+from fomtool.diagnostics.segmenter_on_scenes import classify  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.rollout.episode import DETECTIONS_TOPIC  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
 from fomtool.sim.lab import SimLab  # noqa: E402
 from fomtool.sim.tasks import get_task  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).parent))
-from segmenter_on_scenes import classify  # noqa: E402
 
 KEYS = ("ticks", "visible", "found", "recall", "on_lookalike", "on_other", "missed",
         "false_finds")  # fmt: skip

@@ -11,7 +11,7 @@ Per view this prints, over the frames where the FO shows:
   table or another object);
 - `empty`: frames with an empty channel.
 
-    .venv/bin/python bench/s2_mask_agreement.py -w WS policies/Collect_Can/dp-s2/RUN \\
+    .venv/bin/python bench/diagnostics/s2_mask_agreement.py -w WS policies/Collect_Can/dp-s2/RUN \\
         [--episodes 20] [--json]      (or cache/policies/Collect_Can/s2-<key> for the run)
 """
 
@@ -28,12 +28,10 @@ import numpy as np  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
+from fomtool.diagnostics.fsae_mask_agreement import cache_folder  # noqa: E402
 from fomtool.policies.dataset import VIEWS, _resize, task_episodes  # noqa: E402
 from fomtool.policies.run import Run  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(__file__))
-from fsae_mask_agreement import cache_folder  # noqa: E402
 
 
 def exact(mask: np.ndarray | None, size: int, like: np.ndarray) -> np.ndarray:

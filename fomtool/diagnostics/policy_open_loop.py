@@ -8,7 +8,7 @@ Both are "policy error" in the sense of the rollout issue, as opposed to the seg
 the runner. The inputs are built exactly as a rollout builds them (`Policy.step`, the same
 temporal ensembling; the simulator's recorded masks for a `--masks oracle` run).
 
-    .venv/bin/python bench/policy_open_loop.py -w WS policies/Collect_Can/act/RUN \\
+    .venv/bin/python bench/diagnostics/policy_open_loop.py -w WS policies/Collect_Can/act/RUN \\
         [--train 3] [--val 3] [--episodes NAME,NAME] [--action-steps K] [--threads 1] [--json]
 
 `--episodes` replaces the run's own split with episode files of the workspace's demos (to
