@@ -631,3 +631,24 @@ def test_sharded_maps_read_each_scene_from_its_shard():
     assert len(maps) == 5
     assert [maps[i].tolist() for i in range(5)] == np.concatenate([a, b]).tolist()
     assert maps[np.int64(3)].tolist() == [6, 7]
+
+
+def test_a_packed_run_resumes_elsewhere_without_the_packaged_backbone(tmp_path):
+    from fomtool.seg.pretrain.training import load_last, pack_run, save_last
+
+    seg = build_segmenter(Recipe(**{**THIRD_GENERATION, "image_size": 56, "vit_size": 28,
+                                    "init_from": None}))  # fmt: skip
+    opt = torch.optim.AdamW([p for p in seg.model.parameters()], lr=1e-3)
+    run = tmp_path / "run"
+    run.mkdir()
+    save_last(seg, opt, {"step": 5, "elapsed": 60.0, "evals": []}, run / "last.pt")
+    (run / "recipe.json").write_text(json.dumps({"vit_size": 28}))
+    (run / "curve.jsonl").write_text("".join(json.dumps({"step": s}) + "\n" for s in (0, 5, 9)))
+    out = pack_run(run, tmp_path / "packed")
+    assert out["step"] == 5 and out["minutes"] == 1.0
+    ck = load_last(tmp_path / "packed" / "last.pt")
+    assert not any(k.startswith("vision_encoder.backbone.") for k in ck["model"])
+    assert any(k.startswith("vision_encoder.fuse.") for k in ck["model"])
+    curve = (tmp_path / "packed" / "curve.jsonl").read_text().splitlines()
+    steps = [json.loads(x)["step"] for x in curve]
+    assert steps == [0, 5]  # nothing past the packed step

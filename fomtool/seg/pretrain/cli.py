@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 from fomtool.seg import pretrain
@@ -17,7 +18,7 @@ from fomtool.seg.pretrain.recipes import (
     Recipe,
 )
 from fomtool.seg.pretrain.scenes import render_caches
-from fomtool.seg.pretrain.training import train
+from fomtool.seg.pretrain.training import pack_run, train
 
 
 def recipe_from_args(a: argparse.Namespace) -> Recipe:
@@ -59,6 +60,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache-only", action="store_true", help="render the scene cache, stop")
     ap.add_argument("--export-only", action="store_true", help="export <run>/best, stop")
     ap.add_argument("--no-export", action="store_true")
+    ap.add_argument("--pack", type=Path, metavar="DIR",
+                    help="write the run's resumable state (last.pt, curve, recipe) to DIR, stop")
     ap.add_argument("--init-from", type=Path, help="warm start from an exported checkpoint dir")
     ap.add_argument("--stop-after", type=float, help="pause after M minutes (resumable)")
     for name, text in (
@@ -79,6 +82,9 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     a = ap.parse_args(argv)
     r = recipe_from_args(a)
+    if a.pack:
+        print(json.dumps(pack_run(a.run, a.pack)))
+        return
     if a.export_only:
         print(f"exported to {export(a.run)}")
         return

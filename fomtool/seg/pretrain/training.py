@@ -365,6 +365,26 @@ def load_last(path: Path) -> dict[str, Any]:
     return ck
 
 
+def pack_run(run: Path, dest: Path) -> dict[str, Any]:
+    """A run's resumable state for another machine or sitting: last.pt (the current layout,
+    no packaged backbone), the curve up to its step, recipe.json, into `dest`; a run folder
+    seeded with these files resumes where this one stopped."""
+    ck = load_last(run / "last.pt")  # converts an older last.pt in place first
+    ck["model"] = {k: v for k, v in ck["model"].items()
+                   if not k.startswith("vision_encoder.backbone.")}  # fmt: skip
+    dest.mkdir(parents=True, exist_ok=True)
+    from fomtool.checkpoint import save_state
+
+    save_state(dest / "last.pt", ck, LAST_KIND, LAST_VERSION)
+    step = ck["state"]["step"]
+    lines = [ln for ln in (run / "curve.jsonl").read_text().splitlines()
+             if ln.strip() and json.loads(ln)["step"] <= step]  # fmt: skip
+    atomic_write_json(dest / "recipe.json", json.loads((run / "recipe.json").read_text()))
+    (dest / "curve.jsonl").write_text("\n".join(lines) + "\n")
+    return {"step": step, "minutes": round(ck["state"]["elapsed"] / 60, 1),
+            "bytes": (dest / "last.pt").stat().st_size}  # fmt: skip
+
+
 def _old_last(old: Any) -> dict[str, Any] | None:
     """A version-1 (torch.save) last.pt as this version's state; None: not one."""
     if not isinstance(old, dict) or "model" not in old:
