@@ -7,7 +7,8 @@ DEMO ?= demo-ws
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint man bench reproduce clean-demo pretrain pretrain-gen1 pretrain-cnn-only pretrain-gen3
+.PHONY: demo test lint man bench reproduce clean-demo pretrain pretrain-gen1 pretrain-cnn-only pretrain-gen3 \
+	pretrain-gen3-pack
 
 # On a machine without CUDA, the CPU build of torch goes in first, so nothing pulls a CUDA build.
 $(VENV)/.installed: pyproject.toml
@@ -116,3 +117,7 @@ pretrain-gen3: $(VENV)/.installed
 	  cp results/pretrain/gen3/last.pt results/pretrain/gen3/curve.jsonl $(GEN3)/; fi
 	FOMTOOL_THREADS=1 $(PY) -m fomtool.seg.pretrain --generation 3 --run $(GEN3) \
 	  --no-export $(if $(STOP),--stop-after $(STOP))
+
+# The end of a sitting: the run's resumable state into results/pretrain/gen3/ (commit it).
+pretrain-gen3-pack: $(VENV)/.installed
+	$(PY) -m fomtool.seg.pretrain --generation 3 --run $(GEN3) --pack results/pretrain/gen3

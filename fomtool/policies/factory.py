@@ -11,6 +11,7 @@ entry here; train, rollout, the CLI help and `rollout report` read the names fro
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -34,31 +35,36 @@ BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
 # Model families
 
 
-class Family:
+class Family(abc.ABC):
     """A model family: its configuration, model and training recipe."""
 
     name: str
     ema = False  # training keeps an exponential moving average of the weights for deployment
 
+    @abc.abstractmethod
     def config_class(self) -> type:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def preset(self, preset: str, **settings: Any) -> Any:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def model_class(self) -> type[nn.Module]:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def optimizer(self, model: nn.Module, config: Any) -> torch.optim.Optimizer:
-        raise NotImplementedError
+        ...
 
     def lr_lambda(self, config: Any) -> Any:
         """The learning-rate factor of each step."""
         return lambda step: 1.0
 
+    @abc.abstractmethod
     def horizon(self, config: Any) -> int:
         """How many future actions a training window holds."""
-        raise NotImplementedError
+        ...
 
     def make_config(self, vision: str, preset: str, overrides: dict[str, Any]) -> Any:
         """A preset with `overrides` (--steps, --set ...), each checked by type and range."""

@@ -368,10 +368,13 @@ def load_last(path: Path) -> dict[str, Any]:
 def pack_run(run: Path, dest: Path) -> dict[str, Any]:
     """A run's resumable state for another machine or sitting: last.pt (the current layout,
     no packaged backbone), the curve up to its step, recipe.json, into `dest`; a run folder
-    seeded with these files resumes where this one stopped."""
+    seeded with these files resumes where this one stopped: same weights, step and schedule,
+    AdamW's moments started afresh (they are twice the weights: kept, the file would exceed
+    what the repository ships, 25 MB)."""
     ck = load_last(run / "last.pt")  # converts an older last.pt in place first
     ck["model"] = {k: v for k, v in ck["model"].items()
                    if not k.startswith("vision_encoder.backbone.")}  # fmt: skip
+    ck["opt"] = {**ck["opt"], "state": {}}
     dest.mkdir(parents=True, exist_ok=True)
     from fomtool.checkpoint import save_state
 
