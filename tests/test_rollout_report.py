@@ -11,7 +11,7 @@ import pytest
 from rich.console import Console
 
 from fomtool.errors import FomtoolError
-from fomtool.rollout.report import load_summaries, render, table2, to_json
+from fomtool.rollout.report import load_summaries, render, table2, to_json, wilson
 
 TASKS = ("Collect_Can", "Push_Box", "Lid_Cup")
 SETTINGS = ("demo", "distractors", "similar")
@@ -64,7 +64,8 @@ def test_layout_rows_columns_and_totals(ws):
     assert {c["text"] for c in dp["cells"].values()} == {"8/10"}
     assert scene["cells"]["Lid_Cup/similar"]["text"] == "4/10"
     assert scene["cells"]["Lid_Cup/demo"]["run"] == "policies/Lid_Cup/dp-scene/run1"
-    assert dp["total"] == {"successes": 72, "n": 90, "cells": 9, "of_cells": 9, "text": "72/90"}
+    assert dp["total"] == {"successes": 72, "n": 90, "cells": 9, "of_cells": 9, "text": "72/90",
+                           "wilson95": [0.706, 0.87]}  # fmt: skip
     assert scene["total"]["text"] == "54/90"  # 6 x 7 + 3 x 4
 
 
@@ -75,7 +76,8 @@ def test_missing_cells_are_missing_never_a_number(ws):
     assert act["cells"]["Collect_Can/demo"]["text"] == "9/10"
     assert [k for k, c in act["cells"].items() if c is None] == [
         f"{t}/{st}" for t in TASKS for st in SETTINGS][1:]  # fmt: skip
-    assert act["total"] == {"successes": 9, "n": 10, "cells": 1, "of_cells": 9, "text": "9/10*"}
+    assert act["total"] == {"successes": 9, "n": 10, "cells": 1, "of_cells": 9, "text": "9/10*",
+                            "wilson95": [0.596, 0.982]}  # fmt: skip
     assert rows["ACT"]["total"] is None and set(rows["ACT"]["cells"].values()) == {None}
     oracle = rows["Ours-DP (oracle masks, upper bound)"]
     assert oracle["cells"]["Push_Box/similar"]["text"] == "10/10"
@@ -171,3 +173,37 @@ def test_how_episodes_ended_counts_reasons_and_what_the_arm_moved(tmp_path):
     console.print(render(table2(load_summaries(tmp_path)))[2])
     text = console.export_text()
     assert "2/4" in text and "1/4" in text and "—" in text
+
+
+@pytest.mark.parametrize(("k", "n", "low", "high"), [
+    (8, 10, 0.4902, 0.9433),  # by hand: centre 0.7167, half-width 0.2266
+    (0, 10, 0.0, 0.2775),  # z^2 / (n + z^2)
+    (10, 10, 0.7225, 1.0),
+    (5, 10, 0.2366, 0.7634),
+    (3, 10, 0.1078, 0.6032),
+    (72, 90, 0.7059, 0.8696),
+])  # fmt: skip
+def test_wilson_interval_matches_hand_computed_values(k, n, low, high):
+    lo, hi = wilson(k, n)
+    assert lo == pytest.approx(low, abs=1e-4) and hi == pytest.approx(high, abs=1e-4)
+
+
+def test_wilson_rejects_impossible_counts():
+    for k, n in ((1, 0), (-1, 10), (11, 10)):
+        with pytest.raises(ValueError):
+            wilson(k, n)
+
+
+def test_every_cell_carries_its_interval_in_json_and_text(ws):
+    table = table2(load_summaries(ws))
+    back = json.loads(to_json(table))
+    dp = back["rows"][0]
+    assert dp["cells"]["Collect_Can/demo"]["wilson95"] == [0.49, 0.943]  # 8/10
+    scene = {r["method"]: r for r in back["rows"]}["DP"]
+    assert scene["cells"]["Lid_Cup/similar"]["wilson95"] == [0.168, 0.687]  # 4/10
+    assert back["reuse"]["rows"][0]["cells"]["Lid_Cup"]["wilson95"] == [0.306, 0.863]  # 5/8
+    console = Console(width=100, record=True)
+    for t in render(table):
+        console.print(t)
+    text = console.export_text()
+    assert "49-94" in text and "17-69" in text and "Wilson" in text

@@ -10,7 +10,9 @@ Rows follow the paper (the registry's order and names, fomtool/policies/factory.
 shown; then the oracle-mask rows (the upper bound) and any other label found, only when they
 have a summary. Columns: task x setting (demo, distractors, similar), cells "k/n"; a method's
 total sums its cells ("out of 90" with 10 episodes in each of the 9). A cell with no summary
-is "—" (null in JSON), never a number.
+is "—" (null in JSON), never a number. Every cell and total carries its 95 % Wilson score
+interval (`wilson95`, printed under the count as percentages): at n = 10 a 7/10 spans 40-89 %,
+so a difference of one or two episodes between two cells is noise, not a ranking.
 
 A third table says how each cell's episodes ended (the outcome reasons) and, in simulation,
 how many touched the target (moved it more than `MOVED_M`) or moved a confuser: a policy that
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +49,24 @@ MISSING = "—"
 TASK_SHORT = {"Collect_Can": "Can", "Push_Box": "Box", "Lid_Cup": "Lid"}
 SETTING_SHORT = {"demo": "demo", "distractors": "distr.", "similar": "sim."}
 REASONS = ("success", "wrong_object", "timeout", "target_held", "target_not_in_goal")
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile: a two-sided 95 % interval
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of k successes in n trials (two-sided, 95 % by default).
+    Unlike the normal approximation it stays inside [0, 1] and is not empty at 0/n or n/n,
+    which is where small rollout cells live."""
+    if n <= 0 or not 0 <= k <= n:
+        raise ValueError(f"wilson: need 0 <= k <= n and n > 0, got {k}/{n}")
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    # at 0/n and n/n the bound is exact in theory; clamp the float round-off
+    return max(0.0, centre - half) if k else 0.0, min(1.0, centre + half) if k < n else 1.0
+
+
+def _interval(k: int, n: int) -> list[float] | None:
+    return None if n == 0 else [round(v, 3) for v in wilson(k, n)]
 
 
 def label(summary: dict[str, Any]) -> str:
@@ -115,8 +136,9 @@ def _cell(s: dict[str, Any] | None) -> dict[str, Any] | None:
     if s is None:
         return None
     return {"successes": s["successes"], "n": s["n"], "text": f"{s['successes']}/{s['n']}",
-            "run": s.get("run"), "seed": s.get("seed"), "demo_fo": s.get("demo_fo"),
-            "target": s.get("target"), "file": s.get("_file")}  # fmt: skip
+            "wilson95": _interval(s["successes"], s["n"]), "run": s.get("run"),
+            "seed": s.get("seed"), "demo_fo": s.get("demo_fo"), "target": s.get("target"),
+            "file": s.get("_file")}  # fmt: skip
 
 
 def _total(cells: list[dict[str, Any] | None]) -> dict[str, Any] | None:
@@ -125,14 +147,16 @@ def _total(cells: list[dict[str, Any] | None]) -> dict[str, Any] | None:
         return None
     k, n = sum(c["successes"] for c in have), sum(c["n"] for c in have)
     return {"successes": k, "n": n, "cells": len(have), "of_cells": len(cells),
-            "text": f"{k}/{n}" + ("" if len(have) == len(cells) else "*")}  # fmt: skip
+            "text": f"{k}/{n}" + ("" if len(have) == len(cells) else "*"),
+            "wilson95": _interval(k, n)}  # fmt: skip
 
 
 def table2(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     """Table II and the reuse table from summaries (as `load_summaries` returns them).
     Returns {"columns", "rows", "reuse": {"columns", "rows"}, "problems"}; a row is
     {"method", "policy", "cells": {"<task>/<setting>": cell or None}, "total"}, a cell
-    {"successes", "n", "text": "k/n", "run", "seed", "demo_fo", "target", "file"}."""
+    {"successes", "n", "text": "k/n", "wilson95": [low, high] (None when n = 0), "run",
+    "seed", "demo_fo", "target", "file"}."""
     problems: list[str] = []
     by_key: dict[tuple[str, str, str], dict[str, Any]] = {}
     for s in summaries:
@@ -193,7 +217,11 @@ def to_json(table: dict[str, Any]) -> str:
 
 
 def _text(c: dict[str, Any] | None) -> str:
-    return MISSING if c is None else c["text"]
+    """A cell as printed: k/n over its 95 % Wilson interval in percent ("8/10" / "49-94")."""
+    if c is None:
+        return MISSING
+    ci = c.get("wilson95")
+    return c["text"] if ci is None else f"{c['text']}\n{ci[0] * 100:.0f}-{ci[1] * 100:.0f}"
 
 
 def _of_judged(k: int | None, judged: int) -> str:
@@ -205,7 +233,7 @@ def render(table: dict[str, Any]) -> list[Table]:
     columns."""
     main = Table(title="Table II: successes per task and setting", box=box.SIMPLE_HEAD,
                  padding=(0, 1), show_edge=False, caption_justify="left")  # fmt: skip
-    main.add_column("Method", max_width=22, overflow="fold")
+    main.add_column("Method", min_width=14, max_width=22, overflow="fold")
     for c in table["columns"]:
         main.add_column(f"{TASK_SHORT.get(c['task'], c['task'])}\n{SETTING_SHORT[c['setting']]}",
                         justify="right")  # fmt: skip
@@ -215,7 +243,8 @@ def render(table: dict[str, Any]) -> list[Table]:
                      _text(r["total"]))  # fmt: skip
     notes = ["Can = Collect_Can, Box = Push_Box, Lid = Lid_Cup; distr. = + 2 distractors,",
              f"sim. = + SimilarFOs beside it; k/n successes; {MISSING} not run;",
-             "* total over the cells run only"]  # fmt: skip
+             "* total over the cells run only; under each count its 95 % Wilson interval",
+             "in %: at n = 10 a difference of 2 successes is within the noise"]  # fmt: skip
     main.caption = "\n".join(notes)
     reuse = Table(title="Reuse: a SimilarFO's memory swapped in, nothing retrained",
                   box=box.SIMPLE_HEAD, padding=(0, 1), show_edge=False,
