@@ -652,3 +652,25 @@ def test_a_packed_run_resumes_elsewhere_without_the_packaged_backbone(tmp_path):
     curve = (tmp_path / "packed" / "curve.jsonl").read_text().splitlines()
     steps = [json.loads(x)["step"] for x in curve]
     assert steps == [0, 5]  # nothing past the packed step
+
+
+def test_a_checkpoint_is_tested_on_worlds_of_its_own_rendered_once(tmp_path):
+    """`--test`: every held-out measure on worlds named by the call, rendered as the recipe
+    renders its held-out scenes, into a shard named by those worlds (so other worlds never
+    reuse it)."""
+    from fomtool.seg.pretrain.evaluation import test_checkpoint
+
+    r = Recipe(**{**THIRD_GENERATION, "image_size": 56, "vit_size": 28, "init_from": None,
+                  "eval_scenes_per_world": 2})  # fmt: skip
+    seg = build_segmenter(r)
+    path = seg.save(tmp_path / "ckpt", {"step": 1, "minutes": 0.1})
+    out = test_checkpoint(r, path, tmp_path / "cache", worlds=(6000, 6002))
+    assert out["worlds"] == [6000, 6002] and out["scenes"] == 4
+    assert out["sha256"] == seg.sha256[:12]
+    for k in ("best_query_recall", "recall", "precision", "presence_auc", "artwork_auc",
+              "exemplar_auc"):  # fmt: skip
+        assert 0.0 <= out[k] <= 1.0, k
+    shard = tmp_path / "cache" / "test-6000-6002_0000.npz"
+    stamp = shard.stat().st_mtime_ns
+    again = test_checkpoint(r, path, tmp_path / "cache", worlds=(6000, 6002))
+    assert again == out and shard.stat().st_mtime_ns == stamp  # rendered once, deterministic

@@ -131,7 +131,8 @@ def test_fused_checkpoint_ships_the_vit_not_the_cnn_and_round_trips(tmp_path):
 def test_fine_tower_puts_the_heads_on_the_cnns_stride_16_grid():
     """The third generation: the FPN levels are the shapes Sam3Model expects at the heads' own
     size (x4, x2, x1, x0.5 of a grid of image_size / 14 cells), the CNN's strides 4-32 sit on
-    them, and at the fusion's zero start the levels are the ViT's own, resampled."""
+    them, and at the fusion's zero start the levels are the ViT's own, resampled (x4: the
+    fused x2 upsampled); the stride-4 map reaches x4 only, the fold of it x2."""
     import torch.nn.functional as F
 
     seg = tiny_segmenter(tower="fine")
@@ -151,9 +152,18 @@ def test_fine_tower_puts_the_heads_on_the_cnns_stride_16_grid():
     small = F.interpolate(pixels, size=(seg.tower.vit_size,) * 2, mode="bilinear",
                           align_corners=False, antialias=True)  # fmt: skip
     vit = seg.tower.vit(small).fpn_hidden_states
-    for f, v in zip(seg.vision(pixels).fpn, vit, strict=True):
-        up = F.interpolate(v, size=f.shape[-2:], mode="bilinear", align_corners=False)
-        assert torch.allclose(f, up, atol=1e-6)
+    fpn = seg.vision(pixels).fpn
+
+    def up(v, like):
+        return F.interpolate(v, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+    for f, v in zip(fpn[1:], vit[1:], strict=True):
+        assert torch.allclose(f, up(v, f), atol=1e-6)
+    assert torch.allclose(fpn[0], up(fpn[1], fpn[0]), atol=1e-6)
+    seg.tower.fuse[0].bias.data.fill_(1.0)  # x4's own convolution adds to x4 alone
+    again = seg.vision(pixels).fpn
+    assert torch.allclose(again[0], fpn[0] + 1.0, atol=1e-5)
+    assert all(torch.equal(a, b) for a, b in zip(again[1:], fpn[1:], strict=True))
 
 
 def test_fine_checkpoint_round_trips_and_refuses_older_memories(tmp_path):

@@ -18,6 +18,7 @@ channels (pixel-unshuffle), not only a blurred down-sample of it.
 from __future__ import annotations
 
 import hashlib
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -218,7 +219,9 @@ class FineTower(FusedTower):
 
     `mask_from = 1`: the mask decoder reads the x2 and x1 levels only, so masks come at twice
     the grid (64 x 64) instead of four times: at 128 x 128 the mask decoder's convolutions
-    would cost more than all the rest of a training step (bench/benchmarks/bench_seg.py)."""
+    would cost more than all the rest of a training step (bench/benchmarks/bench_seg.py).
+    The x4 level, which only mask-pooled features (memories, the probe) and `mask_from = 0`
+    read, is the fused x2 upsampled plus the stride-4 map's own convolution."""
 
     px_per_cell = PX_PER_CELL
     mask_from = 1
@@ -244,10 +247,16 @@ class FineTower(FusedTower):
         g = s16.shape[-1]  # the read grid
         cnn = (s4, torch.cat([s8, _fold(s4, 2 * g)], 1), torch.cat([s16, _fold(s8, g)], 1),
                torch.cat([s32, _fold(s16, s32.shape[-1])], 1))  # fmt: skip
-        fpn = tuple(
-            F.interpolate(v, size=c.shape[-2:], mode="bilinear", align_corners=False) + conv(c)
-            for v, conv, c in zip(vit, self.fuse, cnn, strict=True)
+        up = partial(F.interpolate, mode="bilinear", align_corners=False)
+        x2, x1, x05 = (
+            up(v, size=c.shape[-2:]) + conv(c)
+            for v, conv, c in zip(vit[1:], self.fuse[1:], cnn[1:], strict=True)
         )
+        # x4 from the fused x2 (an FPN's top-down path), not from the ViT's x4: nothing reads
+        # x4 in training (mask_from = 1), so a level of its own would never learn and would
+        # carry none of what the fused levels gained to memories' mask-pooled features
+        x4 = up(x2, size=s4.shape[-2:]) + self.fuse[0](s4)
+        fpn = (x4, x2, x1, x05)
         pos = tuple(self.vit.neck.position_encoding(f.shape, f.device, f.dtype) for f in fpn)
         return Sam3VisionEncoderOutput(
             last_hidden_state=fpn[2], fpn_hidden_states=fpn, fpn_position_encoding=pos

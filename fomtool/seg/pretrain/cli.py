@@ -9,6 +9,7 @@ from pathlib import Path
 
 from fomtool.seg import pretrain
 from fomtool.seg.losses import LossWeights
+from fomtool.seg.pretrain.evaluation import TEST_WORLDS, test_checkpoint
 from fomtool.seg.pretrain.export import export
 from fomtool.seg.pretrain.recipes import (
     CNN_ONLY,
@@ -62,6 +63,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-export", action="store_true")
     ap.add_argument("--pack", type=Path, metavar="DIR",
                     help="write the run's resumable state (last.pt, curve, recipe) to DIR, stop")
+    ap.add_argument("--test", metavar="CHECKPOINT",
+                    help="every held-out measure of an exported checkpoint on the test worlds "
+                    "(never trained on or selected by), as JSON; stop")
+    ap.add_argument("--test-worlds", type=int, nargs=2, default=TEST_WORLDS, metavar=("LO", "HI"))
     ap.add_argument("--init-from", type=Path, help="warm start from an exported checkpoint dir")
     ap.add_argument("--stop-after", type=float, help="pause after M minutes (resumable)")
     for name, text in (
@@ -84,6 +89,9 @@ def main(argv: list[str] | None = None) -> None:
     r = recipe_from_args(a)
     if a.pack:
         print(json.dumps(pack_run(a.run, a.pack)))
+        return
+    if a.test:
+        print(json.dumps(test_checkpoint(r, a.test, a.run / "cache", tuple(a.test_worlds))))
         return
     if a.export_only:
         print(f"exported to {export(a.run)}")

@@ -4,6 +4,8 @@ exemplar prompts against their near misses."""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,7 +21,8 @@ from fomtool.seg.pretrain.prompts import (
     prompt_tokens,
     sample_exemplar,
 )
-from fomtool.seg.pretrain.scenes import SceneSet
+from fomtool.seg.pretrain.recipes import Recipe, render_size
+from fomtool.seg.pretrain.scenes import SceneSet, render_cache
 from fomtool.seg.sam3 import Segmenter
 from fomtool.seg.vocabulary import COLOURS
 
@@ -169,3 +172,25 @@ def presence_auc(pos: list[float], neg: list[float]) -> float:
         return 0.0
     p, n = np.asarray(pos)[:, None], np.asarray(neg)[None, :]
     return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
+
+
+TEST_WORLDS = (6000, 6100)  # never rendered for training (1000-1399) or selection (5000-5099)
+
+
+def test_checkpoint(
+    r: Recipe, checkpoint: str | Path, cache: Path, worlds: tuple[int, int] = TEST_WORLDS,
+    limit: int | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Every held-out measure of an exported checkpoint on worlds that neither training nor
+    checkpoint selection saw, rendered as the recipe renders its held-out scenes (cached in
+    `cache`, resumable): the numbers a generation's bars are read on."""
+    shards = render_cache(cache, f"test-{worlds[0]}-{worlds[1]}", worlds,
+                          r.eval_scenes_per_world, render_size(r), r.n_objects,
+                          groups=r.world_groups)  # fmt: skip
+    data = SceneSet.load(shards)
+    seg = Segmenter.load(checkpoint, device="cpu")
+    out: dict[str, Any] = {"checkpoint": str(checkpoint), "sha256": seg.sha256[:12],
+                           "worlds": list(worlds), **evaluate(seg, data, limit=limit)}  # fmt: skip
+    out["artwork_auc"] = artwork_auc(seg, data, limit=limit)
+    out.update(exemplar_auc(seg, data, r.eval_scenes_per_world, limit=limit))
+    return out
