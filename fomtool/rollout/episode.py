@@ -26,6 +26,7 @@ import numpy as np
 
 from fomtool.data.episodes import (
     ACTION_TOPIC,
+    DETECTIONS_TOPIC,
     JPEG_QUALITY,
     RATE_HZ,
     STATE_TOPIC,
@@ -45,7 +46,6 @@ from fomtool.robots.robot import SPEED_PERCENT, Robot
 SUCCESS_HOLD_S = 0.5  # the task's check holds this long: the episode is over
 
 CHUNK_TOPIC = "/policy/chunk"
-DETECTIONS_TOPIC = "/fo/detections/{}"
 COMMANDS_TOPIC = "/robot/commands"
 _VEC = {"type": "array", "items": {"type": "number"}}
 _DETECTION = {

@@ -50,6 +50,7 @@ class SimRobotCamera:
             "width": renderer.width,
             "height": renderer.height,
             "fps": None,
+            **camera_geometry(renderer.model, camera),
         }
         self._index = 0
 
@@ -67,6 +68,25 @@ class SimRobotCamera:
 
     def close(self) -> None:
         """The shared renderer belongs to whoever made it (see `robot_cameras`)."""
+
+
+def camera_geometry(model: mujoco.MjModel, camera: str) -> dict[str, Any]:
+    """A scene camera's vertical field of view and its optical frame (z forward, x right,
+    y down) in the arm's frames: in `base_link` (the world: the arm's base is at its origin)
+    or in the link that carries it. What a recording's Foxglove calibration and frames need."""
+    cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    body = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.cam_bodyid[cid])) or ""
+    parent = body.removeprefix("arm/") if body.startswith("arm/link") else "base_link"
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, model.cam_quat[cid])
+    # MuJoCo cameras look along -z with +y up: the optical frame is it turned about x by pi
+    optical = rot.reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, optical.reshape(9))
+    w, x, y, z = (float(v) for v in quat)
+    return {"fovy_deg": float(model.cam_fovy[cid]),
+            "extrinsics": {"parent": parent, "xyz": [float(v) for v in model.cam_pos[cid]],
+                           "quat_xyzw": [x, y, z, w]}}  # fmt: skip
 
 
 def robot_cameras(

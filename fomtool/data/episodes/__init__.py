@@ -5,6 +5,7 @@ from fomtool.data.episodes.format import (
     ACTION_TOPIC,
     CAMERA_TOPIC,
     CAN_TOPIC,
+    DETECTIONS_TOPIC,
     FLUSH_EVERY_S,
     JPEG_QUALITY,
     MASKS_TOPIC,
@@ -40,7 +41,8 @@ from fomtool.data.episodes.validate import (
 from fomtool.data.episodes.writer import EpisodeWriter, claim_episode, next_episode_path
 
 __all__ = [
-    "ACTION_TOPIC", "CAMERA_TOPIC", "CAN_TOPIC", "FLUSH_EVERY_S", "JPEG_QUALITY", "MASKS_TOPIC",
+    "ACTION_TOPIC", "CAMERA_TOPIC", "CAN_TOPIC", "DETECTIONS_TOPIC", "FLUSH_EVERY_S",
+    "JPEG_QUALITY", "MASKS_TOPIC",
     "ORPHAN_AFTER_S", "PARTIAL", "RATE_HZ", "STATE_TOPIC", "TICK_TOPIC", "action_message",
     "claim_episode", "demo_folders", "demos_info", "demos_report", "Episode", "episode_index",
     "episode_paths", "EpisodeWriter", "iter_episodes", "iter_samples", "next_episode_path", "ns",

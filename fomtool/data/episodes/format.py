@@ -12,6 +12,9 @@ Layout of `demos/<task>/episode_NNNNNN.mcap` (docs/demonstrations.md):
 | /can/raw | JSON (jsonschema) | CAN frame | id, data (hex), bus timestamp |
 | /tick | JSON (jsonschema) | tick | index, scheduled and actual time, overrun flag |
 | /sim/masks/<camera> | JSON (jsonschema) | tick | simulation only: instance masks (PNG labels) |
+| /robot/joint_states, /tf | protobuf foxglove.JointStates, FrameTransforms | tick | `foxglove.py` |
+| /cam/<camera>/calibration | protobuf foxglove.CameraCalibration | tick | simulated cameras |
+| /cam/<camera>/annotations | protobuf foxglove.ImageAnnotations | tick | FO outlines, boxes |
 
 Every per-tick message carries the tick index as its MCAP `sequence`, which is how the reader
 aligns them. `log_time` is the host receive time on the recording's timeline (simulated time
@@ -34,6 +37,7 @@ CAMERA_TOPIC = "/cam/{}"
 STATE_TOPIC, ACTION_TOPIC = "/robot/state", "/robot/action"
 CAN_TOPIC, TICK_TOPIC = "/can/raw", "/tick"
 MASKS_TOPIC = "/sim/masks/{}"  # simulation only; recordings without it stay readable
+DETECTIONS_TOPIC = "/fo/detections/{}"  # a rollout's FO detections (fomtool/rollout/episode.py)
 PARTIAL = ".partial"
 CHUNK_BYTES = 4 * 1024 * 1024  # chunks also close every FLUSH_EVERY_S: what a kill can lose
 FLUSH_EVERY_S = 1.0

@@ -1,5 +1,7 @@
 """Writing an episode (`format.py`): `EpisodeWriter` through a `.partial` file that a clean
-finish renames, and `claim_episode`, the free episode number taken exclusively."""
+finish renames, and `claim_episode`, the free episode number taken exclusively. The writer
+also derives the Foxglove-native topics (`foxglove.py`) from what it is given, so every
+recorder gets them without code of its own."""
 
 from __future__ import annotations
 
@@ -16,15 +18,18 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from fomtool import __version__
+from fomtool.data.episodes import foxglove as fox
 from fomtool.data.episodes.format import (
     CAMERA_TOPIC,
     CAN_TOPIC,
     CHUNK_BYTES,
+    DETECTIONS_TOPIC,
     EPISODE_GLOB,
     MASKS_SCHEMA,
     MASKS_TOPIC,
     PARTIAL,
     SCHEMAS,
+    STATE_TOPIC,
     episode_index,
     meta_strings,
 )
@@ -88,10 +93,44 @@ class EpisodeWriter:
             sid = self._writer.register_schema(schema["title"], "jsonschema",
                                                json.dumps(schema).encode())  # fmt: skip
             self.channels[topic] = self._writer.register_channel(topic, "json", sid)
+        self._foxglove_channels(meta, cameras, masks, extra or {})
         self.counts: dict[str, int] = dict.fromkeys(self.channels, 0)
         self._writer.add_metadata("episode", meta_strings({**meta, "complete": False}))
         self._file.flush()
         self._closed = False
+
+    def _foxglove_channels(self, meta: Mapping[str, Any], cameras: list[str], masks: bool,
+                           extra: Mapping[str, Any]) -> None:  # fmt: skip
+        """Channels of the Foxglove-native topics: joints and frames always; a camera's
+        calibration where its info gives one (simulated cameras); its FO annotations where
+        the recording has something to draw (the simulator's masks, the policy's detections)."""
+        sids = {}
+        for cls in fox.schemas():
+            sids[cls.DESCRIPTOR.full_name] = self._writer.register_schema(
+                cls.DESCRIPTOR.full_name, "protobuf",
+                build_file_descriptor_set(cls).SerializeToString())  # fmt: skip
+
+        def channel(topic: str, cls: type) -> None:
+            self.channels[topic] = self._writer.register_channel(
+                topic, "protobuf", sids[cls.DESCRIPTOR.full_name])
+
+        channel(fox.JOINTS_TOPIC, fox.JointStates)
+        channel(fox.TF_TOPIC, fox.FrameTransforms)
+        info = meta.get("cameras") or {}
+        self._camera_info: dict[str, Mapping[str, Any]] = {
+            c: info.get(c, {}) if isinstance(info.get(c), Mapping) else {} for c in cameras}
+        for c in cameras:
+            if fox.camera_calibration(c, self._camera_info[c], 0) is not None:
+                channel(fox.CALIBRATION_TOPIC.format(c), fox.CameraCalibration)
+            if masks or DETECTIONS_TOPIC.format(c) in extra:
+                channel(fox.ANNOTATIONS_TOPIC.format(c), fox.ImageAnnotations)
+        # the task's FOs, drawn from the simulator's masks of a demonstration
+        self._roles = {str(meta[k]): k for k in ("passive", "active") if meta.get(k)}
+        self._detections = {DETECTIONS_TOPIC.format(c): c for c in cameras}
+
+    def _proto(self, topic: str, msg: Any, log_ns: int, pub_ns: int, sequence: int) -> None:
+        if topic in self.channels:
+            self._add(topic, msg.SerializeToString(), log_ns, pub_ns, sequence)
 
     def _add(self, topic: str, data: bytes, log_ns: int, pub_ns: int, sequence: int) -> None:
         with naming(self.partial):  # a full disk: the line names the episode file
@@ -102,9 +141,26 @@ class EpisodeWriter:
         msg = CompressedImage(frame_id=camera, data=jpeg, format="jpeg")
         msg.timestamp.FromNanoseconds(pub_ns)
         self._add(CAMERA_TOPIC.format(camera), msg.SerializeToString(), log_ns, pub_ns, tick)
+        # stamped like the image: Foxglove pairs a calibration with the frame it describes
+        calib = fox.camera_calibration(camera, self._camera_info.get(camera, {}), pub_ns)
+        if calib is not None:
+            self._proto(fox.CALIBRATION_TOPIC.format(camera), calib, log_ns, pub_ns, tick)
 
     def json(self, topic: str, tick: int, obj: Mapping[str, Any], log_ns: int, pub_ns: int) -> None:
         self._add(topic, json.dumps(obj, separators=(",", ":")).encode(), log_ns, pub_ns, tick)
+        if topic == STATE_TOPIC and obj.get("joints_rad"):
+            q, g = obj["joints_rad"], obj.get("gripper_m")
+            self._proto(fox.JOINTS_TOPIC, fox.joint_states(q, g, obj.get("joint_speeds_rad_s"),
+                                                           log_ns), log_ns, pub_ns, tick)
+            self._proto(fox.TF_TOPIC, fox.frame_transforms(q, g, self._camera_info, log_ns),
+                        log_ns, pub_ns, tick)  # fmt: skip
+        elif topic in self._detections:
+            camera = self._detections[topic]
+            info = self._camera_info.get(camera, {})
+            if info.get("width") and info.get("height"):
+                msg = fox.annotations_from_detections(obj, int(info["width"]),
+                                                      int(info["height"]), pub_ns)  # fmt: skip
+                self._proto(fox.ANNOTATIONS_TOPIC.format(camera), msg, log_ns, pub_ns, tick)
 
     def masks(self, camera: str, tick: int, objmap: np.ndarray, ids: list[str],
               log_ns: int) -> None:  # fmt: skip
@@ -118,6 +174,11 @@ class EpisodeWriter:
         body = {"tick": tick, "camera": camera, "png": base64.b64encode(png).decode("ascii"),
                 "labels": {ids[int(v) - 1]: int(v) for v in present}}  # fmt: skip
         self.json(MASKS_TOPIC.format(camera), tick, body, log_ns, log_ns)
+        if self._roles:
+            seen = {obj: objmap == ids.index(obj) for obj in self._roles if obj in ids}
+            self._proto(fox.ANNOTATIONS_TOPIC.format(camera),
+                        fox.annotations_from_masks(seen, self._roles, log_ns), log_ns, log_ns,
+                        tick)  # fmt: skip
 
     def can(self, arbitration_id: int, data: bytes, bus_time: float, log_ns: int,
             pub_ns: int) -> None:  # fmt: skip
