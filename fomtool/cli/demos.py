@@ -49,6 +49,14 @@ def record_demo_cmd(
         float | None,
         typer.Option("--max-seconds", min=0.1, help="Cap per episode [default: sim 30, piper 60]."),
     ] = None,
+    noise: Annotated[
+        float,
+        typer.Option("--noise", metavar="SIGMA",
+                     help="Simulation: DART recovery data. Gaussian noise of SIGMA rad per joint "
+                          "and 10 Hz keyframe on the executed arm targets (gripper clean); "
+                          "/robot/action keeps the clean command (the label), "
+                          "/robot/action_executed the executed one. 0: none."),
+    ] = 0.0,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -66,7 +74,7 @@ def record_demo_cmd(
 
     ws = Workspace.open(workspace)
     summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
-                                 episodes, seed, distractors, max_seconds)  # fmt: skip
+                                 episodes, seed, distractors, max_seconds, noise=noise)  # fmt: skip
     finish("record-demo", summary, json_out, quiet, rows=rows)
     signal_exit(exit_status(summary))
 
@@ -145,3 +153,123 @@ def print_problems(rows: list[dict[str, Any]]) -> None:
             head = f"{r.get('task', '')}/{r['episode']}: ".lstrip("/")
             stdout.print(textwrap.fill(head + problem, width, subsequent_indent="    "),
                          markup=False, highlight=False, soft_wrap=True)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# demos export | show | viewer (fomtool/data/episodes/lerobot.py, show.py, urdf.py)
+
+
+def _fo_words(ws: Workspace) -> Any:
+    """An object id in words for a task string: its id spelled out ("red wontae can"), which
+    is what tells look-alikes apart, with its FO card's phrase where the id does not say it."""
+
+    def words(obj: str) -> str:
+        text = obj.replace("_", " ")
+        if ws.card_path(obj).exists():
+            phrase = ws.load_card(obj).phrase
+            if not set(phrase.split()) <= set(text.split()):
+                text = f"{text} ({phrase})"
+        return text
+
+    return words
+
+
+@command(demos_app, "export")
+def demos_export_cmd(
+    target: Annotated[str, typer.Argument(help="A task name (demos/<task>) or a folder.")],
+    out: Annotated[Path, typer.Option("--out", help="The dataset folder to write.")],
+    fmt: Annotated[
+        str, typer.Option("--format", help="The dataset format: lerobot (LeRobotDataset v3.0).")
+    ] = "lerobot",
+    with_masks: Annotated[
+        bool,
+        typer.Option("--with-masks", help="Add observation.masks.<camera>: the FO masks "
+                     "(simulated recordings)."),
+    ] = False,
+    codec: Annotated[
+        str, typer.Option("--codec", help="Video codec: av1 (LeRobot's default) or h264.")
+    ] = "av1",
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace a non-empty --out folder.")
+    ] = False,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Export a task's complete demonstrations as a LeRobotDataset v3.0 (meta/, data/,
+    videos/): observation.state and action (6 joints rad + gripper m), one video per camera
+    (observation.images.<camera>), the task in words from the FO cards, 10 fps.
+
+    Written into a temporary folder beside --out and swapped in when complete; incomplete
+    episodes are skipped (listed in the summary)."""
+    from fomtool.data.episodes import demo_folders
+    from fomtool.data.episodes.lerobot import CODECS, ExportPlan, export_lerobot, task_text
+
+    if fmt != "lerobot":
+        raise FomtoolError(f"--format {fmt!r}: the one export format is lerobot")
+    if codec not in CODECS:
+        raise FomtoolError(f"--codec {codec!r}: give one of {', '.join(CODECS)}")
+    ws = Workspace.open(workspace)
+    (folder,) = demo_folders(ws.root / "demos", target)
+    words = _fo_words(ws)
+
+    def task_of(ep: Any) -> str:
+        m = ep.meta
+        return task_text(str(m.get("task", folder.name)), str(m.get("active", "object")),
+                         str(m.get("passive", "goal")), words)  # fmt: skip
+
+    plan = ExportPlan(folder, out, task_of, with_masks=with_masks, codec=codec)
+    finish("demos export", export_lerobot(plan, force=force), json_out, quiet)
+
+
+def _episode_path(ws: Workspace, episode: str) -> Path:
+    """An episode named as a file path, or TASK/N or TASK/episode_NNNNNN.mcap in demos/."""
+    direct = Path(episode)
+    if direct.is_file():
+        return direct
+    task, _, name = episode.rpartition("/")
+    if task and name.isdigit():
+        name = f"episode_{int(name):06d}.mcap"
+    candidate = ws.root / "demos" / task / name if task else None
+    if candidate is not None and candidate.is_file():
+        return candidate
+    raise FomtoolError(f"no episode {episode!r}: give an episode file, or TASK/N "
+                       f"(demos/TASK/episode_NNNNNN.mcap in {ws.root})")  # fmt: skip
+
+
+@command(demos_app, "show")
+def demos_show_cmd(
+    episode: Annotated[
+        str, typer.Argument(help="An episode file, or TASK/N (demos/TASK/episode_NNNNNN.mcap).")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="The PNG to write.")],
+    frames: Annotated[
+        int, typer.Option("--frames", min=1, max=24, help="Frames per camera row.")
+    ] = 6,
+    tile: Annotated[int, typer.Option("--tile", min=64, max=1024, help="Frame size (px).")] = 224,
+    workspace: WorkspaceOpt = Path("."),
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """A recording at a glance as one PNG: evenly spaced frames of each camera with the FO
+    annotations drawn (outline, box, FO id and score), the joint traces and the gripper
+    (state and action) under them."""
+    from fomtool.data.episodes.show import write_show
+
+    ws = Workspace.open(workspace)
+    finish("demos show", write_show(_episode_path(ws, episode), out, frames, tile), json_out,
+           quiet)  # fmt: skip
+
+
+@command(demos_app, "viewer")
+def demos_viewer_cmd(
+    out: Annotated[Path, typer.Option("--out", help="The folder to write them to.")],
+    json_out: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Write the PiPER's URDF and a Foxglove layout for recordings (the two cameras with FO
+    annotations, the arm in 3D, plots of joints, gripper and policy chunk); import the
+    layout in Foxglove (Layouts > Import from file), then open an episode's .mcap file."""
+    from fomtool.data.episodes.urdf import write_viewer
+
+    finish("demos viewer", write_viewer(out), json_out, quiet)

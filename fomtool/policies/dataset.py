@@ -83,7 +83,8 @@ def screen_demos(paths: list[Path], task: str) -> tuple[dict[str, str], dict[Pat
     Left out: a file `demos validate` flags (truncated, damaged, ticks or messages missing),
     one recorded for another task or a rollout's recording, and one cut short: stopped by a
     signal (Ctrl-C, SIGTERM), or its demonstrator failed, so it shows the task cut off or done
-    wrong (the value is then its end reason). An episode that reached its time cap, or one the
+    wrong (the value is then its end reason); and one recorded with `--noise` (DART) whose
+    task failed. An episode that reached its time cap, or one the
     operator ended with a key, is kept: it is the demonstration as its demonstrator meant it."""
     out: dict[str, str] = {}
     kept: dict[Path, Episode] = {}
@@ -101,6 +102,10 @@ def screen_demos(paths: list[Path], task: str) -> tuple[dict[str, str], dict[Pat
             out[p.name] = f"recorded for {ep.meta.get('task') or 'no task'}, not {task}"
         elif end.startswith(("signal ", "demonstrator failed")):
             out[p.name] = end
+        elif ep.meta.get("noise") and ep.meta.get("success") is False:
+            # DART data: the noise made the task fail, and the clean labels never show it
+            # done (a missed grasp carried on as if held), so it teaches no recovery
+            out[p.name] = "recorded with --noise and the task failed"
         elif problems:
             out[p.name] = f"invalid: {problems[0]} (see `fomtool demos validate {task}`)"
         else:

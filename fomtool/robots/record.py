@@ -17,6 +17,18 @@ raw CAN frame since the last tick, and writes them to the episode's MCAP file
 Ending: in a terminal `n`/Enter ends the episode, `r` discards and re-records it, `q` ends it
 and stops; SIGINT and SIGTERM end the episode cleanly and stop (a second SIGINT aborts).
 `--max-seconds` caps every episode.
+
+Recovery data (`--noise SIGMA`, simulation): DART (Laskey et al. 2017) injects Gaussian noise
+into the supervisor's control while recording its clean control as the label, so that the
+demonstrations visit the states a learner's own errors lead to and show how the supervisor
+comes back from them. Here the noise is added to the scripted leader's six joint targets, one
+draw N(0, SIGMA^2) per joint and 10 Hz keyframe (the 50 Hz frames interpolate between the
+noisy keyframes, as a rollout interpolates a policy's actions); the gripper is left clean. The
+follower executes the noisy command, `/robot/state` records where that took it, and
+`/robot/action` holds the demonstrator's clean command of the same tick (the label); the
+executed one is `/robot/action_executed`. The demonstrator's closed loop does the recovering:
+its keyframes chain from its own clean plan, each motion is planned from the scene when the
+last is done, and it waits for the arm to settle (within the noise) before the next one.
 """
 
 from __future__ import annotations
@@ -44,6 +56,7 @@ from fomtool.data.episodes import (
     ns,
     state_message,
 )
+from fomtool.data.episodes.format import SCHEMAS
 from fomtool.data.images import encode_image
 from fomtool.errors import FomtoolError
 from fomtool.progress import bar, stderr
@@ -54,6 +67,15 @@ from fomtool.robots.robot import ROBOTS, Robot
 from fomtool.workspace import Workspace, check_writable, now_iso
 
 POST_ROLL_S = 0.5  # simulation: keep recording this long after the demonstrator is done
+EXECUTED_TOPIC = "/robot/action_executed"  # --noise: the command the follower was sent
+NOISE_STREAM = 0xDA27  # the noise's own random stream: the same seed places the same scene
+# --noise: the demonstrator counts the arm as settled within this many sigmas of its clean
+# target (its own 0.01 rad tolerance would wait out every motion's 1.5 s cap under noise)
+SETTLE_SIGMAS = 3.0
+MAX_NOISE_RAD = 0.5  # beyond this the follower's speed limits, not the noise, shape the motion
+EXECUTED_SCHEMA = {**SCHEMAS[ACTION_TOPIC], "title": "fomtool.RobotActionExecuted",
+                   "description": "--noise: the leader's command the follower executed at one "
+                                  "tick (the clean label is /robot/action)."}  # fmt: skip
 DEFAULT_MAX_SECONDS = {"sim": 30.0, "piper": 60.0}
 
 
@@ -61,17 +83,75 @@ DEFAULT_MAX_SECONDS = {"sim": 30.0, "piper": 60.0}
 # Scenes: what an episode is about
 
 
+def noisy_leader(sigma_rad: float, rng: np.random.Generator, *args: Any) -> Any:
+    """A `ScriptedLeader` (its arguments `args`) whose published joint targets carry DART noise:
+    keyframe k's six targets + eps_k, eps_k ~ N(0, sigma_rad^2) per joint, drawn in keyframe
+    order (so a keyframe's noise depends on the seed and k only); the gripper stays clean.
+    `clean(t)` is the noiseless 50 Hz command at t; `last_clean` that of the newest frames
+    published (what the tick's label is)."""
+    from fomtool.robots.piper import protocol as P
+    from fomtool.sim.demonstrator import SETTLE_TOL_RAD, ScriptedLeader
+
+    lo, hi = np.asarray(P.JOINT_LIMITS_RAD).T
+
+    class NoisyLeader(ScriptedLeader):
+        def __init__(self) -> None:
+            super().__init__(*args)
+            self.sigma, self._rng = sigma_rad, rng
+            self._eps: list[np.ndarray] = []
+            self.last_clean: tuple[np.ndarray, float] | None = None
+
+        def noise(self, k: int) -> np.ndarray:
+            while len(self._eps) <= k:
+                self._eps.append(self._rng.normal(0.0, self.sigma, 6))
+            return self._eps[k]
+
+        def keyframe(self, k: int) -> tuple[np.ndarray, float]:
+            q, g = super().keyframe(k)
+            return q + self.noise(k), g
+
+        def clean(self, t: float) -> tuple[np.ndarray, float]:
+            k = int(math.floor(t / self.dt + 1e-9))
+            s = t / self.dt - k
+            qa, ga = ScriptedLeader.keyframe(self, k)
+            if s >= 1e-6:
+                qb, gb = ScriptedLeader.keyframe(self, k + 1)
+                qa, ga = qa + s * (qb - qa), ga + s * (gb - ga)
+            # as the wire carries it (0.001 degree, 1 um), so that the label and the executed
+            # command differ by the noise alone, never by the rounding of one of them
+            q = np.asarray(P.rad_to_mdeg(np.clip(qa, lo, hi))) / P.MDEG_PER_RAD
+            g = round(min(max(ga, 0.0), P.GRIPPER_MAX_M) * P.UM_PER_M) / P.UM_PER_M
+            return q, g
+
+        def frames(self, t: float) -> list:
+            self.last_clean = self.clean(t)
+            return super().frames(t)
+
+        def _settled(self) -> bool:
+            # settled within the noise of the clean target: the noisy arm is never within the
+            # demonstrator's own 0.01 rad, and would wait out every motion's cap instead
+            err = np.abs(self.arm.joint_positions() - self._q[-1]).max()
+            if err < max(SETTLE_TOL_RAD, SETTLE_SIGMAS * self.sigma):
+                return True
+            return super()._settled()
+
+    return NoisyLeader()
+
+
 class ScriptedDemo:
     """The simulated lab's episode: the objects placed for the task, a scripted leader arm doing
-    it on the robot's bus; over once the demonstrator is done (and POST_ROLL_S later)."""
+    it on the robot's bus; over once the demonstrator is done (and POST_ROLL_S later).
+    `noise` > 0: the leader's joint targets carry DART noise of that sigma (rad), the label
+    stays clean (`clean_action`)."""
 
     def __init__(self, robot: Any, task_name: str, active: str, passive: str,
-                 distractors: int = 0):  # fmt: skip
+                 distractors: int = 0, noise: float = 0.0):  # fmt: skip
         from fomtool.sim.tasks import get_task
 
         self.robot, self.lab = robot, robot.lab
         self.task = get_task(task_name)
         self.active, self.passive, self.distractors = active, passive, distractors
+        self.noise = noise
         self._leader_bus = robot.open_leader()
         self.leader: Any = None
         self._done_at: float | None = None
@@ -84,10 +164,20 @@ class ScriptedDemo:
         placements = self.lab.reset_episode(self.task, self.active, self.passive, rng,
                                             self.distractors)  # fmt: skip
         style = Style.draw(rng)
-        self.leader = ScriptedLeader(self.task, self.lab.scene, style, self._leader_bus)
+        args = (self.task, self.lab.scene, style, self._leader_bus)
+        if self.noise > 0:
+            # its own stream: with and without --noise the same seed sets the same scene
+            noise_rng = np.random.default_rng([*seed, NOISE_STREAM])
+            self.leader = noisy_leader(self.noise, noise_rng, *args)
+        else:
+            self.leader = ScriptedLeader(*args)
         self.lab.piper.hooks.append(self.leader.on_step)
         self._done_at = None
+        noise_meta = {} if self.noise <= 0 else {"noise": {
+            "sigma_rad": self.noise, "model": "gaussian, per 10 Hz keyframe and joint",
+            "gripper": "clean", "label": ACTION_TOPIC, "executed": EXECUTED_TOPIC}}  # fmt: skip
         return {
+            **noise_meta,
             "world_seed": self.lab.spec.seed,
             "placements": placements,
             "distractor_ids": [k for k in placements if k not in (self.active, self.passive)],
@@ -100,6 +190,11 @@ class ScriptedDemo:
             },  # fmt: skip
             "task_description": self.task.description,
         }
+
+    def clean_action(self) -> tuple[np.ndarray, float] | None:
+        """With noise: the clean command of the newest frames the leader published (the
+        label of the tick); None without noise (the observed command is the label)."""
+        return getattr(self.leader, "last_clean", None) if self.noise > 0 else None
 
     def over(self) -> str | None:
         if self.leader.failure:
@@ -172,8 +267,13 @@ class _DemoTicks:
         writer.json(STATE_TOPIC, k, state_message(k, state, now_bus), clock.log_ns(t_state),
                     ns(state.bus_time["joints"]))  # fmt: skip
         t_action = tick.actual if clock.simulated else clock.from_host(action.host_time)
-        body = action_message(k, action.joints_rad, action.gripper_m, action.speed_percent,
-                              round(now_bus - action.bus_time, 6))
+        age = round(now_bus - action.bus_time, 6)
+        body = action_message(k, action.joints_rad, action.gripper_m, action.speed_percent, age)
+        clean = getattr(self.scene, "clean_action", lambda: None)()
+        if clean is not None:  # --noise: the executed command apart, the clean one the label
+            writer.json(EXECUTED_TOPIC, k, body, clock.log_ns(t_action), ns(action.bus_time))
+            body = action_message(k, [float(v) for v in clean[0]], float(clean[1]),
+                                  action.speed_percent, age)  # fmt: skip
         writer.json(ACTION_TOPIC, k, body, clock.log_ns(t_action), ns(action.bus_time))
         for name, frame in frames.items():
             receive = frame.meta.get("receive_time")
@@ -265,14 +365,22 @@ def record_demos(
     max_seconds: float | None = None,
     keys: bool | None = None,
     arm: Robot | None = None,
+    noise: float = 0.0,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Record `episodes` episodes into demos/<task>/ (added after those already there).
     Returns (summary, one row per recorded episode). `arm`: an unconnected robot to use
-    instead of the one `robot` names."""
+    instead of the one `robot` names. `noise`: DART noise (rad, simulation; the module
+    docstring)."""
     if episodes < 1:
         raise FomtoolError("--episodes must be at least 1")
     if distractors < 0:
         raise FomtoolError("--distractors must be 0 or more")
+    if not (math.isfinite(noise) and 0.0 <= noise <= MAX_NOISE_RAD):
+        raise FomtoolError(f"--noise {noise}: give a sigma in rad between 0 and {MAX_NOISE_RAD}"
+                           " (e.g. 0.02)")  # fmt: skip
+    if noise > 0 and (arm.name if arm is not None else robot) != "sim":
+        raise FomtoolError("--noise needs --robot sim: on the real arm the operator's leader "
+                           "arm is the command, and nothing here may move it")  # fmt: skip
     check_writable(ws.demos_dir(task), "demos folder")  # before the robot is opened
     arm = arm or _open(ws, robot, task, active, passive, distractors)
     max_seconds = max_seconds or DEFAULT_MAX_SECONDS[arm.name]
@@ -282,7 +390,7 @@ def record_demos(
     stopped_by = None
     try:
         arm.connect()
-        scene = (ScriptedDemo(arm, task, active, passive, distractors) if arm.simulated
+        scene = (ScriptedDemo(arm, task, active, passive, distractors, noise) if arm.simulated
                  else OperatorDemo())  # fmt: skip
         with Controls(keys) as controls:
             attempt = 0
@@ -318,6 +426,7 @@ def record_demos(
         "success_rate": round(sum(ok) / len(ok), 3) if ok else None,
         "overruns": sum(r["overruns"] for r in rows),
         "stopped_by": stopped_by,
+        "noise_rad": noise or None,
     }
     if not arm.simulated:
         summary.pop("simulated_s")
@@ -363,7 +472,9 @@ def _one_episode(
         "workspace": str(ws.root),
         **extra,
     }
-    writer = EpisodeWriter(path, meta, list(arm.cameras), file, masks=arm.segmented)
+    topics = {EXECUTED_TOPIC: EXECUTED_SCHEMA} if "noise" in meta else None
+    writer = EpisodeWriter(path, meta, list(arm.cameras), file, masks=arm.segmented,
+                           extra=topics)  # fmt: skip
     with bar(f"{task} episode {index}", total=round(max_seconds * RATE_HZ)) as b:
         try:
             outcome = record_episode(arm, writer, max_seconds, controls, scene,
