@@ -72,7 +72,12 @@ def test_two_episodes_read_back(ws, two_episodes):
         assert ep.meta["episode_seed"] == [4, i, 0] and ep.meta["success"] is False
         assert set(ep.topic_counts) == {"/cam/static", "/cam/wrist", "/robot/state",
                                         "/robot/action", "/can/raw", "/tick",
-                                        "/sim/masks/static", "/sim/masks/wrist"}  # fmt: skip
+                                        "/sim/masks/static", "/sim/masks/wrist",
+                                        # the Foxglove-native ones (tests/test_demos_viewing.py)
+                                        "/robot/joint_states", "/tf",
+                                        "/cam/static/calibration", "/cam/wrist/calibration",
+                                        "/cam/static/annotations",
+                                        "/cam/wrist/annotations"}  # fmt: skip
         # 25 ticks at exactly 10 Hz of simulated time, one message per tick per topic
         assert len(ep) == 25
         for topic in ("/cam/static", "/cam/wrist", "/robot/state", "/robot/action", "/tick"):

@@ -163,7 +163,8 @@ def test_dp_rollout_runs_an_episode_and_records_it(ws, seg, cli):
     assert ep.complete and len(ep) == 10 and ep.meta["active"] == ACTIVE
     assert ep.meta["end_reason"] == "time_limit" and ep.meta["homed"] is True
     for topic in (CHUNK_TOPIC, COMMANDS_TOPIC, DETECTIONS_TOPIC.format("static"),
-                  DETECTIONS_TOPIC.format("wrist")):  # fmt: skip
+                  DETECTIONS_TOPIC.format("wrist"), "/cam/static/annotations",
+                  "/cam/wrist/annotations", "/tf", "/robot/joint_states"):  # fmt: skip
         assert ep.topic_counts[topic] == 10, topic
     chunks = _by_tick(ep, CHUNK_TOPIC)
     # DP plans 16 actions at tick 0 and executes them one per tick: no new plan in 10 ticks

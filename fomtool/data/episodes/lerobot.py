@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -141,6 +142,9 @@ class _VideoFiles:
         path = self.root / VIDEO_PATH.format(video_key=self.key, chunk_index=self.chunk,
                                              file_index=self.file)  # fmt: skip
         path.parent.mkdir(parents=True, exist_ok=True)
+        # SVT-AV1 prints its whole configuration to stderr at every encoder start unless told
+        # otherwise (1: errors only); a user's own SVT_LOG wins
+        os.environ.setdefault("SVT_LOG", "1")
         self.container = av.open(str(path), "w")
         # LeRobot's encoding: yuv420p, a keyframe every 2 frames (fast random access), crf 30
         options = {"g": "2", "crf": "30"}

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from fomtool.data.episodes import foxglove as fox
+from fomtool.errors import FomtoolError
 from fomtool.data.episodes.format import ACTION_TOPIC, CAMERA_TOPIC, STATE_TOPIC
 from fomtool.sim.arm import (
     GRIPPER_MAX_M,
@@ -189,6 +190,8 @@ def write_viewer(out: Path) -> dict[str, Any]:
     from fomtool.workspace import atomic_write_text, check_writable
 
     out = check_writable(Path(out)).resolve()
+    if out.exists() and not out.is_dir():
+        raise FomtoolError(f"--out {out} is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
     urdf = atomic_write_text(out / URDF_NAME, shipped(URDF_NAME))
     layout = atomic_write_text(out / LAYOUT_NAME, layout_text(str(urdf)))
