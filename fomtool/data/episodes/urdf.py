@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from fomtool.data.episodes import foxglove as fox
-from fomtool.errors import FomtoolError
 from fomtool.data.episodes.format import ACTION_TOPIC, CAMERA_TOPIC, STATE_TOPIC
+from fomtool.errors import FomtoolError
 from fomtool.sim.arm import (
     GRIPPER_MAX_M,
     JOINT_FORCE,
