@@ -39,7 +39,10 @@ def train_cmd(
     ],
     task: Annotated[str, typer.Option("--task", help="The task of demos/<task>/.")],
     preset: Annotated[
-        str, typer.Option("--preset", help="paper (section IV-B; a GPU job) or cpu.")
+        str, typer.Option("--preset", help="paper (section IV-B; a GPU job), cpu (small, 2,000 "
+                                           "steps) or cpu-2h (the cpu sizes, 30,000 / 15,000 "
+                                           "steps for DP / ACT, with training augmentation: "
+                                           "about 2 hours a policy on this project's CPU).")
     ] = "cpu",
     run: Annotated[
         str,

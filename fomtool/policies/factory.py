@@ -23,11 +23,12 @@ if TYPE_CHECKING:  # the registry itself imports no torch: the CLI's help reads 
     import torch
     from torch import nn
 
-PRESETS = ("paper", "cpu")
+PRESETS = ("paper", "cpu", "cpu-2h")
 # Settings that may be 0 (every other number must be > 0), and those below 1: a value out of
 # range is one line here, not a ZeroDivisionError or an endless loop deep in the model.
 MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
-               "temporal_ensemble_coeff", "betas", "ema_max_decay"}  # fmt: skip
+               "temporal_ensemble_coeff", "betas", "ema_max_decay", "image_shift",
+               "fsae_shift", "box_noise", "feature_noise"}  # fmt: skip
 BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
 
 

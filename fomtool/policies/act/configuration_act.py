@@ -34,6 +34,11 @@ class ACTConfig:
     temporal_ensemble_coeff: float = 0.01
     scene_size: int = 224
     scene_width: int = 64
+    # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
+    image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
+    fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
+    box_noise: float = 0.0  # FSAE: Gaussian noise on the normalised box [cx, cy, w, h]
+    feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     # training
     steps: int = 100_000
     batch_size: int = 16
@@ -74,6 +79,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             "n_vae_encoder_layers": 2, "latent_dim": 16, "steps": 2000, "scene_size": 64,
             "scene_width": 16},  # fmt: skip
 }
+# `cpu-2h`: the `cpu` sizes trained to be used, in about 2 hours on one core of the project's
+# CPU machine (docs/policies.md): 7.5x the steps (Ours-ACT with oracle masks runs 2.0-2.6
+# steps/s here) and the same augmentation as the Diffusion Policy's `cpu-2h`
+# (configuration_diffusion.py says why each value).
+PRESETS["cpu-2h"] = {**PRESETS["cpu"], "steps": 15_000, "image_shift": 4, "fsae_shift": 1,
+                     "box_noise": 0.01, "feature_noise": 0.05}  # fmt: skip
 
 
 def preset(name: str, **overrides: Any) -> ACTConfig:

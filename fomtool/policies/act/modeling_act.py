@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fomtool.policies.act.configuration_act import ACTConfig
+from fomtool.policies.augment import augment
 from fomtool.policies.dataset import Normalizer
 from fomtool.policies.fsae import FSAEACT
 from fomtool.policies.scene import STRIDE, SceneTokens
@@ -144,10 +145,14 @@ class ACTPolicy(nn.Module):
             q = layer(q, self.query_pos[None], tokens, pos)
         return self.head(self.decoder_norm(q)), mu, logvar
 
+    def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The batch with the configuration's augmentation while training, else as it is."""
+        return augment(batch, self.config) if self.training else batch
+
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
         actions = self.action_norm(batch["action"])
         pad = batch["action_is_pad"]
-        pred, mu, logvar = self(batch, actions, pad)
+        pred, mu, logvar = self(self.augmented(batch), actions, pad)
         keep = (~pad).float()[..., None]
         l1 = (F.l1_loss(pred, actions, reduction="none") * keep).sum() / (
             keep.sum() * actions.shape[-1]).clamp_min(1)  # fmt: skip

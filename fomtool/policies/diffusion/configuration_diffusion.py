@@ -33,6 +33,11 @@ class DiffusionConfig:
     scene_size: int = 224
     scene_width: int = 64
     scene_keypoints: int = 32
+    # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
+    image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
+    fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
+    box_noise: float = 0.0  # FSAE: Gaussian noise on the normalised box [cx, cy, w, h]
+    feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     # training
     steps: int = 150_000
     batch_size: int = 16
@@ -88,6 +93,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {"down_dims": (32, 64, 128), "n_groups": 8, "kernel_size": 5, "steps": 2000,
             "warmup_steps": 50, "scene_size": 64, "scene_width": 16},  # fmt: skip
 }
+# `cpu-2h`: the `cpu` sizes trained to be used, in about 2 hours on one core of the project's
+# CPU machine (docs/policies.md): 15x the steps (the `cpu` DP's open-loop error was still
+# falling at 10,000), the reference DP's 500 warm-up steps, and augmentation of what the
+# policy reads (fomtool/policies/augment.py): images shifted by up to 4 of 64 px (6 %: DP's
+# 84-of-96 crop, DrQ's 4 px at 84), the FSAE grid and box by 1 of 16 cells (6 %), the box
+# jittered by 0.01 (a tenth of a can's width in the static view), the features by 5 % of
+# their RMS. The U-Net stays 32/64/128 wide: 64/128/256 costs 3x the 35 DDIM steps of every
+# chunk in a rollout (2.2 s against 0.6-0.8 s here), and the width is one of the study's rows.
+PRESETS["cpu-2h"] = {**PRESETS["cpu"], "steps": 30_000, "warmup_steps": 500, "image_shift": 4,
+                     "fsae_shift": 1, "box_noise": 0.01, "feature_noise": 0.05}  # fmt: skip
 
 
 def preset(name: str, **overrides: Any) -> DiffusionConfig:

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
+from fomtool.policies.augment import augment
 from fomtool.policies.dataset import Normalizer
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.policies.fsae import FSAEDiffusion
@@ -132,9 +133,13 @@ class DiffusionPolicy(nn.Module):
             vis = self.encoder(batch)
         return torch.cat([vis, self.state_norm(batch["state"])], -1)
 
+    def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The batch with the configuration's augmentation while training, else as it is."""
+        return augment(batch, self.config) if self.training else batch
+
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
-        """Epsilon-prediction MSE at a random DDPM timestep."""
-        cond = self.global_condition(batch)
+        """Epsilon-prediction MSE at a random DDPM timestep (augmented inputs in training)."""
+        cond = self.global_condition(self.augmented(batch))
         actions = self.action_norm(batch["action"])
         noise = torch.randn_like(actions)
         t = torch.randint(0, self.config.num_train_timesteps, (len(actions),),

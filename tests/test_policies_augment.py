@@ -1,0 +1,128 @@
+"""Training augmentation (fomtool/policies/augment.py): on in training batches, off at
+inference (eval mode, select_action, validation); the FSAE grid and its box move together;
+the `paper` preset trains without it and `cpu-2h` with it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fomtool.policies.act import ACTPolicy
+from fomtool.policies.act.configuration_act import preset as act_preset
+from fomtool.policies.augment import augment, jitter_fsae, shift_images
+from fomtool.policies.diffusion import DiffusionPolicy
+from fomtool.policies.diffusion.configuration_diffusion import preset as dp_preset
+from fomtool.policies.factory import get_policy
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+AUG = {"image_shift": 4, "fsae_shift": 1, "box_noise": 0.01, "feature_noise": 0.05}
+
+
+def batch(b: int, t: int, d: int = 8, size: int = 32) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "fsae": torch.randn(b, 4, d, 16, 16, generator=g).half(),
+        "boxes": torch.rand(b, 4, 4, generator=g) * 0.5 + 0.25,
+        "present": torch.tensor([[1, 1, 1, 0]] * b, dtype=torch.uint8),
+        "images": torch.randint(0, 256, (b, 2, 3, size, size), generator=g, dtype=torch.uint8),
+        "state": torch.randn(b, 20, generator=g),
+        "action": torch.randn(b, t, 7, generator=g),
+        "action_is_pad": torch.zeros(b, t, dtype=torch.bool),
+    }
+
+
+def models() -> list[torch.nn.Module]:
+    small = {"down_dims": (16, 32, 64), "feature_dim": 8, "scene_size": 32, "scene_width": 8}
+    act = {"feature_dim": 8, "scene_size": 32, "scene_width": 8}
+    return [DiffusionPolicy(dp_preset("cpu-2h", **small)),
+            DiffusionPolicy(dp_preset("cpu-2h", vision="scene", **small)),
+            ACTPolicy(act_preset("cpu-2h", **act)),
+            ACTPolicy(act_preset("cpu-2h", vision="scene", **act))]  # fmt: skip
+
+
+def features(model: torch.nn.Module, b: dict[str, torch.Tensor]) -> torch.Tensor:
+    """What the model's observation encoder makes of `b` as its loss would see it."""
+    b = model.augmented(b)
+    if isinstance(model, DiffusionPolicy):
+        return model.global_condition(b)
+    return model._visual_tokens(b)
+
+
+@pytest.mark.parametrize("i", range(4), ids=["dp", "dp-scene", "act", "act-scene"])
+def test_augmentation_is_on_in_training_and_off_at_inference(i):
+    model = models()[i]
+    b = batch(3, 30 if isinstance(model, ACTPolicy) else 24)
+    torch.manual_seed(1)
+    model.train()
+    assert not torch.equal(features(model, b), features(model, b))  # two training draws
+    model.eval()
+    with torch.no_grad():
+        plain = features(model, b)
+        assert torch.equal(plain, features(model, b))
+        assert model.augmented(b) is b  # eval mode: the very batch, untouched
+    # select_action: the same observation gives the same action, training draws or not
+    obs = {k: v[:1] for k, v in b.items() if not k.startswith("action")}
+    outs = []
+    for _ in range(2):
+        model.reset()
+        gen = torch.Generator().manual_seed(0)
+        outs.append(model.select_action(obs, generator=gen)[0])
+    assert torch.equal(outs[0], outs[1])
+    # and the training loss does draw: two calls on the same batch differ beyond the model's
+    # own noise (ACT's latent sample, DP's timesteps): fixed seeds, augmentation on vs off
+    model.train()
+    torch.manual_seed(2)
+    with_aug = float(model.loss(b).detach())
+    for k in ("image_shift", "fsae_shift", "box_noise", "feature_noise"):
+        setattr(model.config, k, 0)
+    torch.manual_seed(2)
+    assert float(model.loss(b).detach()) != with_aug
+
+
+def test_fsae_grid_and_box_move_together():
+    h = torch.zeros(1, 1, 1, 16, 16)
+    h[0, 0, 0, 8, 8] = 1.0
+    box = torch.tensor([[[0.5, 0.5, 0.32, 0.16]]])
+    present = torch.ones(1, 1, dtype=torch.uint8)
+    seen = set()
+    for seed in range(40):
+        torch.manual_seed(seed)
+        out, bx = jitter_fsae(h, box, present, 2, 0.0, 0.0)
+        y, x = (int(v) for v in torch.nonzero(out[0, 0, 0])[0])
+        dx, dy = x - 8, y - 8  # the content's shift in cells
+        assert abs(dx) <= 2 and abs(dy) <= 2
+        # the box that shows the object so shifted moved the other way by as many cells
+        assert bx[0, 0, 0].item() == pytest.approx(0.5 - dx * 0.32 / 16)
+        assert bx[0, 0, 1].item() == pytest.approx(0.5 - dy * 0.16 / 16)
+        assert bx[0, 0, 2:].tolist() == pytest.approx([0.32, 0.16])
+        seen.add((dx, dy))
+    assert len(seen) > 10
+    # an FO-view not found stays as it is
+    out, bx = jitter_fsae(h, box, torch.zeros(1, 1, dtype=torch.uint8), 2, 0.1, 0.5)
+    assert torch.equal(out, h) and torch.equal(bx, box)
+
+
+def test_image_shift_keeps_image_and_mask_aligned():
+    torch.manual_seed(0)
+    img = torch.arange(16.0).reshape(1, 1, 1, 4, 4).expand(2, 2, 3, 4, 4).contiguous()
+    out, mask = shift_images(img, 1, img[:, :, 0])
+    assert out.shape == img.shape and mask.shape == (2, 2, 4, 4)
+    assert torch.equal(out[:, :, 0], mask)  # the same shift for an image and its mask
+    assert any(not torch.equal(out[i, v], img[i, v]) for i in range(2) for v in range(2))
+
+
+def test_paper_preset_trains_without_augmentation_and_cpu_2h_with_it():
+    for name in ("dp", "act", "dp-scene", "act-scene", "dp-s2"):
+        spec = get_policy(name)
+        paper = spec.make_config("paper", {})
+        assert (paper.image_shift, paper.fsae_shift, paper.box_noise,
+                paper.feature_noise) == (0, 0, 0.0, 0.0)  # fmt: skip
+        b = batch(2, 30)
+        assert augment(b, paper) == b
+        cpu2h = spec.make_config("cpu-2h", {})
+        assert (cpu2h.image_shift, cpu2h.fsae_shift) == (4, 1)
+        cpu = spec.make_config("cpu", {})
+        # the same network as `cpu` (so `make demo` rolls it out as fast), trained longer
+        assert cpu2h.steps > 5 * cpu.steps and cpu2h.scene_size == cpu.scene_size
+        assert getattr(cpu2h, "down_dims", None) == getattr(cpu, "down_dims", None)
+        assert getattr(cpu2h, "dim_model", None) == getattr(cpu, "dim_model", None)
