@@ -62,10 +62,11 @@ demo: $(VENV)/.installed
 	# record-demo (fomtool/robots/record.py): two simulated demonstrations into MCAP
 	$(FOMTOOL) record-demo -w $(DEMO) --task Collect_Can --active red_can_1 --passive basket --robot sim --episodes 2 --max-seconds 15
 	$(FOMTOOL) demos validate -w $(DEMO) Collect_Can
-	# train (fomtool/policies/): a short cpu-preset run of both policies on those two episodes,
+	# train (fomtool/policies/): a short run of both policies with the cpu-2h preset (the cpu
+	# sizes, training augmentation on) on those two episodes, cut to 60 steps,
 	# FSAE from the simulator's masks (--masks oracle: the demo registers no memory of red_can_1)
-	$(FOMTOOL) train -w $(DEMO) --policy dp --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
-	$(FOMTOOL) train -w $(DEMO) --policy act --task Collect_Can --preset cpu --masks oracle --steps 60 --threads 1
+	$(FOMTOOL) train -w $(DEMO) --policy dp --task Collect_Can --preset cpu-2h --masks oracle --steps 60 --threads 1
+	$(FOMTOOL) train -w $(DEMO) --policy act --task Collect_Can --preset cpu-2h --masks oracle --steps 60 --threads 1
 	# rollout (fomtool/rollout/): the two policies drive the simulated PiPER, two episodes each,
 	# dp with the can alone (setting demo), act with its look-alike beside it (similar); FSAE
 	# from the simulator's masks as trained; episodes cut at 8 s (a run of the loop: 60 training
