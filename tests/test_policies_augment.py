@@ -126,3 +126,29 @@ def test_paper_preset_trains_without_augmentation_and_cpu_2h_with_it():
         assert cpu2h.steps > 5 * cpu.steps and cpu2h.scene_size == cpu.scene_size
         assert getattr(cpu2h, "down_dims", None) == getattr(cpu, "down_dims", None)
         assert getattr(cpu2h, "dim_model", None) == getattr(cpu, "dim_model", None)
+
+
+def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
+    """What `make demo` does with the preset, at test size: trained with cpu-2h (augmentation
+    on) on oracle masks through the CLI, then rolled out in the simulated lab."""
+    import json
+
+    from policy_fixtures import TASK, make_policy_ws
+
+    from fomtool.data import episodes as R
+    from fomtool.workspace import Workspace
+
+    ws = make_policy_ws(tmp_path / "ws", episodes=2, seconds=1.5)
+    for policy in ("dp", "act"):
+        r = cli("train", "--policy", policy, "--task", TASK, "--preset", "cpu-2h", "--masks",
+                "oracle", "--steps", "3", "--batch-size", "4", "--threads", "1", "-w", ws,
+                "--json")  # fmt: skip
+        assert r.exit_code == 0, r.stderr
+        meta = json.loads((Workspace.open(ws).root / "policies" / TASK / policy / "run1" /
+                           "policy.json").read_text())  # fmt: skip
+        assert meta["options"]["preset"] == "cpu-2h" and meta["config"]["fsae_shift"] == 1
+        r = cli("rollout", "--policy", policy, "--task", TASK, "--masks", "oracle", "--episodes",
+                "1", "--time-limit", "0.5", "--threads", "1", "-w", ws, "--json")  # fmt: skip
+        assert r.exit_code == 0, r.stderr
+        folder = Workspace.open(ws).rollout_dir(TASK, f"{policy}-oracle", "demo")
+        assert R.read_episode(folder / "episode_000000.mcap").complete
