@@ -37,7 +37,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fomtool.data.episodes.reader import Episode, episode_paths, read_episode
+from fomtool.data.episodes.format import MASKS_TOPIC
+from fomtool.data.episodes.reader import Episode, check_end, episode_paths, read_episode
 from fomtool.data.images import encode_image
 from fomtool.errors import FomtoolError
 from fomtool.progress import track
@@ -342,6 +343,30 @@ def _merge_stats(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return out
 
 
+def _precheck(paths: list[Path], with_masks: bool) -> None:
+    """What would stop the export half-way, found from the files' MCAP summaries before any
+    work: one camera set across the episodes, and the masks where --with-masks asks for them
+    (an interrupted file has no summary: the export skips it anyway)."""
+    first: tuple[str, ...] | None = None
+    for path in paths:
+        with open(path, "rb") as f:
+            summary, problem = check_end(f)
+        if summary is None or problem is not None:
+            continue
+        stats = summary.statistics  # a channel registered without a message does not count
+        topics = {ch.topic for cid, ch in summary.channels.items()
+                  if stats is None or stats.channel_message_counts.get(cid, 0)}  # fmt: skip
+        cameras = tuple(sorted(t.removeprefix("/cam/") for t in topics
+                               if t.startswith("/cam/") and t.count("/") == 2))  # fmt: skip
+        if first is not None and cameras != first:
+            raise FomtoolError(f"{path.name} has cameras {cameras}, the first episode {first}: "
+                               "one dataset holds one camera set")  # fmt: skip
+        first = cameras
+        if with_masks and not all(MASKS_TOPIC.format(c) in topics for c in cameras):
+            raise FomtoolError(f"{path.name} has no FO masks (only simulated recordings "
+                               "store them): export without --with-masks")  # fmt: skip
+
+
 def export_lerobot(plan: ExportPlan, force: bool = False) -> dict[str, Any]:
     """Write the complete episodes of `plan.folder` as a LeRobotDataset v3.0 at `plan.out`
     (built in a temp folder beside it, swapped in when done). Refuses a non-empty `out`
@@ -358,6 +383,7 @@ def export_lerobot(plan: ExportPlan, force: bool = False) -> dict[str, Any]:
     paths = episode_paths(plan.folder)
     if not paths:
         raise FomtoolError(f"no episodes in {plan.folder}")
+    _precheck(paths, plan.with_masks)
     with atomic_dir(out) as tmp:
         summary = _write(plan, paths, tmp, codec)
     sizes = {p.relative_to(out).as_posix(): p.stat().st_size for p in out.rglob("*")
