@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 import av
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -102,13 +101,12 @@ def feature_stats(x: np.ndarray, image: bool = False) -> dict[str, np.ndarray]:
     return out
 
 
-def _sample_images(frames: Sequence[np.ndarray]) -> np.ndarray:
-    """Evenly spaced frames, downsampled (LeRobot's `sample_images`): image statistics."""
-    idx = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), IMAGE_STAT_FRAMES))
-                    .round().astype(int))  # fmt: skip
+def _sample_images(n: int, frame: Callable[[int], np.ndarray]) -> np.ndarray:
+    """Evenly spaced frames of n, downsampled (LeRobot's `sample_images`): image statistics."""
+    idx = np.unique(np.linspace(0, n - 1, min(n, IMAGE_STAT_FRAMES)).round().astype(int))
     out = []
     for i in idx:
-        img = frames[int(i)]
+        img = frame(int(i))
         s = max(1, round(max(img.shape[:2]) / IMAGE_STAT_SIZE))
         out.append(img[::s, ::s])
     return np.stack(out)
@@ -253,8 +251,8 @@ def _features(cameras: Sequence[str], size: tuple[int, int], fps: int, codec: st
     return feats
 
 
-def _mask_png(ep: Episode, camera: str, i: int) -> bytes:
-    """The FO masks of one frame as a PNG: red = the active FO, green = the passive object."""
+def _mask_rgb(ep: Episode, camera: str, i: int) -> np.ndarray:
+    """The FO masks of one frame as RGB: red = the active FO, green = the passive object."""
     masks = ep.masks(camera, i)
     h, w = ep.image(camera, i).shape[:2] if not masks else next(iter(masks.values())).shape
     rgb = np.zeros((h, w, 3), np.uint8)
@@ -262,7 +260,7 @@ def _mask_png(ep: Episode, camera: str, i: int) -> bytes:
         m = masks.get(str(ep.meta.get(role)))
         if m is not None:
             rgb[..., channel][m] = 255
-    return encode_image(rgb, ".png")
+    return rgb
 
 
 def _frame_table(ep: Episode, plan: ExportPlan, first_index: int, episode_index: int,
@@ -281,7 +279,8 @@ def _frame_table(ep: Episode, plan: ExportPlan, first_index: int, episode_index:
         image = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
         for cam in ep.cameras:
             cols[f"observation.masks.{cam}"] = pa.array(
-                [{"bytes": _mask_png(ep, cam, i), "path": None} for i in range(n)], type=image)
+                [{"bytes": encode_image(_mask_rgb(ep, cam, i), ".png"), "path": None}
+                 for i in range(n)], type=image)
     frame_index = np.arange(n, dtype=np.int64)
     cols["timestamp"] = pa.array((frame_index / fps).astype(np.float32))
     cols["frame_index"] = pa.array(frame_index)
@@ -441,11 +440,10 @@ def _write(plan: ExportPlan, paths: list[Path], root: Path, codec: str) -> dict[
             for cam in cameras:
                 frames = [ep.image(cam, i) for i in range(len(ep))]
                 row.update(videos[cam].episode(iter(frames)))
-                samples[f"observation.images.{cam}"] = _sample_images(frames)
+                samples[f"observation.images.{cam}"] = _sample_images(len(ep), frames.__getitem__)
                 if plan.with_masks:
-                    masks = [cv2.imdecode(np.frombuffer(b["bytes"], np.uint8), cv2.IMREAD_COLOR)
-                             [..., ::-1] for b in table[f"observation.masks.{cam}"].to_pylist()]
-                    samples[f"observation.masks.{cam}"] = _sample_images(masks)
+                    samples[f"observation.masks.{cam}"] = _sample_images(
+                        len(ep), lambda i, cam=cam, ep=ep: _mask_rgb(ep, cam, i))
             row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
             stats = _episode_stats(ep, table, plan, samples)
             for key, s in stats.items():
