@@ -44,16 +44,19 @@ def make_policy_ws(root: Path, episodes: int = 3, seconds: float = 1.5) -> Path:
     return root
 
 
-def rewrite_meta(path: Path, section: str = "episode_end", **values: str) -> None:
+def rewrite_meta(path: Path, section: str = "episode_end", drop: str | None = None,
+                 **values: str) -> None:
     """Rewrite an episode file with metadata `section` ("episode": how it began, "episode_end":
-    how it ended) changed, its messages as they were: as if it had been recorded otherwise."""
+    how it ended) changed, its messages as they were (less the topics starting with `drop`):
+    as if it had been recorded otherwise."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        messages = list(reader.iter_messages())
+        messages = [(s, ch, m) for s, ch, m in reader.iter_messages()
+                    if drop is None or not ch.topic.startswith(drop)]  # fmt: skip
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     metadata[section].update(values)
     out = path.with_suffix(".tmp")
