@@ -26,6 +26,7 @@ from fomtool.cli import app
 from fomtool.data import episodes as R
 from fomtool.data.episodes import foxglove as fox
 from fomtool.data.episodes import urdf as U
+from fomtool.data.episodes.show import episode_annotations
 from fomtool.sim.arm import piper_fk_matrix, rpy_deg_to_matrix
 
 TASK = ["--task", "Collect_Can", "--active", "red_can_1", "--passive", "basket"]
@@ -302,3 +303,23 @@ def test_lerobot_export_round_trips(ws, tmp_path):
     again = CliRunner().invoke(app, ["demos", "export", "Collect_Can", "--out", str(out), "-w",
                                      str(ws)])  # fmt: skip
     assert again.exit_code == 1 and "not empty" in again.stderr
+
+
+def test_a_recording_from_before_the_foxglove_topics_still_reads_and_shows(ws, tmp_path):
+    import shutil
+
+    from policy_fixtures import rewrite_meta
+
+    old = tmp_path / "old" / "episode_000000.mcap"
+    old.parent.mkdir()
+    shutil.copy(ws / "demos/Collect_Can/episode_000000.mcap", old)
+    for topic in sorted(NEW_TOPICS):
+        rewrite_meta(old, "episode", drop=topic)
+    assert not NEW_TOPICS & set(R.read_mcap(old).messages)
+    ep = R.read_episode(old)
+    assert ep.complete and len(ep) == 15 and not R.validate_episode(ep)["problems"]
+    # the annotations rebuilt from the simulator's masks, drawn as before
+    ann = episode_annotations(ep)
+    assert sorted(t.text for t in ann["static"][5].texts) == ["basket truth", "red_can_1 truth"]
+    r = run("demos", "show", str(old), "--out", str(tmp_path / "old.png"), "-w", str(ws))
+    assert r.exit_code == 0, r.stderr
