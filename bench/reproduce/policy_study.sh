@@ -1,0 +1,219 @@
+#!/usr/bin/env bash
+# The study of issue 35: what makes the oracle-mask policies generalise across placements
+# (journal/2026-12-23_policies-that-do-the-task.md). Each row is one change against the
+# baseline: its own workspace under $STUDY, its demonstrations, one training run, its open-loop
+# error on held-out episodes and its rollouts. Every phase resumes: run the script again after
+# any interruption and it continues where it stopped (recordings are topped up, training
+# continues from last.pt with --resume, rollouts with --resume); a phase already done is
+# skipped. Phases run one after another: the machine has one core to spare.
+#
+#   bench/reproduce/policy_study.sh                        # every row of $ROWS, every phase
+#   ROWS="clean300" PHASES="record train" bench/reproduce/policy_study.sh
+#   nohup nice -n 5 bench/reproduce/policy_study.sh > runs/study/driver.log 2>&1 &
+#
+# Rows (name: workspace, demonstrations, record-demo --noise, train settings):
+#   clean300   ws-clean  300 clean                    dp, oracle masks, cpu-2h
+#   dart300    ws-dart   300 kept, --noise $SIGMA     dp, oracle masks, cpu-2h
+#   wide300    ws-wide   ws-clean's demonstrations     dp, cpu-2h, down_dims=[64,128,256]
+#   noaug300   ws-noaug  ws-clean's demonstrations     dp, cpu-2h without augmentation
+#   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
+#   smoke      ws-smoke  2 kept, --noise $SIGMA       dp, cpu-2h: the driver checked end to end
+#              (STEPS=4 VAL=1 EPISODES=1 TIME_LIMIT=1 EVAL_RECORD=1 EVAL_EPISODES=1: minutes)
+# A row on another row's demonstrations shares its files and its FSAE cache by hard links
+# (nothing is copied; both are written once and never changed in place).
+#
+# Knobs (environment): STUDY (runs/study), ROWS, PHASES (world record train openloop rollout),
+# SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the scenes every
+# method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
+# trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
+# CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's).
+set -euo pipefail
+
+cd "$(dirname "$0")/../.."
+STUDY=${STUDY:-runs/study}
+ROWS=${ROWS:-"clean300 dart300"}
+PHASES=${PHASES:-"world record train openloop rollout"}
+SIGMA=${SIGMA:-0.02}
+SETTINGS=${SETTINGS:-demo}
+EPISODES=${EPISODES:-10}
+SEED=${SEED:-0}
+EVAL_EPISODES=${EVAL_EPISODES:-5}
+EVAL_RECORD=${EVAL_RECORD:-10}
+VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
+THREADS=${THREADS:-1}
+TASK=Collect_Can ACTIVE=black_can_1 PASSIVE=basket
+export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl} FOMTOOL_THREADS=$THREADS
+export OMP_NUM_THREADS=$THREADS
+PY=.venv/bin/python
+F=.venv/bin/fomtool
+
+# row -> "workspace demos noise base policy preset --set..."
+row_spec() {
+  case $1 in
+    clean300) echo "ws-clean 300 0 - dp cpu-2h" ;;
+    dart300) echo "ws-dart 300 $SIGMA - dp cpu-2h" ;;
+    wide300) echo "ws-wide 300 0 ws-clean dp cpu-2h down_dims=[64,128,256]" ;;
+    noaug300) echo "ws-noaug 300 0 ws-clean dp cpu-2h fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    act300) echo "ws-act 300 0 ws-clean act cpu-2h" ;;
+    smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h" ;;
+    *) echo "policy_study: unknown row $1" >&2; return 2 ;;
+  esac
+}
+
+stamp() { date -u +"%F %T"; }
+say() { echo "$(stamp) [$ROW] $*"; }
+# one line per phase to $STUDY/times.tsv: row, phase, start, end, wall seconds
+timed() {
+  local phase=$1; shift
+  local t0; t0=$(date +%s)
+  local s0; s0=$(stamp)
+  "$@"
+  printf '%s\t%s\t%s\t%s\t%s\n' "$ROW" "$phase" "$s0" "$(stamp)" "$(( $(date +%s) - t0 ))" \
+    >> "$STUDY/times.tsv"
+}
+has_phase() { [[ " $PHASES " == *" $1 "* ]]; }
+
+# how many demonstrations of the task train will keep: complete, not ended by a signal, the
+# demonstrator not failed, and with noise the task done (fomtool/policies/dataset.py)
+kept_demos() {
+  local ws=$1 noisy=$2
+  [ -d "$ws/demos/$TASK" ] || { echo 0; return; }
+  $F demos info -w "$ws" "$TASK" --json -q | $PY -c '
+import json, sys
+noisy = sys.argv[1] != "0"
+rows = json.load(sys.stdin)["items"]
+print(sum(1 for r in rows if r.get("complete")
+          and not str(r.get("end") or "").startswith(("signal ", "demonstrator failed"))
+          and (not noisy or r.get("success"))))' "$noisy"
+}
+
+world() {
+  local ws=$1 base=$2
+  if [ -f "$ws/world/world.json" ]; then return; fi
+  if [ "$base" != "-" ]; then  # another row's workspace: world, demos and cache by hard link
+    mkdir -p "$ws"
+    cp -al "$STUDY/$base/." "$ws/"
+    rm -rf "$ws/policies" "$ws/rollouts"
+  else
+    $F init "$ws" -q
+    $F sim world -w "$ws" -q
+  fi
+}
+
+record() {
+  local ws=$1 want=$2 noise=$3
+  local tries=0 have
+  have=$(kept_demos "$ws" "$noise")
+  while [ "$have" -lt "$want" ]; do
+    tries=$((tries + 1))
+    [ "$tries" -le 4 ] || { say "record: still $have of $want after 4 tries"; return 1; }
+    # an episode cut off by a kill is left as .partial: train refuses a folder holding one,
+    # and its number is recorded again (the same scene) once it is moved aside
+    if compgen -G "$ws/demos/$TASK/*.partial" > /dev/null; then
+      mkdir -p "$ws/interrupted"
+      mv "$ws"/demos/"$TASK"/*.partial "$ws/interrupted/"
+    fi
+    say "record: $have of $want, recording $((want - have)) (noise $noise)"
+    $F record-demo -w "$ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" --robot sim \
+      --episodes $((want - have)) --seed 0 --noise "$noise" --json -q \
+      > "$STUDY/$ROW/record-$(date +%s).json"
+    have=$(kept_demos "$ws" "$noise")
+  done
+  say "record: $have demonstrations"
+}
+
+train_done() {
+  local run_dir=$1
+  [ -f "$run_dir/policy.json" ] && $PY -c '
+import json, sys
+s = json.load(open(sys.argv[1])).get("summary") or {}
+sys.exit(0 if s.get("complete") else 1)' "$run_dir/policy.json"
+}
+
+train() {
+  local ws=$1 policy=$2 preset=$3; shift 3
+  local run_dir="$ws/policies/$TASK/$policy/$ROW"
+  if train_done "$run_dir"; then say "train: done"; return; fi
+  local args=(train -w "$ws" --policy "$policy" --task "$TASK" --preset "$preset" --masks oracle
+              --run "$ROW" --threads "$THREADS" --val-episodes "$VAL" --json -q)
+  [ -n "${STEPS:-}" ] && args+=(--steps "$STEPS")
+  [ -n "${CHECKPOINT_EVERY:-}" ] && args+=(--checkpoint-every "$CHECKPOINT_EVERY")
+  if [ -f "$run_dir/last.pt" ] || compgen -G "$run_dir/checkpoints/*.pt" > /dev/null; then
+    args+=(--resume)
+  else
+    for s in "$@"; do args+=(--set "$s"); done
+  fi
+  say "train: ${args[*]}"
+  $F "${args[@]}" > "$STUDY/$ROW/train.json"
+}
+
+openloop() {
+  local ws=$1 policy=$2
+  local run="policies/$TASK/$policy/$ROW" out="$STUDY/$ROW"
+  if [ ! -s "$out/open_loop_own.json" ]; then
+    say "openloop: 3 training and 3 held-out episodes of its own split"
+    $PY bench/diagnostics/policy_open_loop.py -w "$ws" "$run" --train 3 --val 3 \
+      --threads "$THREADS" --json > "$out/open_loop_own.json.tmp"
+    mv "$out/open_loop_own.json.tmp" "$out/open_loop_own.json"
+  fi
+  if [ ! -s "$out/open_loop_eval.json" ]; then
+    local eval_ws="$STUDY/ws-eval"
+    if [ ! -d "$eval_ws/demos/$TASK" ]; then
+      say "openloop: recording the held-out clean set (seed 1)"
+      [ -f "$eval_ws/world/world.json" ] || { $F init "$eval_ws" -q; $F sim world -w "$eval_ws" -q; }
+      $F record-demo -w "$eval_ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" \
+        --robot sim --episodes "$EVAL_RECORD" --seed 1 --json -q > "$STUDY/record-eval.json"
+    fi
+    local names
+    # absolute paths: the bench joins them to the row's own demos folder, which they replace
+    names=$(ls "$(cd "$eval_ws" && pwd)/demos/$TASK"/episode_*.mcap | head -n "$EVAL_EPISODES" \
+      | paste -sd,)
+    say "openloop: $EVAL_EPISODES clean held-out episodes of ws-eval (seed 1)"
+    $PY bench/diagnostics/policy_open_loop.py -w "$ws" "$run" --episodes "$names" \
+      --threads "$THREADS" --json > "$out/open_loop_eval.json.tmp"
+    mv "$out/open_loop_eval.json.tmp" "$out/open_loop_eval.json"
+  fi
+}
+
+rollout() {
+  local ws=$1 policy=$2 setting
+  for setting in $SETTINGS; do
+    local folder="$ws/rollouts/$TASK/$policy-oracle/$setting" args=()
+    [ -n "${TIME_LIMIT:-}" ] && args+=(--time-limit "$TIME_LIMIT")
+    if [ -f "$folder/summary.json" ]; then
+      if $PY -c 'import json,sys; sys.exit(0 if json.load(open(sys.argv[1])).get("complete") else 1)' \
+          "$folder/summary.json"; then
+        say "rollout $setting: done"; continue
+      fi
+      args+=(--resume)
+    fi
+    say "rollout $setting: $EPISODES episodes, seed $SEED"
+    $F rollout -w "$ws" --policy "$policy" --task "$TASK" --run "$ROW" --masks oracle \
+      --setting "$setting" --episodes "$EPISODES" --seed "$SEED" --threads "$THREADS" \
+      --json -q "${args[@]}" > "$STUDY/$ROW/rollout-$setting.json"
+  done
+}
+
+mkdir -p "$STUDY"
+# phase by phase across the rows: every row's demonstrations first (the cheap part, and what
+# the noise does to the demonstrator is measured early), then each row's cache and training
+# (the FSAE cache, the segmenter on every frame, is most of a row's time), its evaluations
+for PHASE in world record train openloop rollout; do
+  has_phase "$PHASE" || continue
+  for ROW in $ROWS; do
+    read -r wsname demos noise base policy preset sets <<< "$(row_spec "$ROW")"
+    ws="$STUDY/$wsname"
+    mkdir -p "$STUDY/$ROW"
+    [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, $policy $preset ${sets:-}"
+    case $PHASE in
+      world) timed world world "$ws" "$base" ;;
+      record) if [ "$base" = "-" ]; then timed record record "$ws" "$demos" "$noise"; fi ;;
+      # shellcheck disable=SC2086 # the --set items are words
+      train) timed train train "$ws" "$policy" "$preset" ${sets:-} ;;
+      openloop) timed openloop openloop "$ws" "$policy" ;;
+      rollout) timed rollout rollout "$ws" "$policy" ;;
+    esac
+  done
+done
+ROW=all
+say "done: $ROWS ($PHASES)"
