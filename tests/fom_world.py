@@ -35,7 +35,10 @@ def cutout(colour, stripe, h=60, w=36, pad=6, angle=0.0):
     return img
 
 
-def tiny_checkpoint(path: Path, image_size: int = IMAGE_SIZE, seed: int = 0) -> Path:
+def tiny_checkpoint(
+    path: Path, image_size: int = IMAGE_SIZE, seed: int = 0, visual: bool = False
+) -> Path:
+    """`visual`: the vocabulary also holds SAM3's word for a visual exemplar prompt."""
     import torch
     from transformers import Sam3Model
 
@@ -47,16 +50,18 @@ def tiny_checkpoint(path: Path, image_size: int = IMAGE_SIZE, seed: int = 0) -> 
     if (path / "model.safetensors").exists():
         return path
     torch.manual_seed(seed)
-    tok = ConceptTokenizer.build_word_level(concept_words())
+    tok = ConceptTokenizer.build_word_level(concept_words(visual=visual))
     model = Sam3Model(tiny_config(tok.vocab_size, image_size))
     Segmenter(model, tok, image_size, sha256="").save(path)
     return path
 
 
 def make_world(
-    root: Path, checkpoint: Path, fos=FOS, n_cutouts: int = 3, image_size: int = IMAGE_SIZE
-) -> Workspace:
-    """image_size 0: the checkpoint's own input size."""
+    root: Path, checkpoint: Path, fos=FOS, n_cutouts: int = 3, image_size: int = IMAGE_SIZE,
+    captures: bool = False,
+) -> Workspace:  # fmt: skip
+    """image_size 0: the checkpoint's own input size. `captures`: each cutout's photo too
+    (the object on a grey table, twice the cutout's size), named in its index item."""
     ws = Workspace.create(root)
     settings = ws.settings
     settings["segmenter"]["checkpoint"] = str(checkpoint)
@@ -69,8 +74,19 @@ def make_world(
         d = ws.cutouts_dir(fo_id)
         items = []
         for k in range(n_cutouts):
-            write_image(d / f"{k:04d}.png", cutout(colour, stripe, 60 + 8 * k, 36, angle=5 * k))
-            items.append({"file": f"{k:04d}.png", "flags": [], "ok": True})
+            rgba = cutout(colour, stripe, 60 + 8 * k, 36, angle=5 * k)
+            item = {"file": f"{k:04d}.png", "flags": [], "ok": True}
+            if captures:
+                h, w = rgba.shape[:2]
+                photo = np.full((2 * h, 2 * w, 3), 120, np.uint8)
+                on = rgba[..., 3:] > 0
+                photo[h // 2 : h // 2 + h, w : 2 * w] = np.where(on, rgba[..., :3], 120)
+                write_image(ws.captures_dir(fo_id) / f"{k:04d}.jpg", photo)
+                placed = np.zeros((2 * h, 2 * w, 4), np.uint8)
+                placed[h // 2 : h // 2 + h, w : 2 * w] = rgba
+                rgba, item["capture"] = placed, f"{k:04d}.jpg"
+            write_image(d / f"{k:04d}.png", rgba)
+            items.append(item)
         atomic_write_json(d / "index.json", {"method": "test", "items": items})
     return ws
 

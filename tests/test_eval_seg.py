@@ -2,11 +2,14 @@
 builtin segmenter) FO memory beating the text prompt on look-alikes."""
 
 import json
+import shutil
 
+import numpy as np
 import pytest
 import torch
 from fom_world import make_world, tiny_checkpoint, write_testset
 
+from fomtool.errors import FomtoolError
 from fomtool.evaluation.eval_seg import evaluate
 from fomtool.memory import bank
 from fomtool.memory.register import RegisterConfig, register
@@ -19,6 +22,12 @@ FAST = dict(epochs=1, present=4, absent=2, val_present=2, val_absent=1, lr=3e-2)
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
     return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def ckpt_visual(tmp_path_factory):
+    """A tiny checkpoint whose vocabulary has SAM3's visual-prompt word (the exemplar row)."""
+    return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny-visual", visual=True)
 
 
 @pytest.fixture
@@ -53,22 +62,24 @@ def test_eval_seg_bad_inputs(cli, ws):
     _one_line_error(cli("eval-seg", "tiny", "--method", "sam2", "-w", ws.root), "sam2")
 
 
-def test_eval_seg_writes_the_report(cli, ws):
+def test_eval_seg_writes_the_report(cli, tmp_path, ckpt_visual):
+    ws = make_world(tmp_path / "ws", ckpt_visual, captures=True)
     seg = Segmenter.load(ws.settings["segmenter"]["checkpoint"], device="cpu")
     register(ws, None, RegisterConfig.for_method("fom", **FAST), segmenter=seg)
     register(ws, None, RegisterConfig.for_method("m2c", **FAST), segmenter=seg)
     write_testset(ws, "Tiny-S", images=5)
     r = cli("eval-seg", "Tiny-S", "--method", "fom", "--method", "text", "--method", "m2c",
-            "--overlays", "2", "-w", ws.root, "--json")  # fmt: skip
+            "--method", "exemplar", "--overlays", "2", "-w", ws.root, "--json")  # fmt: skip
     assert r.exit_code == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["queries"] == 5 * 3 and out["fos"] == 3
-    assert [i["method"] for i in out["items"]] == ["text", "m2c", "fom"]  # Table I order
+    # Table I order
+    assert [i["method"] for i in out["items"]] == ["text", "exemplar", "m2c", "fom"]
     d = ws.report_dir("eval-seg", "tiny_s")
     report = json.loads((d / "report.json").read_text())
     ann = json.loads((ws.testset_dir("tiny_s") / "annotations.json").read_text())
     n_present = len({(a["image_id"], a["category_id"]) for a in ann["annotations"]})
-    for m in ("fom", "text", "m2c"):
+    for m in ("fom", "text", "m2c", "exemplar"):
         o = report["overall"][m]
         assert o["present_queries"] == n_present and o["queries"] == 15
         rows = [json.loads(x) for x in (d / f"queries_{m}.jsonl").read_text().splitlines()]
@@ -82,6 +93,34 @@ def test_eval_seg_writes_the_report(cli, ws):
     # --limit
     r = cli("eval-seg", "tiny_s", "--limit", "2", "-w", ws.root, "--json")
     assert json.loads(r.stdout)["queries"] == 6
+
+
+def test_the_exemplar_prompt_boxes_the_fo_in_its_own_photos(tmp_path, ckpt, ckpt_visual):
+    """SAM3's own visual prompt: up to four capture photos tiled into one view, a positive box
+    on the FO's cutout mask in each; its tokens are the geometry encoder's, per FO."""
+    from fomtool.memory.exemplar import TILE_PX, exemplar_prompts, exemplar_view
+
+    ws = make_world(tmp_path / "ws", ckpt_visual, captures=True)
+    view, boxes = exemplar_view(ws, "red_can_a")
+    assert view.shape == (2 * TILE_PX, 2 * TILE_PX, 3) and boxes.shape == (3, 4)  # 3 cutouts
+    h, w = view.shape[:2]
+    for x0, y0, x1, y1 in (boxes * [w, h, w, h]).round().astype(int):
+        # the red can (white stripe at mid-height) fills its box; grey table all around it
+        body = view[y0 + (y1 - y0) // 4, (x0 + x1) // 2].astype(int)
+        assert body[0] > 150 and body[1] < 90, body
+        assert np.abs(view[max(0, y0 - 6), x0:x1].astype(int) - 120).max() < 30
+    seg = Segmenter.load(ws.settings["segmenter"]["checkpoint"], device="cpu")
+    tokens, valid = exemplar_prompts(ws, seg, ["red_can_a", "red_can_b"])
+    text, _ = seg.concept_tokens(["visual"])
+    assert tokens.shape[0] == 2 and tokens.shape[1] > text.shape[1]
+    assert not torch.allclose(tokens[0], tokens[1])  # the stripe differs, so do the tokens
+    assert valid[:, text.shape[1] :].sum(1).tolist() == [4, 4]  # three boxes and the CLS token
+    shutil.rmtree(ws.cutouts_dir("blue_cup"))
+    with pytest.raises(FomtoolError, match="has no cutouts"):
+        exemplar_view(ws, "blue_cup")
+    old = make_world(tmp_path / "old", ckpt, captures=True)  # a vocabulary without "visual"
+    with pytest.raises(FomtoolError, match="no visual-prompt word"):
+        exemplar_prompts(old, Segmenter.load(ckpt, device="cpu"), ["red_can_a"])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -211,7 +211,8 @@ def eval_seg_cmd(
         typer.Option(
             "--method",
             metavar="METHOD",
-            help="fom, text, text-token, ptsam, m2c; repeat for several [default: fom, text].",
+            help="fom, text, exemplar, text-token, ptsam, m2c; repeat for several [default: "
+            "fom, text].",
         ),
     ] = None,
     limit: Annotated[

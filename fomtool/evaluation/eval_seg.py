@@ -1,7 +1,8 @@
 """eval-seg: every test image queried with every registered FO, for several prompt methods.
 
 One vision pass per test image serves every query and every method: `fom` (the FO memory
-bank), `text` (the FO's phrase through the frozen text encoder), and the learned baselines
+bank), `text` (the FO's phrase through the frozen text encoder), `exemplar` (boxes around the
+FO in its own photos through SAM3's geometry encoder: nothing learned), and the learned baselines
 `text-token`, `ptsam`, `m2c` (their own banks). Post-processing as the paper's authors do it
 (`Segmenter.detect`: score >= 0.5, masks at 0.5, mask-NMS 0.8, top-1).
 
@@ -51,7 +52,10 @@ from fomtool.workspace import (
     now_iso,
 )
 
-EVAL_METHODS = ("text", "text-token", "ptsam", "m2c", "fom")  # Table I's row order
+# Table I's row order; `text` and `exemplar` (SAM3's box prompt on the FO's own photos,
+# fomtool.memory.exemplar) need no memory
+EVAL_METHODS = ("text", "exemplar", "text-token", "ptsam", "m2c", "fom")
+UNLEARNED = ("text", "exemplar")
 DEFAULT_METHODS = ("fom", "text")
 QUERY_BATCH = 32
 TIMING_IMAGES = 20
@@ -147,7 +151,7 @@ def query_fos(ws: Workspace, ts: TestSet, methods: list[str]) -> list[str]:
             f"(the bank holds {_short(registered)}); register them with `fomtool register --fo ID`"
         )
     for m in methods:
-        if m in ("fom", "text"):
+        if m == "fom" or m in UNLEARNED:
             continue
         have = set(bank.registered(ws, m))
         missing = [f for f in fos if f not in have]
@@ -169,6 +173,10 @@ def prompts(ws: Workspace, seg: Any, method: str, fos: list[str]):
         phrases = [ws.load_card(f).phrase for f in fos]
         with torch.no_grad():
             return seg.concept_tokens(phrases)
+    if method == "exemplar":
+        from fomtool.memory.exemplar import exemplar_prompts
+
+        return exemplar_prompts(ws, seg, fos)
     mems = [bank.load(ws, f, seg, method) for f in fos]
     return (
         torch.stack([m.tokens for m in mems]).to(seg.device),
