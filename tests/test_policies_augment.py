@@ -7,6 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from fomtool.errors import FomtoolError
 from fomtool.policies.act import ACTPolicy
 from fomtool.policies.act.configuration_act import preset as act_preset
 from fomtool.policies.augment import augment, jitter_fsae, shift_images
@@ -152,3 +153,35 @@ def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
         assert r.exit_code == 0, r.stderr
         folder = Workspace.open(ws).rollout_dir(TASK, f"{policy}-oracle", "demo")
         assert R.read_episode(folder / "episode_000000.mcap").complete
+        assert json.loads(r.stdout)["action_steps"] == (16 if policy == "dp" else 0)
+    # ACT's chunked execution instead of temporal ensembling, chosen at rollout time
+    r = cli("rollout", "--policy", "act", "--task", TASK, "--masks", "oracle", "--episodes", "1",
+            "--time-limit", "0.5", "--threads", "1", "--setting", "similar", "--action-steps",
+            "2", "-w", ws, "--json")  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["action_steps"] == 2
+    folder = Workspace.open(ws).rollout_dir(TASK, "act-oracle", "similar")
+    raw = R.read_mcap(folder / "episode_000000.mcap")
+    chunks = [json.loads(m.data) for m in raw.messages["/policy/chunk"]]
+    assert [c["replanned"] for c in chunks] == [True, False, True, False, True]
+    assert all(len(c["actions"]) == 30 for c in chunks if c["replanned"])
+
+
+def test_act_executes_k_actions_of_each_chunk_or_ensembles():
+    model = ACTPolicy(act_preset("cpu", feature_dim=8, n_action_steps=3)).eval()
+    obs = {k: v[:1] for k, v in batch(1, 30).items() if not k.startswith("action")}
+    model.reset()
+    planned, actions = [], []
+    for _ in range(7):
+        planned.append(model.plans_next)
+        action, chunk = model.select_action(obs)
+        if chunk is not None:
+            first = chunk
+        actions.append(action)
+        assert torch.equal(action, first[:, (len(actions) - 1) % 3])
+    assert planned == [True, False, False, True, False, False, True]
+    model.config.n_action_steps = 0  # the paper's: a chunk and the ensemble every step
+    model.reset()
+    assert all(model.plans_next and model.select_action(obs)[1] is not None for _ in range(3))
+    with pytest.raises(FomtoolError, match="n_action_steps"):
+        act_preset("cpu", n_action_steps=31)

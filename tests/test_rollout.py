@@ -363,9 +363,13 @@ def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
     assert every_tick["plans"] == every_tick["ticks"] > chunked["plans"]
     with pytest.raises(ValueError, match="1 to 24"):
         open_loop.set_action_steps(policy, 25)
+    # ACT: its chunked execution (k of each chunk) instead of the temporal ensemble (0)
     _, act, _ = open_loop.load_run(str(ws), str(runs["act"]), 1)
-    with pytest.raises(ValueError, match="Diffusion Policy"):
-        open_loop.set_action_steps(act, 1)
+    open_loop.set_action_steps(act, 10)
+    chunked = open_loop.episode_errors(act, w, episode, oracle)
+    assert chunked["plans"] == math.ceil(chunked["ticks"] / 10)
+    with pytest.raises(ValueError, match="0 .temporal ensembling. or 1 to 30"):
+        open_loop.set_action_steps(act, 31)
 
 
 def test_the_rollout_segmenter_bench_finds_oracle_detections_on_target(ws, seg):

@@ -17,6 +17,8 @@
 #   wide300    ws-wide   ws-clean's demonstrations     dp, cpu-2h, down_dims=[64,128,256]
 #   noaug300   ws-noaug  ws-clean's demonstrations     dp, cpu-2h without augmentation
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
+#   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
+#              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
 #   smoke      ws-smoke  2 kept, --noise $SIGMA       dp, cpu-2h: the driver checked end to end
 #              (STEPS=4 VAL=1 EPISODES=1 TIME_LIMIT=1 EVAL_RECORD=1 EVAL_EPISODES=1: minutes)
 # A row on another row's demonstrations shares its files and its FSAE cache by hard links
@@ -29,8 +31,16 @@
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's).
 set -euo pipefail
 
-cd "$(dirname "$0")/../.."
+ROOT=${POLICY_STUDY_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)}
+cd "$ROOT"
 STUDY=${STUDY:-runs/study}
+# run from a copy: bash reads a script as it goes, so editing this file under a running study
+# would change what it runs next
+if [ -z "${POLICY_STUDY_ROOT:-}" ]; then
+  mkdir -p "$STUDY"
+  cp "$0" "$STUDY/.policy_study.sh"
+  POLICY_STUDY_ROOT=$ROOT exec bash "$STUDY/.policy_study.sh" "$@"
+fi
 ROWS=${ROWS:-"clean300 dart300"}
 PHASES=${PHASES:-"world record train openloop rollout"}
 SIGMA=${SIGMA:-0.02}
@@ -39,6 +49,7 @@ EPISODES=${EPISODES:-10}
 SEED=${SEED:-0}
 EVAL_EPISODES=${EVAL_EPISODES:-5}
 EVAL_RECORD=${EVAL_RECORD:-10}
+ACT_EXEC=${ACT_EXEC:-30}
 VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
 THREADS=${THREADS:-1}
 TASK=Collect_Can ACTIVE=black_can_1 PASSIVE=basket
@@ -47,15 +58,17 @@ export OMP_NUM_THREADS=$THREADS
 PY=.venv/bin/python
 F=.venv/bin/fomtool
 
-# row -> "workspace demos noise base policy preset --set..."
+# row -> "workspace demos noise base policy preset run action-steps --set..." (run "-": the
+# row's name; action-steps "-": the run's own)
 row_spec() {
   case $1 in
-    clean300) echo "ws-clean 300 0 - dp cpu-2h" ;;
-    dart300) echo "ws-dart 300 $SIGMA - dp cpu-2h" ;;
-    wide300) echo "ws-wide 300 0 ws-clean dp cpu-2h down_dims=[64,128,256]" ;;
-    noaug300) echo "ws-noaug 300 0 ws-clean dp cpu-2h fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    act300) echo "ws-act 300 0 ws-clean act cpu-2h" ;;
-    smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h" ;;
+    clean300) echo "ws-clean 300 0 - dp cpu-2h - -" ;;
+    dart300) echo "ws-dart 300 $SIGMA - dp cpu-2h - -" ;;
+    wide300) echo "ws-wide 300 0 ws-clean dp cpu-2h - - down_dims=[64,128,256]" ;;
+    noaug300) echo "ws-noaug 300 0 ws-clean dp cpu-2h - - fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    act300) echo "ws-act 300 0 ws-clean act cpu-2h - -" ;;
+    actchunk) echo "ws-actchunk 300 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
+    smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h - -" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }
@@ -88,12 +101,13 @@ print(sum(1 for r in rows if r.get("complete")
 }
 
 world() {
-  local ws=$1 base=$2
+  local ws=$1 base=$2 keep_runs=$3
   if [ -f "$ws/world/world.json" ]; then return; fi
   if [ "$base" != "-" ]; then  # another row's workspace: world, demos and cache by hard link
     mkdir -p "$ws"
     cp -al "$STUDY/$base/." "$ws/"
-    rm -rf "$ws/policies" "$ws/rollouts"
+    rm -rf "$ws/rollouts"
+    [ "$keep_runs" = 1 ] || rm -rf "$ws/policies"
   else
     $F init "$ws" -q
     $F sim world -w "$ws" -q
@@ -132,10 +146,10 @@ sys.exit(0 if s.get("complete") else 1)' "$run_dir/policy.json"
 
 train() {
   local ws=$1 policy=$2 preset=$3; shift 3
-  local run_dir="$ws/policies/$TASK/$policy/$ROW"
+  local run_dir="$ws/policies/$TASK/$policy/$RUN"
   if train_done "$run_dir"; then say "train: done"; return; fi
   local args=(train -w "$ws" --policy "$policy" --task "$TASK" --preset "$preset" --masks oracle
-              --run "$ROW" --threads "$THREADS" --val-episodes "$VAL" --json -q)
+              --run "$RUN" --threads "$THREADS" --val-episodes "$VAL" --json -q)
   [ -n "${STEPS:-}" ] && args+=(--steps "$STEPS")
   [ -n "${CHECKPOINT_EVERY:-}" ] && args+=(--checkpoint-every "$CHECKPOINT_EVERY")
   if [ -f "$run_dir/last.pt" ] || compgen -G "$run_dir/checkpoints/*.pt" > /dev/null; then
@@ -149,7 +163,7 @@ train() {
 
 openloop() {
   local ws=$1 policy=$2
-  local run="policies/$TASK/$policy/$ROW" out="$STUDY/$ROW"
+  local run="policies/$TASK/$policy/$RUN" out="$STUDY/$ROW"
   if [ ! -s "$out/open_loop_own.json" ]; then
     say "openloop: 3 training and 3 held-out episodes of its own split"
     $PY bench/diagnostics/policy_open_loop.py -w "$ws" "$run" --train 3 --val 3 \
@@ -176,10 +190,11 @@ openloop() {
 }
 
 rollout() {
-  local ws=$1 policy=$2 setting
+  local ws=$1 policy=$2 exec=$3 setting
   for setting in $SETTINGS; do
     local folder="$ws/rollouts/$TASK/$policy-oracle/$setting" args=()
     [ -n "${TIME_LIMIT:-}" ] && args+=(--time-limit "$TIME_LIMIT")
+    [ "$exec" != "-" ] && args+=(--action-steps "$exec")
     if [ -f "$folder/summary.json" ]; then
       if $PY -c 'import json,sys; sys.exit(0 if json.load(open(sys.argv[1])).get("complete") else 1)' \
           "$folder/summary.json"; then
@@ -188,7 +203,7 @@ rollout() {
       args+=(--resume)
     fi
     say "rollout $setting: $EPISODES episodes, seed $SEED"
-    $F rollout -w "$ws" --policy "$policy" --task "$TASK" --run "$ROW" --masks oracle \
+    $F rollout -w "$ws" --policy "$policy" --task "$TASK" --run "$RUN" --masks oracle \
       --setting "$setting" --episodes "$EPISODES" --seed "$SEED" --threads "$THREADS" \
       --json -q "${args[@]}" > "$STUDY/$ROW/rollout-$setting.json"
   done
@@ -201,17 +216,19 @@ mkdir -p "$STUDY"
 for PHASE in world record train openloop rollout; do
   has_phase "$PHASE" || continue
   for ROW in $ROWS; do
-    read -r wsname demos noise base policy preset sets <<< "$(row_spec "$ROW")"
+    read -r wsname demos noise base policy preset run exec sets <<< "$(row_spec "$ROW")"
     ws="$STUDY/$wsname"
+    RUN=$ROW keep_runs=0
+    if [ "$run" != "-" ]; then RUN=$run keep_runs=1; fi
     mkdir -p "$STUDY/$ROW"
     [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, $policy $preset ${sets:-}"
     case $PHASE in
-      world) timed world world "$ws" "$base" ;;
+      world) timed world world "$ws" "$base" "$keep_runs" ;;
       record) if [ "$base" = "-" ]; then timed record record "$ws" "$demos" "$noise"; fi ;;
       # shellcheck disable=SC2086 # the --set items are words
       train) timed train train "$ws" "$policy" "$preset" ${sets:-} ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;
-      rollout) timed rollout rollout "$ws" "$policy" ;;
+      rollout) timed rollout rollout "$ws" "$policy" "$exec" ;;
     esac
   done
 done

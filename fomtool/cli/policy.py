@@ -162,6 +162,13 @@ def _rollout(
     hold: Annotated[
         int, typer.Option("--hold", min=0, help="Ticks a lost FO keeps its last detection.")
     ] = 3,
+    action_steps: Annotated[
+        int | None,
+        typer.Option("--action-steps", metavar="K",
+                     help="Actions executed per predicted chunk [default: the run's: DP 16, "
+                          "ACT 0]. ACT: 0 predicts a chunk every tick and temporally "
+                          "ensembles, K >= 1 executes K of each chunk; DP: 1 to its horizon."),
+    ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue an earlier rollout of the same settings.")
     ] = False,
@@ -205,10 +212,12 @@ def _rollout(
                           robot=robot or ws.settings["robot"]["kind"], setting=setting,
                           active=active, passive=passive, episodes=episodes, seed=seed,
                           masks=masks, time_limit_s=time_limit, hold_ticks=hold, resume=resume,
-                          paced=paced, device=device, threads=threads)  # fmt: skip
+                          paced=paced, device=device, threads=threads,
+                          action_steps=action_steps)  # fmt: skip
     summary, rows = run_rollouts(ws, opts)
     table = {k: summary.get(k) for k in ("task", "policy", "run", "setting", "masks", "demo_fo",
-                                         "target", "successes", "n", "stopped_by", "wall_s",
+                                         "target", "action_steps", "successes", "n",
+                                         "stopped_by", "wall_s",
                                          "overruns", "skipped_ticks", "timing_ms",
                                          "command_lag_ms") if k in summary}  # fmt: skip
     finish("rollout", summary if json_out else table, json_out, quiet,

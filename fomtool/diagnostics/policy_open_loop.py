@@ -13,9 +13,10 @@ temporal ensembling; the simulator's recorded masks for a `--masks oracle` run).
 
 `--episodes` replaces the run's own split with episode files of the workspace's demos (to
 compare runs trained on different demonstrations on episodes none of them saw).
-`--action-steps K` (Diffusion Policy only) executes K of each predicted chunk instead of the
-run's 16 before it replans: K=1 replans at every tick, which separates what the model gets
-wrong at the tick it plans from how far a chunk drifts from the demonstrator while it runs.
+`--action-steps K` executes K of each predicted chunk instead of the run's (DP 16) before it
+replans: K=1 replans at every tick, which separates what the model gets wrong at the tick it
+plans from how far a chunk drifts from the demonstrator while it runs. For ACT, K >= 1 is its
+chunked execution instead of the temporal ensemble (0), as `rollout --action-steps`.
 """
 
 from __future__ import annotations
@@ -62,12 +63,16 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
 
 
 def set_action_steps(policy: Policy, k: int) -> None:
-    """Make a Diffusion Policy run execute `k` actions of each chunk before it replans."""
-    if not hasattr(policy.model.config, "n_action_steps"):
-        raise ValueError("--action-steps is for Diffusion Policy runs")
-    if not 1 <= k <= policy.model.config.horizon:
-        raise ValueError(f"--action-steps must be 1 to {policy.model.config.horizon}")
-    policy.model.config.n_action_steps = k
+    """Make the run execute `k` actions of each chunk before it predicts the next (DP: 1 to
+    its horizon; ACT: 1 to its chunk, or 0 for temporal ensembling), as `rollout
+    --action-steps` does. ValueError (one line) for a value the run cannot take."""
+    from fomtool.errors import FomtoolError
+    from fomtool.rollout.runner import set_action_steps as set_steps
+
+    try:
+        set_steps(policy, k)
+    except FomtoolError as e:
+        raise ValueError(str(e)) from None
 
 
 def load_run(workspace: str, run: str, threads: int) -> tuple[Workspace, Policy, bool]:
@@ -86,14 +91,14 @@ def main() -> int:
     ap.add_argument("--train", type=int, default=3, help="training episodes (the first N)")
     ap.add_argument("--val", type=int, default=3, help="held-out episodes (the first N)")
     ap.add_argument("--episodes", default="", help="episode files (comma-separated) instead")
-    ap.add_argument("--action-steps", type=int, default=0,
-                    help="DP: actions executed per chunk (default: the run's)")
+    ap.add_argument("--action-steps", type=int, default=None,
+                    help="actions executed per chunk (default: the run's; ACT 0: ensembled)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ws, policy, oracle = load_run(args.workspace, args.run, args.threads)
     meta = policy.meta
-    if args.action_steps:
+    if args.action_steps is not None:
         try:
             set_action_steps(policy, args.action_steps)
         except ValueError as e:

@@ -28,7 +28,7 @@ PRESETS = ("paper", "cpu", "cpu-2h")
 # range is one line here, not a ZeroDivisionError or an endless loop deep in the model.
 MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
                "temporal_ensemble_coeff", "betas", "ema_max_decay", "image_shift",
-               "fsae_shift", "box_noise", "feature_noise"}  # fmt: skip
+               "fsae_shift", "box_noise", "feature_noise", "n_action_steps"}  # fmt: skip
 BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
 
 

@@ -99,6 +99,7 @@ class RolloutOptions:
     paced: bool = False  # simulation: hold the loop to the wall clock
     device: str = "cpu"
     threads: int = 0
+    action_steps: int | None = None  # actions executed per chunk; None: the run's own
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,6 +223,23 @@ def _load_policy(ws: Workspace, opts: RolloutOptions, p: dict[str, Any], segment
                        opts.device)  # fmt: skip
 
 
+def set_action_steps(policy: Any, k: int | None) -> int:
+    """How the model runs its chunks (`--action-steps`): DP executes k of its horizon's
+    actions before it replans (1 to the horizon); ACT predicts a chunk at every tick and
+    ensembles them (0) or executes k of each chunk (1 to its chunk size). None keeps the
+    run's. Returns the value in force."""
+    cfg = policy.model.config
+    horizon = int(getattr(cfg, "horizon", getattr(cfg, "chunk_size", 0)))
+    low = 0 if hasattr(cfg, "chunk_size") else 1
+    if k is not None:
+        if not low <= k <= horizon:
+            what = "0 (temporal ensembling) or 1" if low == 0 else "1"
+            raise FomtoolError(f"--action-steps {k}: this run takes {what} to {horizon}")
+        cfg.n_action_steps = k
+        policy.model.reset()
+    return int(cfg.n_action_steps)
+
+
 def _tell_fos(ws: Workspace, policy: Any, p: dict[str, Any], fos: tuple[str, str],
               oracle: bool, hold_ticks: int) -> None:  # fmt: skip
     """Give the policy this rollout's FOs (target, passive): their memories (the target's own:
@@ -251,13 +269,15 @@ def run_rollouts(
     `arm`: an unconnected robot to use instead of the one `opts.robot` names."""
     p = _prepare(ws, opts)
     policy = _load_policy(ws, opts, p, segmenter)
+    action_steps = set_action_steps(policy, opts.action_steps)
     (demo_fo, target, passive), scenarios = _fos(ws, opts, p, policy.meta)
     oracle = opts.masks == "oracle"
     _tell_fos(ws, policy, p, (target, passive), oracle, opts.hold_ticks)
     labels = dict(zip(policy.fo_ids, (("active", target), ("passive", passive)), strict=True))
     folder = output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting)
     summary = _start_summary(folder, opts, p["run_dir"], (demo_fo, target, passive),
-                             p["time_limit_s"], opts.masks if p["vision"].fsae else None)
+                             p["time_limit_s"], opts.masks if p["vision"].fsae else None,
+                             action_steps)  # fmt: skip
     arm = arm or open_robot(ws, opts.robot, drive=True, paced=opts.paced, segmented=oracle)
     keys = os.isatty(0) if keys is None else keys
     wall0 = time.monotonic()
@@ -302,15 +322,18 @@ def run_rollouts(
 
 
 def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
-                   fos: tuple[str, str, str], limit: float, masks: str | None
-                   ) -> dict[str, Any]:  # fmt: skip
+                   fos: tuple[str, str, str], limit: float, masks: str | None,
+                   action_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
     """A fresh summary, or (--resume) the earlier one, whose settings must match. `masks`:
-    where FSAE's masks come from (None: a policy without FSAE), as train's summary says."""
+    where FSAE's masks come from (None: a policy without FSAE), as train's summary says;
+    `action_steps`: the actions executed per chunk (a summary written before it was recorded
+    has none, and is continued as it was)."""
     demo_fo, target, passive = fos
     base = {"task": opts.task, "policy": opts.policy, "run": run_dir.name,
             "setting": opts.setting, "masks": masks, "demo_fo": demo_fo,
             "target": target, "passive": passive, "seed": opts.seed, "robot": opts.robot,
-            "time_limit_s": limit, "hold_ticks": opts.hold_ticks}  # fmt: skip
+            "time_limit_s": limit, "hold_ticks": opts.hold_ticks,
+            "action_steps": action_steps}  # fmt: skip
     path = folder / "summary.json"
     existing = folder.is_dir() and (path.exists() or episode_paths(folder))
     if existing and not opts.resume:

@@ -32,6 +32,11 @@ class ACTConfig:
     kl_weight: float = 10.0
     dropout: float = 0.1
     temporal_ensemble_coeff: float = 0.01
+    # 0: a chunk predicted at every step, the overlapping chunks temporally ensembled (the
+    # paper, ACT's paper); k >= 1: k actions of each chunk executed before the next is
+    # predicted, no ensembling (LeRobot's default execution: 87.6 % on transfer-cube against
+    # 70.8 % ensembled, its PR #319)
+    n_action_steps: int = 0
     scene_size: int = 224
     scene_width: int = 64
     # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
@@ -59,6 +64,9 @@ class ACTConfig:
 
     def validate(self) -> ACTConfig:
         vision = get_vision(self.vision, VISIONS)
+        if not 0 <= self.n_action_steps <= self.chunk_size:
+            raise FomtoolError(f"n_action_steps must be 0 (temporal ensembling) to chunk_size "
+                               f"{self.chunk_size}, got {self.n_action_steps}")  # fmt: skip
         if self.dim_model % self.n_heads:
             raise FomtoolError("dim_model must divide by n_heads")
         if "images" in vision.reads and self.scene_size % STRIDE:

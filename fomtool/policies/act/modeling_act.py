@@ -7,6 +7,8 @@ Loss L1 (padding masked) + kl_weight * KL; the latent is zero at deployment, whe
 
 from __future__ import annotations
 
+from collections import deque
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -168,20 +170,35 @@ class ACTPolicy(nn.Module):
     # -- running actions (a rollout) --------------------------------------------------------
 
     def reset(self) -> None:
-        """A new episode: the ensembled chunks are forgotten."""
+        """A new episode: the ensembled chunks (or the queued actions) are forgotten."""
         self.ensembler = ACTTemporalEnsembler(self.config.temporal_ensemble_coeff,
                                               self.config.chunk_size)  # fmt: skip
+        self._queue: deque[Tensor] = deque()
 
-    plans_next = True  # a chunk at every observation
+    @property
+    def plans_next(self) -> bool:
+        """Whether the next `select_action` predicts a chunk: at every observation when
+        ensembling (n_action_steps 0), else once the executed actions ran out."""
+        return self.config.n_action_steps == 0 or not self._queue
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor],
+    def select_action(self, batch: dict[str, Tensor] | None,
                       generator: torch.Generator | None = None
-                      ) -> tuple[Tensor, Tensor]:  # fmt: skip
-        """The action (B, A) to execute now, in robot units: the temporal ensemble of every
-        chunk predicted so far for this step; and this observation's chunk (B, chunk, A)."""
-        chunk = self.predict_chunk(batch)
-        return self.ensembler.update(chunk.cpu()), chunk
+                      ) -> tuple[Tensor, Tensor | None]:  # fmt: skip
+        """The action (B, A) to execute now, in robot units, and the chunk (B, chunk, A) when
+        this call predicted one. Ensembling (n_action_steps 0): a chunk at every step, the
+        action the temporal ensemble of every chunk so far for this step. Chunked execution
+        (k >= 1): the next of the k queued actions of the last chunk (`batch` read only when
+        a new chunk is predicted)."""
+        k = self.config.n_action_steps
+        if k == 0:
+            chunk = self.predict_chunk(batch)
+            return self.ensembler.update(chunk.cpu()), chunk
+        chunk = None
+        if not self._queue:
+            chunk = self.predict_chunk(batch)
+            self._queue.extend(chunk[:, :k].transpose(0, 1))
+        return self._queue.popleft(), chunk
 
 
 class ACTTemporalEnsembler:

@@ -1,0 +1,126 @@
+"""The table of the issue-35 study (bench/reproduce/policy_study.sh): per row, the change, its
+demonstrations, its training, its open-loop error (its own training and held-out episodes and
+the clean held-out set of ws-eval, against holding still) and its rollout successes with their
+95 % Wilson interval. Reads only what the driver wrote; a phase not run yet is a dash.
+
+    .venv/bin/python bench/reproduce/policy_study_table.py [--study runs/study] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from fomtool.rollout.report import wilson
+
+ROOT = Path(__file__).resolve().parents[2]
+DRIVER = ROOT / "bench" / "reproduce" / "policy_study.sh"
+TASK = "Collect_Can"
+
+
+def spec(row: str) -> list[str]:
+    """The driver's own description of a row (workspace demos noise base policy preset run
+    action-steps --set...): asked of the script, so the two never disagree."""
+    script = (f"source <(sed -n '/^row_spec()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
+              f"ACT_EXEC=${{ACT_EXEC:-30}} SIGMA=${{SIGMA:-0.02}} row_spec {shlex.quote(row)}")
+    out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
+    return out.stdout.split()
+
+
+def read(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def last_json(text: str | None) -> Any:
+    """The last JSON object of a command's output (its summary)."""
+    for line in reversed((text or "").strip().splitlines()):
+        try:
+            return json.loads(line)
+        except json.JSONDecodeError:
+            continue
+    return None
+
+
+def row_of(study: Path, row: str) -> dict[str, Any]:
+    ws, demos, noise, base, policy, _preset, run, exec_, *sets = spec(row)
+    run = row if run == "-" else run
+    out: dict[str, Any] = {"row": row, "policy": policy, "noise_rad": float(noise),
+                           "demos": int(demos), "sets": sets, "action_steps": exec_,
+                           "base": base}  # fmt: skip
+    folder = study / ws
+    pj = read(folder / "policies" / TASK / policy / run / "policy.json")
+    if pj:
+        s = pj.get("summary") or {}
+        out["train"] = {k: s.get(k) for k in ("step", "steps", "complete", "val_loss",
+                                              "steps_per_s", "train_episodes", "val_episodes",
+                                              "left_out")}  # fmt: skip
+        out["train"]["left_out"] = len(s.get("left_out") or {})
+    for name in ("own", "eval"):
+        ol = read(study / row / f"open_loop_{name}.json")
+        if ol:
+            out[f"open_loop_{name}"] = ol["mean"]
+    cells = {}
+    for summary in sorted((folder / "rollouts" / TASK).glob(f"{policy}-oracle/*/summary.json")):
+        s = read(summary)
+        if s and s.get("n"):
+            lo, hi = wilson(s["successes"], s["n"])
+            cells[s["setting"]] = {"k": s["successes"], "n": s["n"], "complete": s.get("complete"),
+                                   "wilson95": [round(lo, 3), round(hi, 3)]}  # fmt: skip
+    out["rollouts"] = cells
+    return out
+
+
+def fmt_ol(m: dict[str, Any] | None, split: str) -> str:
+    if not m or split not in m:
+        return "—"
+    v = m[split]
+    return (f"{v['policy_joints_rad']:.4f} ({v['policy_joints_rad'] / v['hold_joints_rad']:.1f}x), "
+            f"{v['policy_gripper_m'] * 1000:.1f} mm")  # fmt: skip
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    head = ("| row | policy, change | demonstrations | training | open loop, own training "
+            "episodes | own held-out | clean held-out (ws-eval) | rollouts, demo setting |\n"
+            "|---|---|---|---|---|---|---|---|")  # fmt: skip
+    lines = [head]
+    for r in rows:
+        change = ", ".join(filter(None, [f"--noise {r['noise_rad']}" if r["noise_rad"] else "",
+                                         " ".join(r["sets"]),
+                                         "" if r["action_steps"] == "-" else
+                                         f"--action-steps {r['action_steps']}"]))  # fmt: skip
+        t = r.get("train")
+        train = "—" if not t else (f"{t['step']}/{t['steps']} steps, {t['steps_per_s']} steps/s, "
+                                   f"val loss {t['val_loss']:.4f}" if t.get("val_loss") is not None
+                                   else f"{t['step']}/{t['steps']} steps")  # fmt: skip
+        demo = r["rollouts"].get("demo")
+        roll = "—" if not demo else (f"{demo['k']}/{demo['n']} ({demo['wilson95'][0] * 100:.0f}-"
+                                     f"{demo['wilson95'][1] * 100:.0f} %)"
+                                     + ("" if demo["complete"] else ", running"))  # fmt: skip
+        own, ev = r.get("open_loop_own"), r.get("open_loop_eval")
+        lines.append(f"| {r['row']} | {r['policy']}, {change or 'baseline'} | {r['demos']} | "
+                     f"{train} | {fmt_ol(own, 'train')} | {fmt_ol(own, 'val')} | "
+                     f"{fmt_ol(ev, 'given')} | {roll} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--study", default=str(ROOT / "runs" / "study"))
+    ap.add_argument("--rows", default="clean300 dart300 wide300 noaug300 act300 actchunk")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    rows = [row_of(Path(args.study), r) for r in args.rows.split()]
+    print(json.dumps(rows, indent=2) if args.json else markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
