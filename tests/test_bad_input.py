@@ -357,6 +357,8 @@ CASES = [
          "--distractors 100"),
     Case("rollout-action-steps-beyond-the-horizon", "policy",
          lambda ws, d: [*POL, "--action-steps", "99", "-w", str(ws)], "--action-steps 99"),
+    Case("rollout-step-without-its-checkpoint", "policy",
+         lambda ws, d: [*POL, "--step", "777", "-w", str(ws)], "--step 777"),
     Case("rollout-action-steps-zero-for-dp", "policy",
          lambda ws, d: [*POL, "--action-steps", "0", "-w", str(ws)], "takes 1 to"),
     Case("record-demo-noise-negative", "sim",

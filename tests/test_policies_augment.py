@@ -154,6 +154,12 @@ def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
         folder = Workspace.open(ws).rollout_dir(TASK, f"{policy}-oracle", "demo")
         assert R.read_episode(folder / "episode_000000.mcap").complete
         assert json.loads(r.stdout)["action_steps"] == (16 if policy == "dp" else 0)
+    # a point of the training curve: the checkpoint of step 3 (every 1 step: a tenth of 3)
+    r = cli("rollout", "--policy", "dp", "--task", TASK, "--masks", "oracle", "--episodes", "1",
+            "--time-limit", "0.3", "--threads", "1", "--setting", "distractors", "--step", "2",
+            "-w", ws, "--json")  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["step"] == 2
     # ACT's chunked execution instead of temporal ensembling, chosen at rollout time
     r = cli("rollout", "--policy", "act", "--task", TASK, "--masks", "oracle", "--episodes", "1",
             "--time-limit", "0.5", "--threads", "1", "--setting", "similar", "--action-steps",

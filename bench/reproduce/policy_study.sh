@@ -19,6 +19,9 @@
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
 #              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
+#   ROW@N      ws-ROW-sN ROW's run at its checkpoint of step N (rollout --step N, the open loop
+#              of checkpoints/step_N.pt): the curve of success against training steps, e.g.
+#              ROWS="clean300@6000 clean300@15000" after clean300 (its checkpoints: every 3,000)
 #   smoke      ws-smoke  2 kept, --noise $SIGMA       dp, cpu-2h: the driver checked end to end
 #              (STEPS=4 VAL=1 EPISODES=1 TIME_LIMIT=1 EVAL_RECORD=1 EVAL_EPISODES=1: minutes)
 # A row on another row's demonstrations shares its files and its FSAE cache by hard links
@@ -164,6 +167,7 @@ train() {
 openloop() {
   local ws=$1 policy=$2
   local run="policies/$TASK/$policy/$RUN" out="$STUDY/$ROW"
+  [ -z "$STEP" ] || run="$run/checkpoints/$(printf 'step_%07d.pt' "$STEP")"
   if [ ! -s "$out/open_loop_own.json" ]; then
     say "openloop: 3 training and 3 held-out episodes of its own split"
     $PY bench/diagnostics/policy_open_loop.py -w "$ws" "$run" --train 3 --val 3 \
@@ -195,6 +199,7 @@ rollout() {
     local folder="$ws/rollouts/$TASK/$policy-oracle/$setting" args=()
     [ -n "${TIME_LIMIT:-}" ] && args+=(--time-limit "$TIME_LIMIT")
     [ "$exec" != "-" ] && args+=(--action-steps "$exec")
+    [ -z "$STEP" ] || args+=(--step "$STEP")
     if [ -f "$folder/summary.json" ]; then
       if $PY -c 'import json,sys; sys.exit(0 if json.load(open(sys.argv[1])).get("complete") else 1)' \
           "$folder/summary.json"; then
@@ -216,17 +221,21 @@ mkdir -p "$STUDY"
 for PHASE in world record train openloop rollout; do
   has_phase "$PHASE" || continue
   for ROW in $ROWS; do
-    read -r wsname demos noise base policy preset run exec sets <<< "$(row_spec "$ROW")"
-    ws="$STUDY/$wsname"
-    RUN=$ROW keep_runs=0
+    STEP=""
+    read -r wsname demos noise base policy preset run exec sets <<< "$(row_spec "${ROW%@*}")"
+    RUN=${ROW%@*} keep_runs=0
     if [ "$run" != "-" ]; then RUN=$run keep_runs=1; fi
+    if [[ $ROW == *@* ]]; then  # a checkpoint of a trained row: its own workspace, by links
+      STEP=${ROW#*@} base=$wsname wsname="ws-${ROW%@*}-s$STEP" keep_runs=1
+    fi
+    ws="$STUDY/$wsname"
     mkdir -p "$STUDY/$ROW"
     [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, $policy $preset ${sets:-}"
     case $PHASE in
       world) timed world world "$ws" "$base" "$keep_runs" ;;
       record) if [ "$base" = "-" ]; then timed record record "$ws" "$demos" "$noise"; fi ;;
       # shellcheck disable=SC2086 # the --set items are words
-      train) timed train train "$ws" "$policy" "$preset" ${sets:-} ;;
+      train) if [ -z "$STEP" ]; then timed train train "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;
       rollout) timed rollout rollout "$ws" "$policy" "$exec" ;;
     esac

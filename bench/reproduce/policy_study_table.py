@@ -50,14 +50,19 @@ def last_json(text: str | None) -> Any:
 
 
 def row_of(study: Path, row: str) -> dict[str, Any]:
-    ws, demos, noise, base, policy, _preset, run, exec_, *sets = spec(row)
-    run = row if run == "-" else run
+    name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
+    ws, demos, noise, base, policy, _preset, run, exec_, *sets = spec(name)
+    run = name if run == "-" else run
+    if step:
+        ws = f"ws-{name}-s{step}"
     out: dict[str, Any] = {"row": row, "policy": policy, "noise_rad": float(noise),
                            "demos": int(demos), "sets": sets, "action_steps": exec_,
-                           "base": base}  # fmt: skip
+                           "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
     pj = read(folder / "policies" / TASK / policy / run / "policy.json")
-    if pj:
+    if step:
+        out["train"] = {"step": int(step), "steps": int(step), "val_loss": None}
+    elif pj:
         s = pj.get("summary") or {}
         out["train"] = {k: s.get(k) for k in ("step", "steps", "complete", "val_loss",
                                               "steps_per_s", "train_episodes", "val_episodes",

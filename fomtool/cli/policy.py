@@ -169,6 +169,12 @@ def _rollout(
                           "ACT 0]. ACT: 0 predicts a chunk every tick and temporally "
                           "ensembles, K >= 1 executes K of each chunk; DP: 1 to its horizon."),
     ] = None,
+    step: Annotated[
+        int | None,
+        typer.Option("--step", metavar="N", min=1,
+                     help="Roll out the run's checkpoint of step N (checkpoints/step_N.pt; a "
+                          "point of the training curve) [default: last.pt]."),
+    ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue an earlier rollout of the same settings.")
     ] = False,
@@ -213,10 +219,10 @@ def _rollout(
                           active=active, passive=passive, episodes=episodes, seed=seed,
                           masks=masks, time_limit_s=time_limit, hold_ticks=hold, resume=resume,
                           paced=paced, device=device, threads=threads,
-                          action_steps=action_steps)  # fmt: skip
+                          action_steps=action_steps, step=step)  # fmt: skip
     summary, rows = run_rollouts(ws, opts)
     table = {k: summary.get(k) for k in ("task", "policy", "run", "setting", "masks", "demo_fo",
-                                         "target", "action_steps", "successes", "n",
+                                         "target", "action_steps", "step", "successes", "n",
                                          "stopped_by", "wall_s",
                                          "overruns", "skipped_ticks", "timing_ms",
                                          "command_lag_ms") if k in summary}  # fmt: skip

@@ -100,6 +100,7 @@ class RolloutOptions:
     device: str = "cpu"
     threads: int = 0
     action_steps: int | None = None  # actions executed per chunk; None: the run's own
+    step: int | None = None  # roll out the run's checkpoint of this step; None: last.pt
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,11 +162,18 @@ def _prepare(ws: Workspace, opts: RolloutOptions) -> dict[str, Any]:
             task.check(world, opts.active, opts.passive or _default_passive(task, world))
     resolve_device(opts.device)
     run = find_run(ws, opts.task, opts.policy, opts.run)
+    checkpoint = run.last
+    if opts.step is not None:  # a point of the training curve: success against steps
+        checkpoint = run.step_file(opts.step)
+        if not checkpoint.is_file():
+            have = ", ".join(str(int(p.stem.removeprefix("step_"))) for p in run.saved_steps())
+            raise FomtoolError(f"--step {opts.step}: {run.folder} has no checkpoint of that step "
+                               f"(it has {have or 'none'}; train --checkpoint-every sets them)")
     # before the segmenter and the policy load: a folder that cannot be written fails now
     check_writable(output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting),
                    "rollouts folder")  # fmt: skip
     return {"task": task, "vision": vision, "world": world, "run_dir": run.folder,
-            "time_limit_s": float(limit)}  # fmt: skip
+            "checkpoint": checkpoint, "time_limit_s": float(limit)}  # fmt: skip
 
 
 def _default_passive(task: Any, world: Any) -> str:
@@ -219,7 +227,7 @@ def _load_policy(ws: Workspace, opts: RolloutOptions, p: dict[str, Any], segment
         from fomtool.seg.sam3 import Segmenter
 
         segmenter = Segmenter.from_settings(ws.settings["segmenter"])
-    return Policy.load(ws, p["run_dir"], segmenter if p["vision"].segmenter else None,
+    return Policy.load(ws, p["checkpoint"], segmenter if p["vision"].segmenter else None,
                        opts.device)  # fmt: skip
 
 
@@ -326,14 +334,15 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
                    action_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
     """A fresh summary, or (--resume) the earlier one, whose settings must match. `masks`:
     where FSAE's masks come from (None: a policy without FSAE), as train's summary says;
-    `action_steps`: the actions executed per chunk (a summary written before it was recorded
-    has none, and is continued as it was)."""
+    `action_steps`: the actions executed per chunk, and `step` the checkpoint's (None:
+    last.pt); a summary written before they were recorded has neither, and is continued as
+    it was."""
     demo_fo, target, passive = fos
     base = {"task": opts.task, "policy": opts.policy, "run": run_dir.name,
             "setting": opts.setting, "masks": masks, "demo_fo": demo_fo,
             "target": target, "passive": passive, "seed": opts.seed, "robot": opts.robot,
             "time_limit_s": limit, "hold_ticks": opts.hold_ticks,
-            "action_steps": action_steps}  # fmt: skip
+            "action_steps": action_steps, "step": opts.step}  # fmt: skip
     path = folder / "summary.json"
     existing = folder.is_dir() and (path.exists() or episode_paths(folder))
     if existing and not opts.resume:
