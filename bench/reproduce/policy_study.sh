@@ -123,7 +123,9 @@ record() {
   have=$(kept_demos "$ws" "$noise")
   while [ "$have" -lt "$want" ]; do
     tries=$((tries + 1))
-    [ "$tries" -le 4 ] || { say "record: still $have of $want after 4 tries"; return 1; }
+    # with noise a failed episode is not kept, so the shortfall is recorded again (a rate of
+    # 70 % leaves 1 % after four rounds); eight rounds short means the noise is too large
+    [ "$tries" -le 8 ] || { say "record: still $have of $want after 8 tries"; return 1; }
     # an episode cut off by a kill is left as .partial: train refuses a folder holding one,
     # and its number is recorded again (the same scene) once it is moved aside
     if compgen -G "$ws/demos/$TASK/*.partial" > /dev/null; then
