@@ -94,6 +94,7 @@ def noisy_leader(sigma_rad: float, rng: np.random.Generator, *args: Any) -> Any:
 
     lo, hi = np.asarray(P.JOINT_LIMITS_RAD).T
 
+    # defined here, as ScriptedDemo imports the simulator: only a simulated recording loads it
     class NoisyLeader(ScriptedLeader):
         def __init__(self) -> None:
             super().__init__(*args)
