@@ -24,7 +24,7 @@ import torch  # noqa: E402
 
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.policies.dataset import CacheBuilder, screen_demos, task_episodes  # noqa: E402
-from fomtool.policies.factory import POLICIES, get_policy  # noqa: E402
+from fomtool.policies.factory import POLICIES, PRESETS, get_policy  # noqa: E402
 from fomtool.policies.train import cache_spec  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
@@ -35,7 +35,7 @@ def main() -> int:
     ap.add_argument("--task", required=True)
     ap.add_argument("--policy", required=True, choices=sorted(POLICIES))
     ap.add_argument("--masks", default="segmenter", choices=("segmenter", "oracle"))
-    ap.add_argument("--preset", default="cpu", choices=("cpu", "paper"))
+    ap.add_argument("--preset", default="cpu", choices=PRESETS)
     ap.add_argument("--forward", action="store_true", help="first to last instead")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
