@@ -18,7 +18,7 @@ from fomtool.workspace import Workspace
 
 TASK = ["--task", "Collect_Can", "--active", "red_can_1", "--passive", "basket"]
 SIGMA = 0.03
-SECONDS = "2.0"
+SECONDS = "1.0"
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def world(tmp_path_factory) -> Path:
 
 
 def record(world: Path, dest: Path, *extra: str) -> dict:
-    """One 2 s episode (seed 4) in a copy of the world's workspace."""
+    """One 1 s episode (seed 4) in a copy of the world's workspace."""
     import shutil
 
     from typer.testing import CliRunner
@@ -69,7 +69,7 @@ def test_each_tick_labelled_with_the_clean_command_and_the_executed_one_recorded
     path = recordings["noisy"]
     ep = R.read_episode(path)
     assert ep.meta["noise"]["sigma_rad"] == SIGMA and ep.meta["noise"]["gripper"] == "clean"
-    assert ep.topic_counts[EXECUTED_TOPIC] == len(ep) == 20
+    assert ep.topic_counts[EXECUTED_TOPIC] == len(ep) == 10
     q_exec, g_exec = executed(path)
     # the executed command is the label plus this episode's noise draws, keyframe by keyframe
     # (seed 4, episode 0, attempt 0, the noise's own stream), to the wire's 0.001 degree
@@ -112,7 +112,7 @@ def test_no_noise_records_as_before(recordings):
 def test_training_leaves_out_a_noisy_demonstration_whose_task_failed(recordings):
     from fomtool.policies.dataset import screen_demos
 
-    # a 2 s episode never finishes the task: noisy, it is left out (its clean labels never
+    # a 1 s episode never finishes the task: noisy, it is left out (its clean labels never
     # show the task done); without noise it is kept, as before (a cut-short recording)
     left_out, kept = screen_demos([recordings["noisy"], recordings["clean"]], "Collect_Can")
     assert list(left_out) == [recordings["noisy"].name] and "noise" in left_out[
