@@ -4,7 +4,8 @@ segmenter (both views, FO memories), FSAE (mask boxes + ROIAlign) and the policy
 (`--paced`, as a real arm would be); and rollouts per hour. Everything printed is measured in
 this run, from the episodes' own recordings (`/policy/chunk` timings, `/robot/commands` lags).
 
-    MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_rollout.py [--seconds 5] [--threads 1]
+    MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_rollout.py [--seconds 5] [--threads 1] \
+        [--checkpoint builtin --checkpoint DIR ...]
 
 The policies are trained for a few steps only (their speed does not depend on their quality)
 with the `cpu` preset on FOM-SAM3 masks of the workspace's default segmenter (the embedded
@@ -38,12 +39,18 @@ from policy_fixtures import ACTIVE, PASSIVE, TASK, write_memory  # noqa: E402
 TICK_MS = 100.0
 
 
-def setup(root: Path, threads: int) -> tuple[Workspace, object]:
+def setup(root: Path, threads: int, checkpoint: str = "builtin") -> tuple[Workspace, object]:
     from fomtool.policies.train import TrainOptions, train
     from fomtool.seg.sam3 import Segmenter
     from fomtool.sim.world import generate_world, write_world
+    from fomtool.workspace import atomic_write_text, settings_toml
 
     ws = Workspace.create(root)
+    settings = ws.settings
+    settings["segmenter"]["checkpoint"] = checkpoint
+    settings["segmenter"]["image_size"] = 0  # the checkpoint's own input size
+    atomic_write_text(ws.root / "fomtool.toml", settings_toml(settings))
+    ws = Workspace.open(root)
     write_world(ws, generate_world(0))
     record_demos(ws, TASK, ACTIVE, PASSIVE, robot="sim", episodes=2, seed=1, max_seconds=2.0,
                  keys=False)  # fmt: skip
@@ -127,15 +134,21 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per episode")
     ap.add_argument("--paced-seconds", type=float, default=3.0, help="the paced episodes")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--checkpoint", action="append", metavar="DIR",
+                    help="segmenter(s) to time, each in its own workspace, in this one run "
+                    "(repeat; default: builtin)")  # fmt: skip
     args = ap.parse_args()
     set_enabled(False)
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), {os.cpu_count()} CPUs, load "
           f"average {os.getloadavg()[0]:.1f}")
-    with tempfile.TemporaryDirectory() as tmp:
-        ws, seg = setup(Path(tmp), args.threads)
-        bench_ticks(ws, seg, args.seconds, args.threads)
-        bench_paced(ws, seg, args.paced_seconds, args.threads)
+    for k, checkpoint in enumerate(args.checkpoint or ["builtin"]):
+        with tempfile.TemporaryDirectory() as tmp:
+            ws, seg = setup(Path(tmp), args.threads, checkpoint)
+            print(f"segmenter {checkpoint} ({seg.sha256[:12]})")
+            bench_ticks(ws, seg, args.seconds, args.threads)
+            if k == 0:  # the command timing does not depend on the segmenter
+                bench_paced(ws, seg, args.paced_seconds, args.threads)
 
 
 if __name__ == "__main__":
