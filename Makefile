@@ -62,6 +62,10 @@ demo: $(VENV)/.installed
 	# record-demo (fomtool/robots/record.py): two simulated demonstrations into MCAP
 	$(FOMTOOL) record-demo -w $(DEMO) --task Collect_Can --active red_can_1 --passive basket --robot sim --episodes 2 --max-seconds 15
 	$(FOMTOOL) demos validate -w $(DEMO) Collect_Can
+	# view and export (fomtool/data/episodes/): a picture of the first demonstration (FO
+	# annotations, joints, gripper), and the task as a LeRobotDataset v3.0
+	$(FOMTOOL) demos show -w $(DEMO) Collect_Can/0 --out $(DEMO)/reports/demos/Collect_Can_0.png
+	$(FOMTOOL) demos export -w $(DEMO) Collect_Can --format lerobot --out $(DEMO)/exports/lerobot/Collect_Can --force
 	# train (fomtool/policies/): a short run of both policies with the cpu-2h preset (the cpu
 	# sizes, training augmentation on) on those two episodes, cut to 60 steps,
 	# FSAE from the simulator's masks (--masks oracle: the demo registers no memory of red_can_1)
