@@ -173,7 +173,7 @@ def _rot_x(angle: float) -> np.ndarray:
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
-def _rot_z(angle: float) -> np.ndarray:
+def rot_z(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
@@ -237,7 +237,7 @@ def link_frames() -> list[tuple[np.ndarray, np.ndarray]]:
     for i in range(N_JOINTS):
         rx = _rot_x(DH_ALPHA[i])
         pos = np.array([DH_A[i], 0.0, 0.0]) + rx @ np.array([0.0, 0.0, DH_D[i]])
-        frames.append((pos, mat_to_quat(rx @ _rot_z(DH_THETA_OFFSET[1][i]))))
+        frames.append((pos, mat_to_quat(rx @ rot_z(DH_THETA_OFFSET[1][i]))))
     return frames
 
 

@@ -34,7 +34,14 @@ from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from google.protobuf.message import Message
 
-from fomtool.sim.arm import N_JOINTS, TCP_OFFSET_M, link_frames
+from fomtool.sim.arm import (
+    N_JOINTS,
+    TCP_OFFSET_M,
+    link_frames,
+    mat_to_quat,
+    quat_to_mat,
+    rot_z,
+)
 
 JOINTS_TOPIC = "/robot/joint_states"
 TF_TOPIC = "/tf"
@@ -80,38 +87,15 @@ def joint_states(joints_rad: Sequence[float], gripper_m: float | None,
     return msg
 
 
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def quat_xyzw(r: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Foxglove's order; w >= 0)."""
-    w = math.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
-    x = math.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
-    y = math.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
-    z = math.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
-    x = math.copysign(x, r[2, 1] - r[1, 2])
-    y = math.copysign(y, r[0, 2] - r[2, 0])
-    z = math.copysign(z, r[1, 0] - r[0, 1])
+def _xyzw(r: np.ndarray) -> tuple[float, float, float, float]:
+    """A rotation matrix as Foxglove's quaternion order (x, y, z, w); MuJoCo's is w first."""
+    w, x, y, z = (float(v) for v in mat_to_quat(r))
     return x, y, z, w
-
-
-def quat_matrix(q: Sequence[float]) -> np.ndarray:
-    """Rotation matrix of a quaternion (x, y, z, w)."""
-    x, y, z, w = (float(v) for v in q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
 
 
 def _link_origins() -> list[tuple[np.ndarray, np.ndarray]]:
     """Each link's fixed origin in its parent (m, rotation), before its joint turns it: the
     DH table as `fomtool.sim.arm.link_frames` builds the simulated arm from it."""
-    from fomtool.sim.arm import quat_to_mat  # MuJoCo's w-first quaternions
-
     return [(pos, quat_to_mat(quat)) for pos, quat in link_frames()]
 
 
@@ -128,7 +112,7 @@ def link_transforms(joints_rad: Sequence[float], gripper_m: float | None
     out = []
     parent = BASE_FRAME
     for i, (pos, rot) in enumerate(_ORIGINS):
-        out.append((parent, LINK_FRAMES[i], pos, rot @ _rot_z(float(joints_rad[i]))))
+        out.append((parent, LINK_FRAMES[i], pos, rot @ rot_z(float(joints_rad[i]))))
         parent = LINK_FRAMES[i]
     out.append((parent, TCP_FRAME, np.array([0.0, 0.0, TCP_OFFSET_M]), np.eye(3)))
     half = 0.0 if gripper_m is None else float(gripper_m) / 2.0
@@ -148,12 +132,12 @@ def frame_transforms(joints_rad: Sequence[float], gripper_m: float | None,
         ext = info.get("extrinsics") if isinstance(info, Mapping) else None
         if ext:
             fixed.append((ext["parent"], name, np.asarray(ext["xyz"], float),
-                          quat_matrix(ext["quat_xyzw"])))  # fmt: skip
+                          quat_to_mat(np.roll(ext["quat_xyzw"], 1))))  # fmt: skip
     for parent, child, t, r in [*link_transforms(joints_rad, gripper_m), *fixed]:
         tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
         _stamp(tf, stamp_ns)
         tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in t)
-        q = quat_xyzw(r)
+        q = _xyzw(r)
         tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
     return msg
 
@@ -174,7 +158,7 @@ def compose(transforms: Sequence[FrameTransform], target: str,
     for tf in reversed(chain):
         q = (tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
         t = t + r @ np.array([tf.translation.x, tf.translation.y, tf.translation.z])
-        r = r @ quat_matrix(q)
+        r = r @ quat_to_mat(np.roll(q, 1))  # MuJoCo's order is w first
     return t, r
 
 
