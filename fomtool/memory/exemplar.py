@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fomtool.data.cutout import load_cutouts
+from fomtool.data.cutout import no_cutouts_message, usable_cutouts
 from fomtool.data.images import read_image
 from fomtool.errors import FomtoolError
 from fomtool.seg.vocabulary import VISUAL_PROMPT
@@ -33,14 +33,18 @@ def exemplar_view(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(the mosaic RGB, boxes (views, 4) xyxy normalised to it, one per tile) of FO `fo_id`:
     up to `views` of its usable cutouts' capture photos, evenly spaced over the captures."""
-    cutouts = load_cutouts(ws, fo_id)
-    pick = np.unique(np.linspace(0, len(cutouts) - 1, min(views, len(cutouts))).round())
+    ws.load_card(fo_id)
+    items = usable_cutouts(ws, fo_id)  # the index only: four of them are read, not all
+    if not items:
+        raise FomtoolError(no_cutouts_message(ws, fo_id))
+    pick = np.unique(np.linspace(0, len(items) - 1, min(views, len(items))).round())
     cols = math.ceil(math.sqrt(len(pick)))
     rows = math.ceil(len(pick) / cols)
     canvas = np.full((rows * TILE_PX, cols * TILE_PX, 3), PAD_GREY, np.uint8)
     boxes = []
     for k, i in enumerate(pick.astype(int)):
-        rgba, item = cutouts[i]
+        item = items[i]
+        rgba = read_image(ws.cutouts_dir(fo_id) / item["file"], alpha=True, need_alpha=True)
         ys, xs = np.nonzero(rgba[..., 3] >= 128)
         if not len(xs):
             raise FomtoolError(f"{ws.cutouts_dir(fo_id) / item['file']}: an empty cutout")
