@@ -21,7 +21,7 @@ from fomtool.seg.pretrain.prompts import (
     prompt_tokens,
     sample_exemplar,
 )
-from fomtool.seg.pretrain.recipes import Recipe, render_size
+from fomtool.seg.pretrain.recipes import Recipe, render_size, uses_patterns
 from fomtool.seg.pretrain.scenes import SceneSet, render_cache
 from fomtool.seg.sam3 import Segmenter
 from fomtool.seg.vocabulary import COLOURS
@@ -189,8 +189,18 @@ def test_checkpoint(
                           groups=r.world_groups)  # fmt: skip
     data = SceneSet.load(shards)
     seg = Segmenter.load(checkpoint, device="cpu")
-    out: dict[str, Any] = {"checkpoint": str(checkpoint), "sha256": seg.sha256[:12],
-                           "worlds": list(worlds), **evaluate(seg, data, limit=limit)}  # fmt: skip
-    out["artwork_auc"] = artwork_auc(seg, data, limit=limit)
-    out.update(exemplar_auc(seg, data, r.eval_scenes_per_world, limit=limit))
-    return out
+    return {"checkpoint": str(checkpoint), "sha256": seg.sha256[:12], "worlds": list(worlds),
+            **held_out_measures(seg, data, r, limit)}  # fmt: skip
+
+
+def held_out_measures(
+    seg: Segmenter, data: SceneSet, r: Recipe, limit: int | None = None
+) -> dict[str, float]:
+    """The concept bar's measures, and the artwork and exemplar AUCs where the recipe trains
+    those prompts."""
+    metrics = evaluate(seg, data, limit=limit)
+    if uses_patterns(r):
+        metrics["artwork_auc"] = artwork_auc(seg, data, limit=limit)
+    if r.exemplar_frac:
+        metrics.update(exemplar_auc(seg, data, r.eval_scenes_per_world, limit=limit))
+    return metrics

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from fomtool.seg.losses import layer_outputs, sam3_loss
-from fomtool.seg.pretrain.evaluation import artwork_auc, evaluate, exemplar_auc
+from fomtool.seg.pretrain.evaluation import held_out_measures
 from fomtool.seg.pretrain.prompts import ARTWORK, Batch, instance_batch, make_batch, prompt_tokens
 from fomtool.seg.pretrain.recipes import (
     PHASE_KEYS,
@@ -305,11 +305,7 @@ def log_eval(
     seg: Segmenter, held_out: SceneSet, r: Recipe, state: dict, curve: Path, n: int
 ) -> dict[str, float]:
     """The held-out measures of the model as it is, on `n` scenes, into the curve and state."""
-    metrics = evaluate(seg, held_out, limit=n)
-    if uses_patterns(r):
-        metrics["artwork_auc"] = artwork_auc(seg, held_out, limit=n)
-    if r.exemplar_frac:
-        metrics.update(exemplar_auc(seg, held_out, r.eval_scenes_per_world, limit=n))
+    metrics = held_out_measures(seg, held_out, r, n)
     rec = {"step": state["step"], "minutes": round(state["elapsed"] / 60, 2), "eval": metrics}
     state["evals"].append(rec)
     with open(curve, "a") as f:
