@@ -3,7 +3,6 @@ ranks that agree on one rank's failure and print one line."""
 
 import os
 import re
-import socket
 import subprocess
 import sys
 import textwrap
@@ -21,8 +20,9 @@ OUR_FRAME = re.compile(r'File ".*fomtool/(?!.*site-packages)')
 
 STAGE = textwrap.dedent(
     """
-    import sys
-    from fomtool.distributed import all_gather, collective, rank_world
+    import faulthandler
+    faulthandler.dump_traceback_later(120, exit=True)  # a hang fails with its stacks, not silent
+    from fomtool.distributed import all_gather, collective, exit_rank, rank_world
 
     @collective
     def stage():
@@ -33,25 +33,23 @@ STAGE = textwrap.dedent(
     assert stage() == 3000
     import torch.distributed as dist
     assert not dist.is_initialized()  # destroyed on the way out
+    exit_rank(0)  # as the CLI ends a rank: the interpreter's teardown is not ours to race
     """
 )
 
 
-def _free_port() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return str(s.getsockname()[1])
-
-
 def _torchrun(*args: str) -> subprocess.CompletedProcess:
-    cmd = [str(TORCHRUN), "--nproc-per-node", "2", "--master-port", _free_port(), *args]
-    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=240)
+    # --standalone: torchrun binds its own free port (no window between choosing and binding)
+    cmd = [str(TORCHRUN), "--standalone", "--nproc-per-node", "2", *args]
+    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.slow
 def test_torchrun_shutdown_is_clean_under_load(tmp_path):
     """The gloo shutdown race ("terminate called without an active exception") showed under
-    load: repeat a gather-and-exit stage with a core kept busy, every run must end cleanly."""
+    load: repeat a gather-and-exit stage with a core kept busy, every run must end cleanly.
+    The stage ends its rank as the CLI does (`exit_rank`); one CI run of the earlier version,
+    which went through the interpreter's teardown instead, hung silently for 240 s."""
     script = tmp_path / "stage.py"
     script.write_text(STAGE)
     load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
