@@ -16,6 +16,7 @@
 #   dart300    ws-dart   300 kept, --noise $SIGMA     dp, oracle masks, cpu-2h
 #   wide300    ws-wide   ws-clean's demonstrations     dp, cpu-2h, down_dims=[64,128,256]
 #   noaug300   ws-noaug  ws-clean's demonstrations     dp, cpu-2h without augmentation
+#   grip300    ws-grip   ws-clean's demonstrations     dp, cpu-2h, --set gripper=binary
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
 #              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
@@ -69,6 +70,7 @@ row_spec() {
     dart300) echo "ws-dart 300 $SIGMA - dp cpu-2h - -" ;;
     wide300) echo "ws-wide 300 0 ws-clean dp cpu-2h - - down_dims=[64,128,256]" ;;
     noaug300) echo "ws-noaug 300 0 ws-clean dp cpu-2h - - fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    grip300) echo "ws-grip 300 0 ws-clean dp cpu-2h - - gripper=binary" ;;
     act300) echo "ws-act 300 0 ws-clean act cpu-2h - -" ;;
     actchunk) echo "ws-actchunk 300 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h - -" ;;

@@ -458,6 +458,19 @@ class Normalizer(torch.nn.Module):
         return (x + 1) / 2 * self._span() + self.lo
 
 
+GRIPPER_MODES = ("width", "binary")
+
+
+def binary_gripper(actions: Tensor, norm: Normalizer) -> Tensor:
+    """`actions` (robot units) with the gripper, the last column, at the open or the closed
+    end of its training range, whichever is nearer: `gripper=binary`'s labels and outputs
+    (the demonstrator ramps its command over a few ticks; a regressed width lands between)."""
+    lo, hi = norm.lo[-1].to(actions.device), norm.hi[-1].to(actions.device)
+    g = actions[..., -1:]
+    snapped = torch.where(g >= (lo + hi) / 2, hi, lo).to(actions.dtype)
+    return torch.cat([actions[..., :-1], snapped], -1)
+
+
 class Windows(torch.utils.data.Dataset):
     """One item per tick of every episode: its observation and the next `horizon` actions
     (past the episode's end the last action repeats; `action_is_pad` marks those)."""

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
+from fomtool.policies.dataset import GRIPPER_MODES
 from fomtool.policies.scene import STRIDE
 from fomtool.policies.vision import get_vision
 
@@ -39,6 +40,7 @@ class ACTConfig:
     n_action_steps: int = 0
     scene_size: int = 224
     scene_width: int = 64
+    gripper: str = "width"  # width: the commanded opening (m); binary: open or closed
     # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
@@ -67,6 +69,9 @@ class ACTConfig:
         if not 0 <= self.n_action_steps <= self.chunk_size:
             raise FomtoolError(f"n_action_steps must be 0 (temporal ensembling) to chunk_size "
                                f"{self.chunk_size}, got {self.n_action_steps}")  # fmt: skip
+        if self.gripper not in GRIPPER_MODES:
+            raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, "
+                               f"got {self.gripper!r}")  # fmt: skip
         if self.dim_model % self.n_heads:
             raise FomtoolError("dim_model must divide by n_heads")
         if "images" in vision.reads and self.scene_size % STRIDE:

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from fomtool.policies.act.configuration_act import ACTConfig
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer
+from fomtool.policies.dataset import Normalizer, binary_gripper
 from fomtool.policies.fsae import FSAEACT
 from fomtool.policies.scene import STRIDE, SceneTokens
 from fomtool.policies.vision import get_vision
@@ -152,7 +152,7 @@ class ACTPolicy(nn.Module):
         return augment(batch, self.config) if self.training else batch
 
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
-        actions = self.action_norm(batch["action"])
+        actions = self.action_norm(self.gripper_labels(batch["action"]))
         pad = batch["action_is_pad"]
         pred, mu, logvar = self(self.augmented(batch), actions, pad)
         keep = (~pad).float()[..., None]
@@ -165,7 +165,13 @@ class ACTPolicy(nn.Module):
     def predict_chunk(self, batch: dict[str, Tensor],
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
         """(B, chunk, A) in robot units, latent zero (deterministic: no generator needed)."""
-        return self.action_norm.inverse(self(batch)[0])
+        return self.gripper_labels(self.action_norm.inverse(self(batch)[0]))
+
+    def gripper_labels(self, actions: Tensor) -> Tensor:
+        """Actions (robot units) in the configuration's gripper representation."""
+        if self.config.gripper == "binary":
+            return binary_gripper(actions, self.action_norm)
+        return actions
 
     # -- running actions (a rollout) --------------------------------------------------------
 
@@ -193,7 +199,8 @@ class ACTPolicy(nn.Module):
         k = self.config.n_action_steps
         if k == 0:
             chunk = self.predict_chunk(batch)
-            return self.ensembler.update(chunk.cpu()), chunk
+            # binary: the ensemble of snapped chunks is their weighted vote, snapped again
+            return self.gripper_labels(self.ensembler.update(chunk.cpu())), chunk
         chunk = None
         if not self._queue:
             chunk = self.predict_chunk(batch)

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
+from fomtool.policies.dataset import GRIPPER_MODES
 from fomtool.policies.vision import get_vision
 
 
@@ -33,6 +34,7 @@ class DiffusionConfig:
     scene_size: int = 224
     scene_width: int = 64
     scene_keypoints: int = 32
+    gripper: str = "width"  # width: the commanded opening (m); binary: open or closed
     # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
@@ -72,6 +74,9 @@ class DiffusionConfig:
                                "U-Net levels")  # fmt: skip
         if not 1 <= self.n_action_steps <= self.horizon:
             raise FomtoolError("the execution horizon must be between 1 and the horizon")
+        if self.gripper not in GRIPPER_MODES:
+            raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, "
+                               f"got {self.gripper!r}")  # fmt: skip
         if self.num_inference_steps > self.num_train_timesteps:
             raise FomtoolError("more denoising steps than training timesteps")
         return self
