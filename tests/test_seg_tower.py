@@ -29,6 +29,27 @@ def test_backbone_loads_offline_from_its_package_and_is_frozen():
     assert [m.shape[-2:] for m in maps] == [(16, 24), (8, 12), (4, 6), (2, 3)]
 
 
+def test_folded_trunk_computes_the_layer_by_layer_maps_and_refolds_on_load():
+    folded = EfficientNetLite0.pretrained()
+    assert folded.folded and folded._blocks[3].folded
+    plain = EfficientNetLite0()
+    plain.load_state_dict(folded.state_dict())  # the same saved state: no folded buffers in it
+    plain.eval()
+    x = torch.rand(2, 3, 96, 64) * 2 - 1
+    with torch.no_grad():
+        for p, f in zip(plain(x), folded(x), strict=True):
+            assert f.is_contiguous() and f.shape == p.shape
+            assert (p - f).abs().max() < 1e-4 * p.abs().mean()
+        # other statistics loaded (through a parent module, as a resumed state is): folded anew
+        state = {f"0.{k}": v * 1.5 if k.endswith("running_var") else v
+                 for k, v in folded.state_dict().items()}  # fmt: skip
+        torch.nn.Sequential(folded).load_state_dict(state)
+        torch.nn.Sequential(plain).load_state_dict(state)
+        p, f = plain(x)[-1], folded(x)[-1]
+        assert (p - f).abs().max() < 1e-4 * p.abs().mean()
+        assert (p - EfficientNetLite0.pretrained()(x)[-1]).abs().max() > 1e-2 * p.abs().mean()
+
+
 def test_pretrained_features_differ_from_random_ones():
     # ImageNet weights give a structured response: an image and its colour-inverted copy map to
     # clearly different stride-8 features, while the first block's maps are not all zero
