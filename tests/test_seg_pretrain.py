@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -136,6 +137,57 @@ def test_warm_start_into_the_pattern_vocabulary_keeps_every_known_word(tmp_path)
     assert torch.equal(new[: len(old)], old)
     assert torch.allclose(new[len(old) :], old.mean(0).expand(6, -1))
     assert dst.tokenizer.tok.token_to_id("dotted") == len(old)
+
+
+def test_distinct_new_words_are_drawn_apart_at_the_known_spread(tmp_path):
+    src, path = _exported(tmp_path, seed=1)
+    key = "text_encoder.text_model.embeddings.token_embedding.weight"
+    old = src.model.state_dict()[key]
+    rows = []
+    for _ in range(2):
+        dst = build_segmenter(Recipe(seed=2, pattern_frac=0.4))
+        warm_start(dst, path, "distinct")
+        rows.append(dst.model.state_dict()[key])
+    new = rows[0]
+    assert torch.equal(new, rows[1])  # seeded
+    assert torch.equal(new[: len(old)], old)
+    added = new[len(old):]
+    gaps = torch.pdist(added)
+    known = torch.pdist(old)
+    assert gaps.min() > 0.3 * known.median() and gaps.median() > 0.5 * known.median()
+    assert (added.mean(0) - old.mean(0)).abs().max() < old.std(0).max()
+
+
+def test_a_run_begun_under_mean_redraws_its_artwork_words_once_on_resume(tmp_path):
+    from fomtool.seg.pretrain.training import settle_new_words
+
+    _, path = _exported(tmp_path, seed=1)
+    r = Recipe(seed=2, pattern_frac=0.4, exemplar_frac=0.3, init_from=str(path))
+    seg = build_segmenter(r)
+    warm_start(seg, path, "mean")
+    emb = seg.model.get_submodule("text_encoder.text_model.embeddings.token_embedding").weight
+    opt = torch.optim.AdamW([emb], lr=1e-3)
+    emb.grad = torch.ones_like(emb)
+    opt.step()  # moments everywhere
+    state = {"step": 5500}
+    fresh: dict = {"step": 0}
+    assert settle_new_words(seg, r, fresh, opt, resumed=False) == []
+    assert fresh["new_words_drawn"] is None  # began under "mean": nothing drawn
+    vocab = seg.tokenizer.tok.get_vocab()
+    before = emb.detach().clone()
+    drawn = settle_new_words(seg, dataclasses.replace(r, new_words="distinct"), state, opt, True)
+    assert set(drawn) == set(ARTWORK) - {"striped"}  # "striped" was known; "visual" is kept
+    assert state["new_words_drawn"] == 5500
+    rows = [vocab[w] for w in drawn]
+    others = [i for i in range(len(before)) if i not in rows]
+    assert torch.equal(emb[others], before[others])
+    assert torch.pdist(emb[rows].detach()).min() > 10 * torch.pdist(before[rows]).max()
+    moments = opt.state[emb]
+    assert moments["exp_avg"][rows].abs().max() == 0 and moments["exp_avg"][others].abs().min() > 0
+    again = emb.detach().clone()
+    assert settle_new_words(seg, dataclasses.replace(r, new_words="distinct"), state, opt,
+                            True) == []  # fmt: skip
+    assert torch.equal(emb, again)  # once
 
 
 def test_artwork_auc_pairs_each_worn_artwork_with_one_nobody_wears():

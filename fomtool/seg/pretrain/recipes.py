@@ -96,6 +96,13 @@ class Recipe:
     # warm start: initial weights from an exported checkpoint (a fresh optimiser and schedule);
     # its own history (steps, minutes) is recorded and counted in the card
     init_from: str | None = "results/pretrain/gen1"  # the first generation, as it shipped
+    # the embeddings of words the warm start's vocabulary lacks (the artwork adjectives,
+    # "visual"): "mean" starts them all at the known words' mean, one vector; "distinct" draws
+    # each around it with the known rows' spread. With "mean" the third generation's artwork
+    # words were still 0.05-0.2 apart after 5,500 steps, colours 0.3-0.7, and its artwork AUC
+    # stayed at chance (journal/2026-12-23_segmenter-third-generation.md). A run resumed under
+    # "distinct" redraws them once (`state["new_words_drawn"]`, a phase of its card).
+    new_words: str = "mean"
     # bookkeeping
     ckpt_every_min: float = 5.0
     eval_every_min: float = 10.0
@@ -135,7 +142,7 @@ THIRD_GENERATION: dict[str, Any] = {
     "image_size": 448, "vit_size": 168, "tower": "vit+efficientnet-lite0",
     "train_worlds": (1000, 1400), "world_groups": 4, "eval_scenes_per_world": 4,
     "exemplar_frac": 0.3, "exemplar_negative": 0.5, "minutes": 480.0,
-    "eval_every_min": 20.0, "init_from": "results/pretrain/gen1",
+    "eval_every_min": 20.0, "init_from": "results/pretrain/gen1", "new_words": "distinct",
 }  # fmt: skip
 
 
@@ -164,7 +171,7 @@ def lr_at(step: int, progress: float, r: Recipe) -> float:
 PHASE_KEYS = (
     "absent_frac", "colour_near_miss", "category_only_frac", "pattern_frac", "pattern_near_miss",
     "instance_weight", "instance_scenes", "instance_temperature", "instance_levels",
-    "artwork_weight", "weights", "lr",
+    "artwork_weight", "weights", "lr", "new_words",
 )  # fmt: skip
 
 

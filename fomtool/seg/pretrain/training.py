@@ -32,7 +32,7 @@ from fomtool.seg.pretrain.scenes import (
     render_caches,
 )
 from fomtool.seg.sam3 import ConceptTokenizer, Segmenter, resolve_device
-from fomtool.seg.vocabulary import concept_words
+from fomtool.seg.vocabulary import VISUAL_PROMPT, concept_words
 from fomtool.workspace import atomic_write_json
 
 
@@ -63,10 +63,63 @@ def build_segmenter(r: Recipe) -> Segmenter:
     return Segmenter(model, tok, r.image_size, sha256="untrained")
 
 
-def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
+NEW_WORD_SEED = 7
+
+
+def grown_rows(known: torch.Tensor, rows: int, new_words: str = "distinct") -> torch.Tensor:
+    """`known` (n, d) embedding rows grown to `rows`: each added row the known rows' mean
+    ("mean"), or drawn around it with their per-dimension spread ("distinct", seeded)."""
+    mean = known.mean(0, keepdim=True)
+    added = mean.repeat(rows - len(known), *([1] * (known.ndim - 1)))
+    if new_words == "distinct":
+        g = torch.Generator().manual_seed(NEW_WORD_SEED)
+        spread = known.float().std(0, keepdim=True)
+        added = added + spread * torch.randn(added.shape, generator=g).to(added)
+    elif new_words != "mean":
+        raise SystemExit(f"new_words {new_words!r}: use mean or distinct")
+    return torch.cat([known, added.to(known.dtype)])
+
+
+def redraw_new_words(seg: Segmenter, source: Path, opt: torch.optim.Optimizer,
+                     keep: tuple[str, ...] = (VISUAL_PROMPT,)) -> list[str]:  # fmt: skip
+    """The rows of the words `source`'s vocabulary lacks, drawn anew as `grown_rows`
+    "distinct" draws them (a run begun under "mean"), their AdamW moments zeroed; the words
+    in `keep` stay as trained ("visual" already carries the exemplar prompts). Returns the
+    words drawn."""
+    theirs = json.loads((source / "tokenizer.json").read_text())["model"]["vocab"]
+    ours = seg.tokenizer.tok.get_vocab()
+    n = len(theirs)
+    rows = [i for w, i in sorted(ours.items(), key=lambda x: x[1]) if i >= n and w not in keep]
+    emb = seg.model.get_submodule("text_encoder.text_model.embeddings.token_embedding").weight
+    with torch.no_grad():
+        emb[rows] = grown_rows(emb[:n].detach(), emb.shape[0], "distinct")[rows]
+    for moment in opt.state.get(emb, {}).values():
+        if torch.is_tensor(moment) and moment.shape == emb.shape:
+            moment[rows] = 0
+    words = {i: w for w, i in ours.items()}
+    return [words[i] for i in rows]
+
+
+def settle_new_words(seg: Segmenter, r: Recipe, state: dict, opt: torch.optim.Optimizer,
+                     resumed: bool) -> list[str]:  # fmt: skip
+    """Record how the warm start drew the new words (a fresh run), or redraw them once when a
+    run begun under "mean" resumes under "distinct". Returns the words redrawn now."""
+    if not r.init_from:
+        return []
+    if not resumed:
+        state["new_words_drawn"] = 0 if r.new_words == "distinct" else None
+        return []
+    if r.new_words != "distinct" or state.get("new_words_drawn") is not None:
+        return []
+    words = redraw_new_words(seg, Path(r.init_from), opt)
+    state["new_words_drawn"] = state["step"]
+    return words
+
+
+def warm_start(seg: Segmenter, source: Path, new_words: str = "mean") -> dict[str, Any]:
     """Load an exported checkpoint's weights into the recipe's model (same config; the same
-    vocabulary, or one that only adds words after the checkpoint's: their embeddings start at
-    the mean of the known ones). Else a clear error; returns the source's recorded history."""
+    vocabulary, or one that only adds words after the checkpoint's: their embeddings start as
+    `grown_rows` draws them). Else a clear error; returns the source's recorded history."""
     from safetensors.torch import load_file
 
     ours = seg.tokenizer.tok.get_vocab()
@@ -87,9 +140,7 @@ def warm_start(seg: Segmenter, source: Path) -> dict[str, Any]:
                         and k not in weights})  # fmt: skip
     for k, v in weights.items():
         if k in own and v.shape != own[k].shape and v.shape[0] == len(theirs) < own[k].shape[0]:
-            grown = v.mean(0, keepdim=True).repeat(own[k].shape[0], *([1] * (v.ndim - 1)))
-            grown[: len(theirs)] = v
-            weights[k] = grown
+            weights[k] = grown_rows(v, own[k].shape[0], new_words)
     # a CNN tower's backbone ships in its package, not in the checkpoint
     weights.update({k: v for k, v in own.items() if k.startswith("vision_encoder.backbone.")})
     seg.model.load_state_dict(weights, strict=True)
@@ -207,7 +258,7 @@ def train(
         # a last.pt holds no packaged backbone (tower_state): it comes from its package
         seg.model.load_state_dict({**seg.model.state_dict(), **ck["model"]})
     elif r.init_from:
-        warm_start(seg, Path(r.init_from))
+        warm_start(seg, Path(r.init_from), r.new_words)
     maps = map_cache(seg, train_shards) if seg.tower is not None else None
     data, held_out = SceneSet.load(train_shards, maps), SceneSet.load(eval_shards)
     if uses_patterns(r):
@@ -239,6 +290,9 @@ def train(
         opt.load_state_dict(ck["opt"])
         state = ck["state"]
         print(f"resumed at step {state['step']}, {state['elapsed'] / 60:.1f} min", flush=True)
+    words = settle_new_words(seg, r, state, opt, resumed=ck is not None)
+    if words:
+        print(f"new words drawn distinct at step {state['step']}: {' '.join(words)}", flush=True)
     record_phase(state, r, run)
     if "prior" not in state:  # kept in last.pt: the export may overwrite the source
         state["prior"] = source_history(r)
