@@ -656,7 +656,9 @@ def test_export_writes_the_weights_and_a_model_card_from_the_template(tmp_path, 
     metrics = {"scenes": 4, "present_prompts": 6, "absent_prompts": 4, "best_query_recall": 0.9,
                "recall": 0.5, "precision": 0.7, "presence_auc": 0.95, "miou": 0.4}  # fmt: skip
     run = tmp_path / "run"
-    save_best(seg, run / "best", r, {"step": 40, "elapsed": 90.0}, metrics)
+    phases = [{"step": 0, "minutes": 0.0, "absent_frac": 0.4},
+              {"step": 30, "minutes": 1.1, "absent_frac": 0.4, "new_words": "distinct"}]
+    save_best(seg, run / "best", r, {"step": 40, "elapsed": 90.0, "phases": phases}, metrics)
     (run / "curve.jsonl").write_text(
         json.dumps({"step": 20, "minutes": 0.7, "total": 40.0, "presence": 5.0}) + "\n"
         + json.dumps({"step": 40, "minutes": 1.5, "eval": metrics}) + "\n"
@@ -671,6 +673,7 @@ def test_export_writes_the_weights_and_a_model_card_from_the_template(tmp_path, 
     assert ("FineTower" in card) == (generation == 3)
     assert ("Visual exemplars" in card) == (generation == 3)
     assert json.loads((dest / "fomtool.json").read_text())["history"]["steps"] == 40
+    assert "  - steps 30-40 (from minute 1.1)" in card and "embeddings: distinct" in card
 
 
 def test_sharded_maps_read_each_scene_from_its_shard():

@@ -247,6 +247,7 @@ def _history_lines(info: dict) -> list[str]:
                 f"{ph.get('absent_frac')}, of them colour near misses "
                 f"{ph.get('colour_near_miss') or 0}; query scores "
                 f"{'focal' if w.get('class_focal') else 'weighted BCE'}"
+                + (f"; new words' embeddings: {ph['new_words']}" if "new_words" in ph else "")
             )
     prior = info.get("prior")
     if not prior:
