@@ -11,6 +11,9 @@
 #   WS=syn30-ws   EPOCHS=30   PRESENT=256   ABSENT=64   VAL_PRESENT=32   VAL_ABSENT=16   LR= (empty: 1e-4; never applied to m2c)
 #   CAPTURES=60   METHODS="fom text-token ptsam m2c"   LIMIT_S= LIMIT_C= (empty: every image)
 #   CHECKPOINT= (empty: the workspace default, the builtin; or a local SAM3 checkpoint dir)
+#   EXEMPLAR=0 (1: also the exemplar prompt's row, SAM3's own visual prompt from each FO's
+#   cutouts, nothing learned; needs a segmenter with the visual-prompt word: the third
+#   generation, or a real SAM3)
 #   CUTOUT=auto (classic: the fast colour-key method, exact enough on simulated photos)
 #   PHASE=all (or "prep": world, captures, cutouts and test sets, none of which depends on
 #   the segmenter; "learn": registration and evaluation on a workspace "prep" made)
@@ -33,6 +36,7 @@ CAPTURES=${CAPTURES:-60}
 METHODS=${METHODS:-"fom text-token ptsam m2c"}
 LR=${LR:-}
 CHECKPOINT=${CHECKPOINT:-}
+EXEMPLAR=${EXEMPLAR:-0}
 LIMIT_S=${LIMIT_S:-}
 LIMIT_C=${LIMIT_C:-}
 FOMTOOL=${FOMTOOL:-.venv/bin/fomtool}
@@ -101,6 +105,7 @@ done
 
 eval_methods=(--method text)
 for m in $METHODS; do eval_methods+=(--method "$m"); done
+[ "$EXEMPLAR" = 1 ] && eval_methods+=(--method exemplar)
 limit_s=(); limit_c=()
 [ -n "$LIMIT_S" ] && limit_s=(--limit "$LIMIT_S")
 [ -n "$LIMIT_C" ] && limit_c=(--limit "$LIMIT_C")
