@@ -476,6 +476,8 @@ CASES = [
     # 32.5 the smaller ones
     tr("train-batch-size-0", ["--set", "batch_size=0"], "setting batch_size must be > 0, got 0"),
     tr("train-lr-negative-by-set", ["--set", "lr=-1"], "setting lr must be > 0"),
+    tr("train-gripper-unknown", ["--set", "gripper=wide"],
+       "gripper must be one of width, binary, got 'wide'"),
     tr("train-device-absent-gpu", ["--device", "cuda:99"], "--device cuda:99"),
     tr("train-device-unknown", ["--device", "tpu"], "use auto, cpu, cuda or cuda:N"),
     *([tr("train-device-cuda-without-cuda", ["--device", "cuda"], "CUDA is not available")]
