@@ -66,7 +66,7 @@ def build_segmenter(r: Recipe) -> Segmenter:
 NEW_WORD_SEED = 7
 
 
-def grown_rows(known: torch.Tensor, rows: int, new_words: str = "distinct") -> torch.Tensor:
+def grown_rows(known: torch.Tensor, rows: int, new_words: str) -> torch.Tensor:
     """`known` (n, d) embedding rows grown to `rows`: each added row the known rows' mean
     ("mean"), or drawn around it with their per-dimension spread ("distinct", seeded)."""
     mean = known.mean(0, keepdim=True)
