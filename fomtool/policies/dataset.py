@@ -471,6 +471,12 @@ def binary_gripper(actions: Tensor, norm: Normalizer) -> Tensor:
     return torch.cat([actions[..., :-1], snapped], -1)
 
 
+def gripper_as(mode: str, actions: Tensor, norm: Normalizer) -> Tensor:
+    """`actions` (robot units) in the gripper representation `mode` (GRIPPER_MODES): as
+    recorded ("width") or snapped open or closed ("binary")."""
+    return binary_gripper(actions, norm) if mode == "binary" else actions
+
+
 class Windows(torch.utils.data.Dataset):
     """One item per tick of every episode: its observation and the next `horizon` actions
     (past the episode's end the last action repeats; `action_is_pad` marks those)."""

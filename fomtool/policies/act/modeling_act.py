@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from fomtool.policies.act.configuration_act import ACTConfig
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer, binary_gripper
+from fomtool.policies.dataset import Normalizer, gripper_as
 from fomtool.policies.fsae import FSAEACT
 from fomtool.policies.scene import STRIDE, SceneTokens
 from fomtool.policies.vision import get_vision
@@ -152,7 +152,8 @@ class ACTPolicy(nn.Module):
         return augment(batch, self.config) if self.training else batch
 
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
-        actions = self.action_norm(self.gripper_labels(batch["action"]))
+        labels = gripper_as(self.config.gripper, batch["action"], self.action_norm)
+        actions = self.action_norm(labels)
         pad = batch["action_is_pad"]
         pred, mu, logvar = self(self.augmented(batch), actions, pad)
         keep = (~pad).float()[..., None]
@@ -165,13 +166,8 @@ class ACTPolicy(nn.Module):
     def predict_chunk(self, batch: dict[str, Tensor],
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
         """(B, chunk, A) in robot units, latent zero (deterministic: no generator needed)."""
-        return self.gripper_labels(self.action_norm.inverse(self(batch)[0]))
-
-    def gripper_labels(self, actions: Tensor) -> Tensor:
-        """Actions (robot units) in the configuration's gripper representation."""
-        if self.config.gripper == "binary":
-            return binary_gripper(actions, self.action_norm)
-        return actions
+        return gripper_as(self.config.gripper, self.action_norm.inverse(self(batch)[0]),
+                          self.action_norm)
 
     # -- running actions (a rollout) --------------------------------------------------------
 
@@ -200,7 +196,8 @@ class ACTPolicy(nn.Module):
         if k == 0:
             chunk = self.predict_chunk(batch)
             # binary: the ensemble of snapped chunks is their weighted vote, snapped again
-            return self.gripper_labels(self.ensembler.update(chunk.cpu())), chunk
+            action = self.ensembler.update(chunk.cpu())
+            return gripper_as(self.config.gripper, action, self.action_norm), chunk
         chunk = None
         if not self._queue:
             chunk = self.predict_chunk(batch)

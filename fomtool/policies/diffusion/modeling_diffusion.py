@@ -15,7 +15,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer, binary_gripper
+from fomtool.policies.dataset import Normalizer, gripper_as
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.policies.fsae import FSAEDiffusion
 from fomtool.policies.scene import SceneKeypoints
@@ -140,7 +140,8 @@ class DiffusionPolicy(nn.Module):
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
         """Epsilon-prediction MSE at a random DDPM timestep (augmented inputs in training)."""
         cond = self.global_condition(self.augmented(batch))
-        actions = self.action_norm(self.gripper_labels(batch["action"]))
+        labels = gripper_as(self.config.gripper, batch["action"], self.action_norm)
+        actions = self.action_norm(labels)
         noise = torch.randn_like(actions)
         t = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
                           device=actions.device)  # fmt: skip
@@ -166,13 +167,7 @@ class DiffusionPolicy(nn.Module):
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
         """(B, n_action_steps, action_dim) actions in robot units: what a rollout executes."""
         x = self.sample(batch, steps, generator)[:, : self.config.n_action_steps]
-        return self.gripper_labels(self.action_norm.inverse(x))
-
-    def gripper_labels(self, actions: Tensor) -> Tensor:
-        """Actions (robot units) in the configuration's gripper representation."""
-        if self.config.gripper == "binary":
-            return binary_gripper(actions, self.action_norm)
-        return actions
+        return gripper_as(self.config.gripper, self.action_norm.inverse(x), self.action_norm)
 
     # -- running actions (a rollout) --------------------------------------------------------
 
