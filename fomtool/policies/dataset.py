@@ -458,9 +458,6 @@ class Normalizer(torch.nn.Module):
         return (x + 1) / 2 * self._span() + self.lo
 
 
-GRIPPER_MODES = ("width", "binary")
-
-
 def binary_gripper(actions: Tensor, norm: Normalizer) -> Tensor:
     """`actions` (robot units) with the gripper, the last column, at the open or the closed
     end of its training range, whichever is nearer: `gripper=binary`'s labels and outputs
@@ -472,7 +469,7 @@ def binary_gripper(actions: Tensor, norm: Normalizer) -> Tensor:
 
 
 def gripper_as(mode: str, actions: Tensor, norm: Normalizer) -> Tensor:
-    """`actions` (robot units) in the gripper representation `mode` (GRIPPER_MODES): as
+    """`actions` (robot units) in the gripper representation `mode` (factory.GRIPPER_MODES): as
     recorded ("width") or snapped open or closed ("binary")."""
     return binary_gripper(actions, norm) if mode == "binary" else actions
 

@@ -123,7 +123,9 @@ class EfficientNetLite0(nn.Module):
     def forward(self, x: Tensor) -> tuple[Tensor, ...]:
         if self.folded:  # channels-last: the depthwise convolutions' fast layout on a CPU
             x = x.contiguous(memory_format=torch.channels_last)
-            x = F.relu6(F.conv2d(x, self.stem_w, self.stem_b, 2, 1), inplace=True)
+            stem = self._conv_stem
+            x = F.relu6(F.conv2d(x, self.stem_w, self.stem_b, stem.stride, stem.padding),
+                        inplace=True)  # fmt: skip
         else:
             x = F.relu6(self._bn0(self._conv_stem(x)))
         taps = []

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.dataset import GRIPPER_MODES
+from fomtool.policies.factory import GRIPPER_MODES
 from fomtool.policies.vision import get_vision
 
 
