@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -29,6 +30,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     runs = []
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so the busy loop is killed too
     with tempfile.TemporaryDirectory() as tmp:
         stage = Path(tmp) / "stage.py"
         stage.write_text(STAGE)
