@@ -38,13 +38,16 @@ STAGE = textwrap.dedent(
 )
 
 
-def _torchrun(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
-    # --standalone: torchrun binds its own free port (no window between choosing and binding)
-    cmd = [str(TORCHRUN), "--standalone", "--nproc-per-node", "2", *args]
+# --standalone: torchrun binds its own free port (no window between choosing and binding)
+TWO_RANKS = [str(TORCHRUN), "--standalone", "--nproc-per-node", "2"]
+
+
+def _torchrun(*args: str) -> subprocess.CompletedProcess:
     try:
-        return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=timeout)
+        return subprocess.run([*TWO_RANKS, *args], env=ENV, capture_output=True, text=True,
+                              timeout=300)  # fmt: skip
     except subprocess.TimeoutExpired as e:  # the whole stack dump, not a truncated repr
-        pytest.fail(f"torchrun hung {timeout} s; stderr:\n{e.stderr or ''}")
+        pytest.fail(f"torchrun hung 300 s; stderr:\n{e.stderr or ''}")
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
-from test_distributed import ENV, STAGE, TORCHRUN  # noqa: E402
+from test_distributed import ENV, STAGE, TWO_RANKS  # noqa: E402
 
 
 def main() -> None:
@@ -34,11 +34,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         stage = Path(tmp) / "stage.py"
         stage.write_text(STAGE)
+        cmd = [*TWO_RANKS, str(stage)]
         load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
             for i in range(args.runs):
                 t0 = time.perf_counter()
-                cmd = [str(TORCHRUN), "--standalone", "--nproc-per-node", "2", str(stage)]
                 try:
                     r = subprocess.run(cmd, env=ENV, capture_output=True, text=True,
                                        timeout=args.hang_s)  # fmt: skip
