@@ -709,6 +709,49 @@ def test_a_packed_run_resumes_elsewhere_without_the_packaged_backbone(tmp_path):
     assert steps == [0, 5]  # nothing past the packed step
 
 
+def test_a_packed_spent_budget_gives_its_end_as_best_without_rendering(tmp_path):
+    """A fresh folder seeded with a packed state whose budget is spent writes the end of the
+    schedule as best/ (the weights of last.pt, the metrics of its final evaluation), and a
+    state short of its budget or not evaluated at its last step writes nothing."""
+    from safetensors.torch import load_file
+
+    from fomtool.seg.pretrain.training import end_of_budget, pack_run, save_last
+
+    r = Recipe(**{**THIRD_GENERATION, "image_size": 56, "vit_size": 28, "init_from": None,
+                  "minutes": 1.0})  # fmt: skip
+    seg = build_segmenter(r)
+    with torch.no_grad():
+        seg.model.text_projection.weight.add_(0.5)  # weights no fresh build has
+    opt = torch.optim.AdamW(seg.model.parameters(), lr=1e-3)
+    final = {"scenes": 400, "recall": 0.6}
+    run = tmp_path / "run"
+    run.mkdir()
+    state = {"step": 9, "elapsed": 60.0, "evals": [{"step": 9, "eval": final}]}
+    save_last(seg, opt, state, run / "last.pt")
+    (run / "recipe.json").write_text("{}")
+    (run / "curve.jsonl").write_text(json.dumps({"step": 9}) + "\n")
+    pack_run(run, tmp_path / "packed")
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    for name in ("last.pt", "curve.jsonl"):
+        (fresh / name).write_bytes((tmp_path / "packed" / name).read_bytes())
+    assert end_of_budget(r, fresh)["step"] == 9
+    best = load_file(str(fresh / "best" / "model.safetensors"))
+    w = "text_projection.weight"
+    assert torch.equal(best[w], seg.model.state_dict()[w])
+    info = json.loads((fresh / "best" / "training.json").read_text())
+    assert info["metrics"] == final and info["step"] == 9
+    assert not (fresh / "cache").exists()  # nothing rendered
+    short = tmp_path / "short"
+    short.mkdir()
+    save_last(seg, opt, {**state, "elapsed": 59.0}, short / "last.pt")
+    assert end_of_budget(r, short) is None and not (short / "best").exists()
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    save_last(seg, opt, {**state, "step": 10}, stale / "last.pt")
+    assert end_of_budget(r, stale)["step"] == 10 and not (stale / "best").exists()
+
+
 def test_a_checkpoint_is_tested_on_worlds_of_its_own_rendered_once(tmp_path):
     """`--test`: every held-out measure on worlds named by the call, rendered as the recipe
     renders its held-out scenes, into a shard named by those worlds (so other worlds never

@@ -19,7 +19,7 @@ from fomtool.seg.pretrain.recipes import (
     Recipe,
 )
 from fomtool.seg.pretrain.scenes import render_caches
-from fomtool.seg.pretrain.training import pack_run, train
+from fomtool.seg.pretrain.training import end_of_budget, pack_run, train
 
 
 def recipe_from_args(a: argparse.Namespace) -> Recipe:
@@ -100,7 +100,10 @@ def main(argv: list[str] | None = None) -> None:
     if a.cache_only:
         render_caches(r, a.run / "cache")
         return
-    state = train(r, a.run, resume=not a.fresh, stop_after=a.stop_after)
+    # a spent budget needs no scenes rendered: its end is exported as it is
+    state = None if a.fresh else end_of_budget(r, a.run)
+    if state is None:
+        state = train(r, a.run, resume=not a.fresh, stop_after=a.stop_after)
     if state["elapsed"] < r.minutes * 60:
         print(f"paused at {state['elapsed'] / 60:.1f} min, step {state['step']}")
         return

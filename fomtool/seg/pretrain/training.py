@@ -355,6 +355,26 @@ def train(
     return state
 
 
+def end_of_budget(r: Recipe, run: Path) -> dict[str, Any] | None:
+    """The state of a run whose budget its last.pt has spent (None: not spent, or no
+    last.pt). A packed state seeded into a fresh folder has no best/: the end of the schedule,
+    which is what ships, is written there with the metrics of its last evaluation, the one on
+    every held-out scene at that step, so a fresh checkout gets the weights the run made."""
+    last = run / "last.pt"
+    if not last.exists():
+        return None
+    ck = load_last(last)
+    state = ck["state"]
+    if state["elapsed"] < r.minutes * 60:
+        return None
+    final = state["evals"][-1] if state.get("evals") else None
+    if not (run / "best").exists() and final and final["step"] == state["step"]:
+        seg = build_segmenter(r)
+        seg.model.load_state_dict({**seg.model.state_dict(), **ck["model"]})
+        save_best(seg, run / "best", r, state, final["eval"])
+    return state
+
+
 def log_eval(
     seg: Segmenter, held_out: SceneSet, r: Recipe, state: dict, curve: Path, n: int
 ) -> dict[str, float]:
