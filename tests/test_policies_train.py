@@ -221,6 +221,49 @@ def test_policy_api_steps_dp_and_act(ws, seg):
         Policy.load(w, f"policies/{TASK}/dp/api_dp", segmenter=tiny_segmenter(3))
 
 
+@pytest.mark.parametrize("policy", ["dp", "act"])
+def test_state_with_joints_trains_on_the_recorded_joints_and_needs_them_to_act(ws, seg, policy):
+    """`--set state=pose+joints`: the state is the 20 pose numbers then the follower's joints
+    at t and t - 1 as recorded (32); the cache keeps its 20; acting without joints is one
+    error, with them an action; a run of the default state ignores them."""
+    from fomtool.data.episodes import episode_paths, read_episode
+    from fomtool.errors import FomtoolError
+    from fomtool.policies.dataset import state_vectors
+    from fomtool.policies.inference import Policy
+    from fomtool.policies.train import _cache, get_policy
+
+    w = Workspace.open(ws)
+    out = lib_train(ws, seg, policy, f"joints_{policy}",
+                    overrides={"steps": 2, "batch_size": 4, "state": "pose+joints"})  # fmt: skip
+    ck = load_checkpoint(Path(out["run_dir"]) / "last.pt")
+    assert ck["config"]["state"] == "pose+joints" and ck["config"]["state_dim"] == 32
+    assert ck["model"]["state_norm.lo"].shape == (32,)
+    paths = episode_paths(w.demos_dir(TASK))
+    ep = read_episode(paths[0])
+    spec = get_policy(policy)
+    config = spec.make_config("cpu", {**TINY_OVERRIDES[policy], "state": "pose+joints"})
+    opts = TrainOptions(policy, TASK)
+    data = _cache(w, spec, opts, config, (paths, {}, {}), seg)
+    state = data.episodes[0]["state"].numpy()
+    assert state.shape == (len(ep), 32)
+    assert np.allclose(state[:, :20], state_vectors(ep))
+    assert np.allclose(state[:, 20:26], ep.joints) and np.allclose(state[1:, 26:], ep.joints[:-1])
+    assert data.builder.stats["hits"] == len(paths)  # the cache itself unchanged
+
+    p = Policy.load(w, f"policies/{TASK}/{policy}/joints_{policy}", segmenter=seg)
+    p.fo_ids = (ep.meta["active"], ep.meta["passive"])
+    s = ep[0]
+    views = {"static": s.images["static"], "wrist": s.images["wrist"]}
+    truth = {v: ep.masks(v, 0) for v in views}
+    with pytest.raises(FomtoolError, match="reads the arm's joints"):
+        p.step(views, s.end_pose, s.gripper_m, truth)
+    p.reset()
+    a = p.step(views, s.end_pose, s.gripper_m, truth, s.joints_rad)
+    assert a.shape == (7,) and np.isfinite(a).all()
+    obs = p.observation(views, s.end_pose, s.gripper_m, truth, s.joints_rad)
+    assert np.allclose(obs["state"][0, 20:26].numpy(), s.joints_rad)
+
+
 def test_bad_inputs_give_one_line(ws, cli, tmp_path):
     base = ["train", "--task", TASK, "--steps", "1", *TINY["dp"]]
     assert "unknown task" in one_line_error(

@@ -51,7 +51,8 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
     err, hold, plans = [], [], 0
     for i, s in enumerate(ep):
         truth = {v: ep.masks(v, i) for v in VIEWS} if oracle else None
-        a = policy.step({v: ep.image(v, i) for v in VIEWS}, s.end_pose, s.gripper_m, truth)
+        a = policy.step({v: ep.image(v, i) for v in VIEWS}, s.end_pose, s.gripper_m, truth,
+                        s.joints_rad)
         plans += policy.replanned
         want = np.r_[s.action_joints_rad, s.action_gripper_m]
         err.append(np.abs(a - want))

@@ -15,7 +15,9 @@ Cache kinds:
 
 Robot state (20 numbers): the flange pose as position (3, m) and rotation as the first two
 columns of its rotation matrix (6), and the gripper opening (1, m), at the current tick and at
-the previous one (the first tick repeats itself). Action (7): the leader's six joint targets
+the previous one (the first tick repeats itself); with the setting `state=pose+joints`, also
+the follower's six joint angles (rad) at both ticks (32 numbers), appended after the cache is
+read. Action (7): the leader's six joint targets
 (rad) and gripper (m) of `/robot/action`.
 """
 
@@ -133,6 +135,28 @@ def state_vectors(ep: Episode) -> np.ndarray:
     now = pose_gripper(ep.end_pose, ep.gripper)
     prev = np.concatenate([now[:1], now[:-1]], 0)
     return np.concatenate([now, prev], 1).astype(np.float32)
+
+
+def joint_vectors(joints: np.ndarray) -> np.ndarray:
+    """(T, 12): the follower's joints at t and t - 1, what state `pose+joints` appends to
+    `state_vectors`."""
+    if not np.isfinite(joints).all():
+        raise FomtoolError("the robot state lacks the joint angles")
+    prev = np.concatenate([joints[:1], joints[:-1]], 0)
+    return np.concatenate([joints, prev], 1).astype(np.float32)
+
+
+def with_joints(episodes: list[dict[str, Tensor]], joints: list[np.ndarray]
+                ) -> list[dict[str, Tensor]]:  # fmt: skip
+    """Cached episodes with each one's joints appended to its state (a new dict each: the
+    cache's own tensors are never changed)."""
+    out = []
+    for ep, q in zip(episodes, joints, strict=True):
+        if len(q) != len(ep["state"]):
+            raise FomtoolError(f"{len(q)} joint readings for {len(ep['state'])} states")
+        state = torch.cat([ep["state"], torch.from_numpy(joint_vectors(np.asarray(q)))], 1)
+        out.append({**ep, "state": state})
+    return out
 
 
 def action_vectors(ep: Episode) -> np.ndarray:

@@ -32,6 +32,10 @@ MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_powe
 BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
 # `gripper`: the commanded opening as recorded, or snapped open or closed (dataset.gripper_as)
 GRIPPER_MODES = ("width", "binary")
+# `state`: what of the arm the policy reads, and its width (two ticks, t and t - 1): the
+# flange pose (position + two rotation columns) and gripper, as the paper (20-D); or those and
+# the follower's six joint angles, which the joint-target actions are in (32-D)
+STATE_LAYOUTS = {"pose": 20, "pose+joints": 32}
 
 
 # ---------------------------------------------------------------------------------------------

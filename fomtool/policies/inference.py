@@ -4,6 +4,8 @@
     policy.set_fos(active_memory, passive_memory)                # FO memories (FSAE policies)
     policy.reset()                                               # a new episode
     action = policy.step({"static": rgb, "wrist": rgb}, end_pose, gripper_m)   # (7,)
+    # a run trained with --set state=pose+joints also reads the follower's joints:
+    action = policy.step(images, end_pose, gripper_m, joints=joints_rad)
 
 `step` returns the action to execute now (6 leader joint targets in rad, gripper in m), as
 the model's own `select_action` runs it: Diffusion Policy replans a chunk (DDIM, 35 steps)
@@ -218,17 +220,34 @@ class Policy:
 
     # -- observations ---------------------------------------------------------------------------
 
+    def robot_state(self, end_pose: Any, gripper_m: float, joints: Any = None) -> np.ndarray:
+        """This tick's state (the model reads it beside the previous tick's): the flange pose
+        and gripper, and the joints where the run's `state` reads them."""
+        now = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
+        if self.config.state == "pose":
+            return now
+        if joints is None:
+            raise FomtoolError(f"this policy reads the arm's joints (state {self.config.state}): "
+                               "the robot state lacks them")  # fmt: skip
+        q = np.asarray(joints, np.float32).reshape(6)
+        if not np.isfinite(q).all():
+            raise FomtoolError("the robot state's joint angles are not finite")
+        return np.concatenate([now, q])
+
     def observation(self, images: dict[str, np.ndarray], end_pose: Any, gripper_m: float,
-                    truth: dict[str, dict[str, np.ndarray]] | None = None,
+                    truth: dict[str, dict[str, np.ndarray]] | None = None, joints: Any = None,
                     ) -> dict[str, Tensor]:  # fmt: skip
         """One observation as the model reads it (a batch of one)."""
         for v in VIEWS:
             if v not in images:
                 raise FomtoolError(f"the policy needs both views {VIEWS}; {v!r} is missing")
-        now = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
+        now = self.robot_state(end_pose, gripper_m, joints)
         prev = now if self._prev is None else self._prev
         self._prev = now
-        obs: dict[str, Tensor] = {"state": torch.from_numpy(np.concatenate([now, prev]))[None]}
+        # the layout training reads (dataset.state_vectors, then joint_vectors): pose and
+        # gripper now and before, then joints now and before
+        state = np.concatenate([now[:10], prev[:10], now[10:], prev[10:]]).astype(np.float32)
+        obs: dict[str, Tensor] = {"state": torch.from_numpy(state)[None]}
         frames = {v: [images[v]] for v in VIEWS}
         reads = self.vision.reads
         if "fsae" in reads:
@@ -260,20 +279,22 @@ class Policy:
         return self.model.predict_chunk(obs, generator=self.generator)[0].cpu().numpy()
 
     def step(self, images: dict[str, np.ndarray], end_pose: Any, gripper_m: float,
-             truth: dict[str, dict[str, np.ndarray]] | None = None) -> np.ndarray:  # fmt: skip
-        """The action (7,) to execute now, from this observation."""
+             truth: dict[str, dict[str, np.ndarray]] | None = None, joints: Any = None,
+             ) -> np.ndarray:  # fmt: skip
+        """The action (7,) to execute now, from this observation (`joints`: the follower's
+        six angles, rad; needed by a run whose state reads them)."""
         self.timings = {}
         self.replanned = False
         obs = None
         if not self.model.plans_next:  # executing a chunk: no new plan
             if self.hold is not None and self.vision.memories:
-                self.observation(images, end_pose, gripper_m, truth)  # keeps the hold current
+                self.observation(images, end_pose, gripper_m, truth, joints)  # the hold current
             else:
-                self._prev = state_from(np.asarray(end_pose, np.float64), float(gripper_m))
+                self._prev = self.robot_state(end_pose, gripper_m, joints)
                 if self.hold is not None:
                     self.hold.prompted = {}  # dp-s2 prompts only when it plans
         else:
-            obs = self.observation(images, end_pose, gripper_m, truth)
+            obs = self.observation(images, end_pose, gripper_m, truth, joints)
         t0 = time.perf_counter()
         action, chunk = self.model.select_action(obs, generator=self.generator)
         if chunk is not None:

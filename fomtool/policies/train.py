@@ -26,6 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from fomtool import distributed
+from fomtool.data.episodes import read_episode
 from fomtool.data.images import encode_image
 from fomtool.device import resolve_device
 from fomtool.errors import FomtoolError
@@ -38,6 +39,7 @@ from fomtool.policies.dataset import (
     screen_demos,
     split_episodes,
     task_episodes,
+    with_joints,
 )
 from fomtool.policies.factory import PolicySpec, get_policy, policy_names
 from fomtool.policies.run import Run
@@ -349,6 +351,8 @@ def _cache(ws: Workspace, spec: PolicySpec, opts: TrainOptions, config: Any,
         episodes = builder.build(paths, read)
     if spec.vision.fsae:
         config.feature_dim = int(episodes[0]["fsae"].shape[2])
+    if config.state == "pose+joints":  # not in the cache, whose key it would change
+        episodes = with_joints(episodes, [(read.get(p) or read_episode(p)).joints for p in paths])
     train_idx, val_idx = split_episodes(len(episodes), opts.val_episodes)
     return _Data(paths, left_out, builder, episodes, train_idx, val_idx, seg_info)
 

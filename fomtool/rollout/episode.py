@@ -237,7 +237,8 @@ class _PolicyTicks:
             truth: dict[str, Any] | None) -> np.ndarray:  # fmt: skip
         policy, timing = self.policy, self.out.timing
         t0 = time.perf_counter()
-        action = policy.step(images, state.end_pose.as_tuple(), state.gripper_m, truth)
+        action = policy.step(images, state.end_pose.as_tuple(), state.gripper_m, truth,
+                             state.joints_rad)
         step_s = time.perf_counter() - t0
         for key in ("segment", "fsae", "policy"):
             timing.setdefault(key, []).append(policy.timings.get(f"{key}_s", 0.0))

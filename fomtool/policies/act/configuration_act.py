@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import GRIPPER_MODES
+from fomtool.policies.factory import GRIPPER_MODES, STATE_LAYOUTS
 from fomtool.policies.scene import STRIDE
 from fomtool.policies.vision import get_vision
 
@@ -20,7 +20,8 @@ class ACTConfig:
     feature_dim: int = 256  # D of the cached FPN map: set from the cache, never assumed
     fo_views: int = 4
     pool: int = 8  # H_inFO pooled to 8x8: 64 tokens per FO-view
-    state_dim: int = 20
+    state: str = "pose"  # pose (the paper) or pose+joints (factory.STATE_LAYOUTS)
+    state_dim: int = 20  # set from `state` by validate()
     action_dim: int = 7
     chunk_size: int = 30
     dim_model: int = 512
@@ -69,6 +70,10 @@ class ACTConfig:
         if not 0 <= self.n_action_steps <= self.chunk_size:
             raise FomtoolError(f"n_action_steps must be 0 (temporal ensembling) to chunk_size "
                                f"{self.chunk_size}, got {self.n_action_steps}")  # fmt: skip
+        if self.state not in STATE_LAYOUTS:
+            raise FomtoolError(f"state must be one of {', '.join(STATE_LAYOUTS)}, "
+                               f"got {self.state!r}")  # fmt: skip
+        self.state_dim = STATE_LAYOUTS[self.state]
         if self.gripper not in GRIPPER_MODES:
             raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, "
                                f"got {self.gripper!r}")  # fmt: skip

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import GRIPPER_MODES
+from fomtool.policies.factory import GRIPPER_MODES, STATE_LAYOUTS
 from fomtool.policies.vision import get_vision
 
 
@@ -17,7 +17,8 @@ class DiffusionConfig:
     feature_dim: int = 256  # D of the cached FPN map: set from the cache, never assumed
     fo_views: int = 4  # 2 FOs x 2 views
     keypoints: int = 16  # FSAE: 1x1 projection to 16 channels -> 16 keypoints
-    state_dim: int = 20
+    state: str = "pose"  # pose (the paper) or pose+joints (factory.STATE_LAYOUTS)
+    state_dim: int = 20  # set from `state` by validate()
     action_dim: int = 7
     horizon: int = 24  # predicted actions
     n_action_steps: int = 16  # executed per chunk
@@ -74,6 +75,10 @@ class DiffusionConfig:
                                "U-Net levels")  # fmt: skip
         if not 1 <= self.n_action_steps <= self.horizon:
             raise FomtoolError("the execution horizon must be between 1 and the horizon")
+        if self.state not in STATE_LAYOUTS:
+            raise FomtoolError(f"state must be one of {', '.join(STATE_LAYOUTS)}, "
+                               f"got {self.state!r}")  # fmt: skip
+        self.state_dim = STATE_LAYOUTS[self.state]
         if self.gripper not in GRIPPER_MODES:
             raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, "
                                f"got {self.gripper!r}")  # fmt: skip
