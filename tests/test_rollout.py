@@ -372,6 +372,26 @@ def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
         open_loop.set_action_steps(act, 31)
 
 
+def test_the_open_loop_bench_splits_a_dps_error_into_the_samplers_spread(ws):
+
+    open_loop = policy_open_loop
+    runs = {p: next((ws / "policies" / TASK / p).glob("*/policy.json")).parent
+            for p in ("dp", "act")}  # fmt: skip
+    w, dp, oracle = open_loop.load_run(str(ws), str(runs["dp"]), 1)
+    episode = sorted(w.demos_dir(TASK).glob("*.mcap"))[0]
+    r = open_loop.chunk_spread(dp, w, episode, oracle, samples=3, every=2)
+    assert r["ticks_sampled"] >= 1
+    # a DP's chunks are drawn from noise: each seed its own, so they spread
+    assert r["spread_rad"] > 0
+    # one sample is at least as far off as the mean of three (|.| is convex)
+    assert r["sample_error_rad"] >= r["mean_error_rad"] - 1e-9
+    # ACT predicts its chunk without noise: every sample is the same
+    _, act, _ = open_loop.load_run(str(ws), str(runs["act"]), 1)
+    r = open_loop.chunk_spread(act, w, episode, oracle, samples=2, every=2)
+    assert r["spread_rad"] == pytest.approx(0.0, abs=1e-7)
+    assert r["sample_error_rad"] == pytest.approx(r["mean_error_rad"], abs=1e-7)
+
+
 def test_the_rollout_segmenter_bench_finds_oracle_detections_on_target(ws, seg):
 
     from fomtool.sim.lab import SimLab

@@ -9,7 +9,8 @@ the runner. The inputs are built exactly as a rollout builds them (`Policy.step`
 temporal ensembling; the simulator's recorded masks for a `--masks oracle` run).
 
     .venv/bin/python bench/diagnostics/policy_open_loop.py -w WS policies/Collect_Can/act/RUN \\
-        [--train 3] [--val 3] [--episodes NAME,NAME] [--action-steps K] [--threads 1] [--json]
+        [--train 3] [--val 3] [--episodes NAME,NAME] [--action-steps K] [--samples N] \\
+        [--threads 1] [--json]
 
 `--episodes` replaces the run's own split with episode files of the workspace's demos (to
 compare runs trained on different demonstrations on episodes none of them saw).
@@ -17,6 +18,9 @@ compare runs trained on different demonstrations on episodes none of them saw).
 replans: K=1 replans at every tick, which separates what the model gets wrong at the tick it
 plans from how far a chunk drifts from the demonstrator while it runs. For ACT, K >= 1 is its
 chunked execution instead of the temporal ensemble (0), as `rollout --action-steps`.
+`--samples N` also draws N chunks at every 8th tick from the same observation, which splits
+the error into the sampler's spread and the model's own, and gives the error of the chunk's
+first action (where the arm already is).
 """
 
 from __future__ import annotations
@@ -63,6 +67,40 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
             "hold_gripper_m": float(h[6]), "plans": plans}  # fmt: skip
 
 
+@torch.no_grad()
+def chunk_spread(policy: Policy, ws: Workspace, path, oracle: bool, samples: int,
+                 every: int = 8) -> dict[str, float]:  # fmt: skip
+    """What of the error is the sampler's: at every `every`-th tick, `samples` chunks
+    predicted from the same observation (each its own seed), joints only: their spread (std
+    across samples), the error of their mean and of one sample against the demonstrator's
+    next actions, and of the chunk's first action (which holding still nearly matches: the arm
+    is there). ACT's chunk has no noise: spread 0."""
+    ep = read_episode(path)
+    policy.fo_ids = (ep.meta["active"], ep.meta["passive"])
+    if policy.vision.told_fos and not oracle:
+        policy.set_fos(bank.load(ws, ep.meta["active"], policy.seg),
+                       bank.load(ws, ep.meta["passive"], policy.seg))  # fmt: skip
+    policy.reset()
+    want = np.asarray(ep.action_joints)
+    rows = []
+    for i, s in enumerate(ep):
+        truth = {v: ep.masks(v, i) for v in VIEWS} if oracle else None
+        obs = policy.observation({v: ep.image(v, i) for v in VIEWS}, s.end_pose, s.gripper_m,
+                                 truth, s.joints_rad)  # fmt: skip
+        chunks = [policy.model.predict_chunk(obs, generator=torch.Generator().manual_seed(k))
+                  [0, :, :6].cpu().numpy() for k in range(samples) if i % every == 0]  # fmt: skip
+        if not chunks:
+            continue
+        c = np.stack(chunks)[:, : len(ep) - i]  # near the end: the part with labels
+        labels = want[i : i + c.shape[1]]
+        rows.append([c.std(0).mean(), np.abs(c.mean(0) - labels).mean(),
+                     np.abs(c - labels).mean(), np.abs(c[:, 0] - labels[0]).mean()])  # fmt: skip
+    m = np.mean(rows, 0) if rows else [float("nan")] * 4
+    return {"spread_rad": float(m[0]), "mean_error_rad": float(m[1]),
+            "sample_error_rad": float(m[2]), "first_action_error_rad": float(m[3]),
+            "ticks_sampled": len(rows)}  # fmt: skip
+
+
 def set_action_steps(policy: Policy, k: int) -> None:
     """Make the run execute `k` actions of each chunk before it predicts the next (DP: 1 to
     its horizon; ACT: 1 to its chunk, or 0 for temporal ensembling), as `rollout
@@ -94,6 +132,9 @@ def main() -> int:
     ap.add_argument("--episodes", default="", help="episode files (comma-separated) instead")
     ap.add_argument("--action-steps", type=int, default=None,
                     help="actions executed per chunk (default: the run's; ACT 0: ensembled)")
+    ap.add_argument("--samples", type=int, default=0,
+                    help="also draw N chunks per sampled tick from the same observation: the "
+                    "sampler's spread, the first action's error (chunk_spread)")  # fmt: skip
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -114,6 +155,8 @@ def main() -> int:
     for split, names in splits:
         for name in names:
             row = {"split": split, **episode_errors(policy, ws, demos / name, oracle)}
+            if args.samples:
+                row.update(chunk_spread(policy, ws, demos / name, oracle, args.samples))
             rows.append(row)
             if not args.json:
                 print(f"{split:5s} {name}  policy {row['policy_joints_rad']:.4f} rad "
@@ -126,7 +169,9 @@ def main() -> int:
         if part:
             means[split] = {k: round(float(np.mean([r[k] for r in part])), 5)
                             for k in ("policy_joints_rad", "policy_gripper_m",
-                                      "hold_joints_rad", "hold_gripper_m")}  # fmt: skip
+                                      "hold_joints_rad", "hold_gripper_m", "spread_rad",
+                                      "mean_error_rad", "sample_error_rad",
+                                      "first_action_error_rad") if k in part[0]}  # fmt: skip
     out = {"run": str(args.run), "policy": meta["policy"], "oracle": oracle,
            "steps": meta["config"]["steps"], "episodes": rows, "mean": means}  # fmt: skip
     if hasattr(policy.model.config, "n_action_steps"):
@@ -137,6 +182,11 @@ def main() -> int:
         for split, m in means.items():
             print(f"mean {split}: policy {m['policy_joints_rad']:.4f} rad, hold still "
                   f"{m['hold_joints_rad']:.4f} rad ({m['policy_joints_rad'] / m['hold_joints_rad']:.2f}x)")  # noqa: E501
+            if "spread_rad" in m:
+                print(f"  {args.samples} samples a tick: spread {m['spread_rad']:.4f} rad, their "
+                      f"mean off by {m['mean_error_rad']:.4f}, one sample by "
+                      f"{m['sample_error_rad']:.4f}, the first action by "
+                      f"{m['first_action_error_rad']:.4f}")  # fmt: skip
     return 0
 
 
