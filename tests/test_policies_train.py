@@ -264,6 +264,82 @@ def test_state_with_joints_trains_on_the_recorded_joints_and_needs_them_to_act(w
     assert np.allclose(obs["state"][0, 20:26].numpy(), s.joints_rad)
 
 
+def test_relative_targets_round_trip_and_their_labels_reach_further_ahead():
+    """`targets_in` subtracts the joints now (state columns 20-25) from the six joint columns
+    and leaves the gripper; `targets_out` undoes it; the normaliser's labels are every step of
+    every chunk against the tick that predicts it."""
+    import torch
+
+    from fomtool.policies.dataset import model_labels, targets_in, targets_out
+
+    state = torch.zeros(2, 32)
+    state[:, 20:26] = torch.tensor([[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [1, 1, 1, 1, 1, 1.0]])
+    actions = torch.rand(2, 5, 7)
+    rel = targets_in("relative", actions, state)
+    assert torch.allclose(rel[0, :, :6], actions[0, :, :6] - state[0, 20:26])
+    assert torch.equal(rel[..., 6], actions[..., 6])
+    assert torch.allclose(targets_out("relative", rel, state), actions)
+    assert targets_in("absolute", actions, state) is actions
+    # one episode whose joints ramp by 1 a tick and whose targets are the joints: a chunk's
+    # step k is k ahead (k = 0..2) until the episode ends, then the last action repeats
+    n = 4
+    ramp = torch.arange(n, dtype=torch.float32)[:, None]
+    ep = {"state": torch.cat([torch.zeros(n, 20), ramp.expand(n, 6), torch.zeros(n, 6)], 1),
+          "action": torch.cat([ramp.expand(n, 6), torch.full((n, 1), 0.05)], 1)}  # fmt: skip
+    labels = model_labels([ep], 3, "relative")
+    assert labels.shape == (n * 3, 7)
+    assert sorted(labels[:, 0].tolist()) == [0] * 6 + [1] * 4 + [2] * 2
+    assert torch.equal(model_labels([ep], 3, "absolute"), ep["action"])
+
+
+@pytest.mark.parametrize("policy", ["dp", "act"])
+def test_relative_joint_targets_train_and_follow_the_joints_they_are_relative_to(ws, seg, policy):
+    """`--set joint_targets=relative` needs state pose+joints; a run predicts offsets, so the
+    same predicted offsets from joints 0.1 rad further on give targets 0.1 rad further on."""
+    from fomtool.data.episodes import episode_paths, read_episode
+    from fomtool.errors import FomtoolError
+    from fomtool.policies.dataset import model_labels
+    from fomtool.policies.inference import Policy
+    from fomtool.policies.train import _cache, get_policy
+
+    with pytest.raises(FomtoolError, match="needs --set state=pose"):
+        lib_train(ws, seg, policy, f"relbad_{policy}",
+                  overrides={"steps": 1, "batch_size": 4, "joint_targets": "relative"})  # fmt: skip
+    out = lib_train(ws, seg, policy, f"rel_{policy}", overrides={
+        "steps": 2, "batch_size": 4, "state": "pose+joints", "joint_targets": "relative"})
+    ck = load_checkpoint(Path(out["run_dir"]) / "last.pt")
+    assert ck["config"]["joint_targets"] == "relative"
+    w = Workspace.open(ws)
+    p = Policy.load(w, f"policies/{TASK}/{policy}/rel_{policy}", segmenter=seg)
+    model = p.model
+    # its normaliser spans the offsets of every chunk step of its training episodes
+    spec = get_policy(policy)
+    config = spec.config_from_dict(ck["config"])
+    paths = [w.demos_dir(TASK) / name for name in ck["episodes"]]
+    opts = TrainOptions(policy, TASK, val_episodes=ck["options"]["val_episodes"])
+    data = _cache(w, spec, opts, config, (paths, {}, {}), seg)
+    labels = model_labels([data.episodes[i] for i in data.train_idx], spec.family.horizon(config),
+                          "relative")  # fmt: skip
+    assert torch.allclose(model.action_norm.lo, labels.min(0).values)
+    assert torch.allclose(model.action_norm.hi, labels.max(0).values)
+    ep = read_episode(episode_paths(w.demos_dir(TASK))[0])
+    p.fo_ids = (ep.meta["active"], ep.meta["passive"])
+    s = ep[0]
+    views = {"static": s.images["static"], "wrist": s.images["wrist"]}
+    truth = {v: ep.masks(v, 0) for v in views}
+    batch = p.observation(views, s.end_pose, s.gripper_m, truth, s.joints_rad)
+    shifted = {**batch, "state": batch["state"].clone()}
+    shifted["state"][:, 20:26] += 0.1
+    fixed = torch.zeros(1, 30, 7)  # the same normalised prediction from both
+    if policy == "dp":
+        model.sample = lambda b, *a, **k: fixed
+    else:
+        model.forward = lambda b, *a, **k: (fixed, None, None)
+    a, b = model.predict_chunk(batch), model.predict_chunk(shifted)
+    assert torch.allclose(b[..., :6] - a[..., :6], torch.full_like(a[..., :6], 0.1), atol=1e-6)
+    assert torch.equal(a[..., 6], b[..., 6])
+
+
 def test_bad_inputs_give_one_line(ws, cli, tmp_path):
     base = ["train", "--task", TASK, "--steps", "1", *TINY["dp"]]
     assert "unknown task" in one_line_error(

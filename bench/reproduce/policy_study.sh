@@ -18,6 +18,8 @@
 #   noaug300   ws-noaug  ws-clean's demonstrations     dp, cpu-2h without augmentation
 #   grip300    ws-grip   ws-clean's demonstrations     dp, cpu-2h, --set gripper=binary
 #   joints300  ws-joints ws-clean's demonstrations     noaug300 reading the joints too: --set state=pose+joints
+#   rel300     ws-rel    ws-clean's demonstrations     joints300 predicting offsets from the joints:
+#              --set joint_targets=relative
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
 #              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
@@ -73,6 +75,7 @@ row_spec() {
     noaug300) echo "ws-noaug 300 0 ws-clean dp cpu-2h - - fsae_shift=0 box_noise=0 feature_noise=0" ;;
     grip300) echo "ws-grip 300 0 ws-clean dp cpu-2h - - gripper=binary" ;;
     joints300) echo "ws-joints 300 0 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    rel300) echo "ws-rel 300 0 ws-clean dp cpu-2h - - state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
     act300) echo "ws-act 300 0 ws-clean act cpu-2h - -" ;;
     actchunk) echo "ws-actchunk 300 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h - -" ;;

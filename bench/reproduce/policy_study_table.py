@@ -119,7 +119,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", default=str(ROOT / "runs" / "study"))
-    ap.add_argument("--rows", default="clean300 dart300 wide300 noaug300 grip300 joints300 "
+    ap.add_argument("--rows", default="clean300 dart300 wide300 noaug300 grip300 joints300 rel300 "
                     "act300 actchunk")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()

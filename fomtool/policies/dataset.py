@@ -18,7 +18,8 @@ columns of its rotation matrix (6), and the gripper opening (1, m), at the curre
 the previous one (the first tick repeats itself); with the setting `state=pose+joints`, also
 the follower's six joint angles (rad) at both ticks (32 numbers), appended after the cache is
 read. Action (7): the leader's six joint targets
-(rad) and gripper (m) of `/robot/action`.
+(rad) and gripper (m) of `/robot/action`; with `joint_targets=relative` the model predicts the
+joint targets as offsets from the follower's joints at the observation (`targets_in`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from torch import Tensor
 
 from fomtool.data.episodes import Episode, episode_paths, read_episode, validate_episode
 from fomtool.errors import FomtoolError
+from fomtool.policies.factory import JOINTS_NOW
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.policies.vision import get_vision
 from fomtool.progress import bar
@@ -496,6 +498,39 @@ def gripper_as(mode: str, actions: Tensor, norm: Normalizer) -> Tensor:
     """`actions` (robot units) in the gripper representation `mode` (factory.GRIPPER_MODES): as
     recorded ("width") or snapped open or closed ("binary")."""
     return binary_gripper(actions, norm) if mode == "binary" else actions
+
+
+def targets_in(mode: str, actions: Tensor, state: Tensor) -> Tensor:
+    """Action chunks (B, H, 7), robot units, in the frame the model predicts them in: as they
+    are, or (`relative`) with the joints at the observation (`state`, raw, pose+joints)
+    subtracted from the six joint columns."""
+    if mode != "relative":
+        return actions
+    now = state[..., JOINTS_NOW].unsqueeze(-2).to(actions.dtype)
+    return torch.cat([actions[..., :6] - now, actions[..., 6:]], -1)
+
+
+def targets_out(mode: str, actions: Tensor, state: Tensor) -> Tensor:
+    """The inverse of `targets_in`: predicted chunks back to joint targets the arm runs."""
+    if mode != "relative":
+        return actions
+    now = state[..., JOINTS_NOW].unsqueeze(-2).to(actions.dtype)
+    return torch.cat([actions[..., :6] + now, actions[..., 6:]], -1)
+
+
+def model_labels(episodes: list[dict[str, Tensor]], horizon: int, mode: str) -> Tensor:
+    """(N, 7) every label the model is trained on, in its frame (what its action normaliser
+    is fitted to): the actions; with `relative`, each of a chunk's `horizon` steps against the
+    joints of the tick that predicts it (further steps reach further)."""
+    if mode != "relative":
+        return torch.cat([ep["action"] for ep in episodes])
+    out = []
+    for ep in episodes:
+        n = len(ep["action"])
+        ahead = torch.arange(n)[:, None] + torch.arange(horizon)[None]
+        chunks = ep["action"][ahead.clamp(max=n - 1)]  # (n, horizon, 7), as Windows pads
+        out.append(targets_in(mode, chunks, ep["state"]).reshape(-1, chunks.shape[-1]))
+    return torch.cat(out)
 
 
 class Windows(torch.utils.data.Dataset):

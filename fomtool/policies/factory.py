@@ -36,6 +36,11 @@ GRIPPER_MODES = ("width", "binary")
 # flange pose (position + two rotation columns) and gripper, as the paper (20-D); or those and
 # the follower's six joint angles, which the joint-target actions are in (32-D)
 STATE_LAYOUTS = {"pose": 20, "pose+joints": 32}
+JOINTS_NOW = slice(20, 26)  # the follower's joints at t in state pose+joints
+# `joint_targets`: the six joint columns of an action as the joints to reach (the paper), or
+# as offsets from the follower's joints at the observation, so that holding still is zero
+# (needs state pose+joints; dataset.targets_in / targets_out); the gripper is as `gripper` says
+JOINT_TARGETS = ("absolute", "relative")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ from fomtool.policies.dataset import (
     CacheBuilder,
     CacheSpec,
     Windows,
+    model_labels,
     screen_demos,
     split_episodes,
     task_episodes,
@@ -389,7 +390,7 @@ def _fit(spec: PolicySpec, opts: TrainOptions, config: Any, data: _Data, run: Ru
     torch.manual_seed(opts.seed + rank)
     model = spec.build_model(config)
     model.state_norm.fit(torch.cat([episodes[i]["state"] for i in train_idx]))
-    model.action_norm.fit(torch.cat([episodes[i]["action"] for i in train_idx]))
+    model.action_norm.fit(model_labels([episodes[i] for i in train_idx], h, config.joint_targets))
     model.to(device)
     ema = EMA(model, config.ema_power, config.ema_max_decay) if spec.family.ema else None
     optim = spec.family.optimizer(model, config)

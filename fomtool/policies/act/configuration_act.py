@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import GRIPPER_MODES, STATE_LAYOUTS
+from fomtool.policies.factory import GRIPPER_MODES, JOINT_TARGETS, STATE_LAYOUTS
 from fomtool.policies.scene import STRIDE
 from fomtool.policies.vision import get_vision
 
@@ -42,6 +42,7 @@ class ACTConfig:
     scene_size: int = 224
     scene_width: int = 64
     gripper: str = "width"  # width: the commanded opening (m); binary: open or closed
+    joint_targets: str = "absolute"  # or relative: offsets from the joints now (pose+joints)
     # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
@@ -74,6 +75,12 @@ class ACTConfig:
             raise FomtoolError(f"state must be one of {', '.join(STATE_LAYOUTS)}, "
                                f"got {self.state!r}")  # fmt: skip
         self.state_dim = STATE_LAYOUTS[self.state]
+        if self.joint_targets not in JOINT_TARGETS:
+            raise FomtoolError(f"joint_targets must be one of {', '.join(JOINT_TARGETS)}, "
+                               f"got {self.joint_targets!r}")  # fmt: skip
+        if self.joint_targets == "relative" and self.state != "pose+joints":
+            raise FomtoolError("joint_targets=relative is relative to the follower's joints: "
+                               "it needs --set state=pose+joints")  # fmt: skip
         if self.gripper not in GRIPPER_MODES:
             raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, "
                                f"got {self.gripper!r}")  # fmt: skip

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from fomtool.policies.act.configuration_act import ACTConfig
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer, gripper_as
+from fomtool.policies.dataset import Normalizer, gripper_as, targets_in, targets_out
 from fomtool.policies.fsae import FSAEACT
 from fomtool.policies.scene import STRIDE, SceneTokens
 from fomtool.policies.vision import get_vision
@@ -153,7 +153,7 @@ class ACTPolicy(nn.Module):
 
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
         labels = gripper_as(self.config.gripper, batch["action"], self.action_norm)
-        actions = self.action_norm(labels)
+        actions = self.action_norm(targets_in(self.config.joint_targets, labels, batch["state"]))
         pad = batch["action_is_pad"]
         pred, mu, logvar = self(self.augmented(batch), actions, pad)
         keep = (~pad).float()[..., None]
@@ -166,8 +166,9 @@ class ACTPolicy(nn.Module):
     def predict_chunk(self, batch: dict[str, Tensor],
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
         """(B, chunk, A) in robot units, latent zero (deterministic: no generator needed)."""
-        return gripper_as(self.config.gripper, self.action_norm.inverse(self(batch)[0]),
-                          self.action_norm)
+        x = targets_out(self.config.joint_targets, self.action_norm.inverse(self(batch)[0]),
+                        batch["state"])  # fmt: skip
+        return gripper_as(self.config.gripper, x, self.action_norm)
 
     # -- running actions (a rollout) --------------------------------------------------------
 

@@ -15,7 +15,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer, gripper_as
+from fomtool.policies.dataset import Normalizer, gripper_as, targets_in, targets_out
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.policies.fsae import FSAEDiffusion
 from fomtool.policies.scene import SceneKeypoints
@@ -141,7 +141,7 @@ class DiffusionPolicy(nn.Module):
         """Epsilon-prediction MSE at a random DDPM timestep (augmented inputs in training)."""
         cond = self.global_condition(self.augmented(batch))
         labels = gripper_as(self.config.gripper, batch["action"], self.action_norm)
-        actions = self.action_norm(labels)
+        actions = self.action_norm(targets_in(self.config.joint_targets, labels, batch["state"]))
         noise = torch.randn_like(actions)
         t = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
                           device=actions.device)  # fmt: skip
@@ -167,7 +167,8 @@ class DiffusionPolicy(nn.Module):
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
         """(B, n_action_steps, action_dim) actions in robot units: what a rollout executes."""
         x = self.sample(batch, steps, generator)[:, : self.config.n_action_steps]
-        return gripper_as(self.config.gripper, self.action_norm.inverse(x), self.action_norm)
+        x = targets_out(self.config.joint_targets, self.action_norm.inverse(x), batch["state"])
+        return gripper_as(self.config.gripper, x, self.action_norm)
 
     # -- running actions (a rollout) --------------------------------------------------------
 
