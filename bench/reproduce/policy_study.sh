@@ -35,7 +35,9 @@
 # SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the scenes every
 # method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
 # trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
-# CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's).
+# CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
+# KEEP (results/policy-study: each row's small outputs are copied there after every phase, to
+# be committed; the workspaces under $STUDY are not, and a lost machine takes them).
 set -euo pipefail
 
 ROOT=${POLICY_STUDY_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)}
@@ -59,6 +61,7 @@ EVAL_RECORD=${EVAL_RECORD:-10}
 ACT_EXEC=${ACT_EXEC:-30}
 VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
 THREADS=${THREADS:-1}
+KEEP=${KEEP:-results/policy-study}
 TASK=Collect_Can ACTIVE=black_can_1 PASSIVE=basket
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl} FOMTOOL_THREADS=$THREADS
 export OMP_NUM_THREADS=$THREADS
@@ -95,6 +98,19 @@ timed() {
     >> "$STUDY/times.tsv"
 }
 has_phase() { [[ " $PHASES " == *" $1 "* ]]; }
+# the row's small outputs into $KEEP/ROW: its commands' JSON, the run's policy.json, each
+# setting's rollout summary (policy_study_table.py --kept reads them when the workspace is gone)
+keep() {
+  local ws=$1 policy=$2 dest="$KEEP/$ROW" s
+  mkdir -p "$dest"
+  cp "$STUDY/$ROW"/*.json "$dest/" 2> /dev/null || true
+  s="$ws/policies/$TASK/$policy/$RUN/policy.json"
+  [ -z "$STEP" ] && [ -f "$s" ] && cp "$s" "$dest/policy.json"
+  for s in "$ws/rollouts/$TASK/$policy-oracle"/*/summary.json; do
+    [ -f "$s" ] && cp "$s" "$dest/rollout-$(basename "$(dirname "$s")")-summary.json"
+  done
+  cp "$STUDY/times.tsv" "$KEEP/times.tsv" 2> /dev/null || true
+}
 
 # how many demonstrations of the task train will keep: complete, not ended by a signal, the
 # demonstrator not failed, and with noise the task done (fomtool/policies/dataset.py)
@@ -248,6 +264,7 @@ for PHASE in world record train openloop rollout; do
       openloop) timed openloop openloop "$ws" "$policy" ;;
       rollout) timed rollout rollout "$ws" "$policy" "$exec" ;;
     esac
+    keep "$ws" "$policy"
   done
 done
 ROW=all

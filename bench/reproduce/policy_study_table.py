@@ -3,7 +3,11 @@ demonstrations, its training, its open-loop error (its own training and held-out
 the clean held-out set of ws-eval, against holding still) and its rollout successes with their
 95 % Wilson interval. Reads only what the driver wrote; a phase not run yet is a dash.
 
-    .venv/bin/python bench/reproduce/policy_study_table.py [--study runs/study] [--json]
+    .venv/bin/python bench/reproduce/policy_study_table.py [--study runs/study] [--json] \
+        [--kept results/policy-study]
+
+`--kept`: where the driver copies each row's small outputs (its KEEP); a row whose workspace is
+gone is read from there.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ def last_json(text: str | None) -> Any:
     return None
 
 
-def row_of(study: Path, row: str) -> dict[str, Any]:
+def row_of(study: Path, row: str, kept: Path | None = None) -> dict[str, Any]:
     name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
     ws, demos, noise, base, policy, _preset, run, exec_, *sets = spec(name)
     run = name if run == "-" else run
@@ -59,7 +63,10 @@ def row_of(study: Path, row: str) -> dict[str, Any]:
                            "demos": int(demos), "sets": sets, "action_steps": exec_,
                            "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
+    mine = kept / row if kept is not None else None  # the row's outputs, kept by the driver
     pj = read(folder / "policies" / TASK / policy / run / "policy.json")
+    if pj is None and mine is not None and not step:
+        pj = read(mine / "policy.json")
     if step:
         out["train"] = {"step": int(step), "steps": int(step), "val_loss": None}
     elif pj:
@@ -70,10 +77,15 @@ def row_of(study: Path, row: str) -> dict[str, Any]:
         out["train"]["left_out"] = len(s.get("left_out") or {})
     for name in ("own", "eval"):
         ol = read(study / row / f"open_loop_{name}.json")
+        if ol is None and mine is not None:
+            ol = read(mine / f"open_loop_{name}.json")
         if ol:
             out[f"open_loop_{name}"] = ol["mean"]
     cells = {}
-    for summary in sorted((folder / "rollouts" / TASK).glob(f"{policy}-oracle/*/summary.json")):
+    summaries = sorted((folder / "rollouts" / TASK).glob(f"{policy}-oracle/*/summary.json"))
+    if not summaries and mine is not None:
+        summaries = sorted(mine.glob("rollout-*-summary.json"))
+    for summary in summaries:
         s = read(summary)
         if s and s.get("n"):
             lo, hi = wilson(s["successes"], s["n"])
@@ -121,9 +133,10 @@ def main() -> int:
     ap.add_argument("--study", default=str(ROOT / "runs" / "study"))
     ap.add_argument("--rows", default="clean300 dart300 wide300 noaug300 grip300 joints300 rel300 "
                     "act300 actchunk")
+    ap.add_argument("--kept", default=str(ROOT / "results" / "policy-study"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    rows = [row_of(Path(args.study), r) for r in args.rows.split()]
+    rows = [row_of(Path(args.study), r, Path(args.kept)) for r in args.rows.split()]
     print(json.dumps(rows, indent=2) if args.json else markdown(rows))
     return 0
 
