@@ -10,6 +10,8 @@
 #   bench/reproduce/policy_study.sh                        # every row of $ROWS, every phase
 #   ROWS="clean300" PHASES="record train" bench/reproduce/policy_study.sh
 #   nohup nice -n 5 bench/reproduce/policy_study.sh > runs/study/driver.log 2>&1 &
+#   (two drivers may run side by side on rows of one base, each its own ROWS, once the base's
+#   demonstrations and cache are there: they share nothing they write)
 #
 # Rows (name: workspace, demonstrations, record-demo --noise, train settings):
 #   clean300   ws-clean  300 clean                    dp, oracle masks, cpu-2h
@@ -44,12 +46,16 @@ ROOT=${POLICY_STUDY_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)}
 cd "$ROOT"
 STUDY=${STUDY:-runs/study}
 # run from a copy: bash reads a script as it goes, so editing this file under a running study
-# would change what it runs next
+# would change what it runs next; one copy per driver, since two may run side by side (one row
+# each, one core each)
 if [ -z "${POLICY_STUDY_ROOT:-}" ]; then
   mkdir -p "$STUDY"
-  cp "$0" "$STUDY/.policy_study.sh"
-  POLICY_STUDY_ROOT=$ROOT exec bash "$STUDY/.policy_study.sh" "$@"
+  copy="$STUDY/.policy_study.$$.sh"
+  cp "$0" "$copy"
+  POLICY_STUDY_ROOT=$ROOT exec bash "$copy" "$@"
 fi
+# the copy goes at once: bash keeps it open and reads on
+case $0 in "$STUDY"/.policy_study.*.sh) rm -f "$0" ;; esac
 ROWS=${ROWS:-"clean300 dart300"}
 PHASES=${PHASES:-"world record train openloop rollout"}
 SIGMA=${SIGMA:-0.02}

@@ -284,6 +284,7 @@ def train(ws: Workspace, opts: TrainOptions, stop_after: int | None = None,
         config = _config(spec, opts, ck, run)
         paths, left_out, read = _demonstrations(paths, opts, ck, run)
     data = _cache(ws, spec, opts, config, (paths, left_out, read), segmenter)
+    del read  # the decoded demonstrations (~4 GB at 300): the fit reads only the cache
     return _fit(spec, opts, config, data, run, ck, device, stop_after)
 
 
