@@ -43,6 +43,22 @@ JOINTS_NOW = slice(20, 26)  # the follower's joints at t in state pose+joints
 JOINT_TARGETS = ("absolute", "relative")
 
 
+def arm_state_dim(state: str, joint_targets: str, gripper: str) -> int:
+    """The state's width, once `state`, `joint_targets` and `gripper` are checked (both
+    families' settings: one line for a value out of range)."""
+    if state not in STATE_LAYOUTS:
+        raise FomtoolError(f"state must be one of {', '.join(STATE_LAYOUTS)}, got {state!r}")
+    if joint_targets not in JOINT_TARGETS:
+        raise FomtoolError(f"joint_targets must be one of {', '.join(JOINT_TARGETS)}, "
+                           f"got {joint_targets!r}")  # fmt: skip
+    if joint_targets == "relative" and state != "pose+joints":
+        raise FomtoolError("joint_targets=relative is relative to the follower's joints: "
+                           "it needs --set state=pose+joints")  # fmt: skip
+    if gripper not in GRIPPER_MODES:
+        raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, got {gripper!r}")
+    return STATE_LAYOUTS[state]
+
+
 # ---------------------------------------------------------------------------------------------
 # Model families
 

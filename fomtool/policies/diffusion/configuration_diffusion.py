@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import GRIPPER_MODES, JOINT_TARGETS, STATE_LAYOUTS
+from fomtool.policies.factory import arm_state_dim
 from fomtool.policies.vision import get_vision
 
 
@@ -76,19 +76,7 @@ class DiffusionConfig:
                                "U-Net levels")  # fmt: skip
         if not 1 <= self.n_action_steps <= self.horizon:
             raise FomtoolError("the execution horizon must be between 1 and the horizon")
-        if self.state not in STATE_LAYOUTS:
-            raise FomtoolError(f"state must be one of {', '.join(STATE_LAYOUTS)}, "
-                               f"got {self.state!r}")  # fmt: skip
-        self.state_dim = STATE_LAYOUTS[self.state]
-        if self.joint_targets not in JOINT_TARGETS:
-            raise FomtoolError(f"joint_targets must be one of {', '.join(JOINT_TARGETS)}, "
-                               f"got {self.joint_targets!r}")  # fmt: skip
-        if self.joint_targets == "relative" and self.state != "pose+joints":
-            raise FomtoolError("joint_targets=relative is relative to the follower's joints: "
-                               "it needs --set state=pose+joints")  # fmt: skip
-        if self.gripper not in GRIPPER_MODES:
-            raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, "
-                               f"got {self.gripper!r}")  # fmt: skip
+        self.state_dim = arm_state_dim(self.state, self.joint_targets, self.gripper)
         if self.num_inference_steps > self.num_train_timesteps:
             raise FomtoolError("more denoising steps than training timesteps")
         return self
