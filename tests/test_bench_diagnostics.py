@@ -32,6 +32,18 @@ def test_a_closing_stopped_by_an_object_is_a_grasp_at_its_tick_and_distance():
     assert r["distance_m"] == round(0.3 - 0.3 * 21 / 39, 4)
 
 
+def test_the_flange_speed_at_the_first_closing_tells_a_standstill_from_a_closing_on_the_move():
+    g = np.array([OPEN] * 20 + [0.062, 0.058, CAN] + [CAN] * 17)
+    distance = np.linspace(0.3, 0.0, len(g))
+    speed = np.zeros(len(g))
+    speed[21] = 0.04  # still moving at 4 cm/s when the fingers pass the threshold
+    moving = rollout_grasps.grasp_events(g, distance, 10.0, 0.06, 0.045, speed)
+    still = rollout_grasps.grasp_events(g, distance, 10.0, 0.06, 0.045, np.zeros(len(g)))
+    assert moving["speed_m_s"] == 0.04 and still["speed_m_s"] == 0.0
+    assert "speed_m_s" not in _events(list(g))  # no speed given: none reported
+    assert rollout_grasps.summarise([moving, still, moving])["speed_m_s_median"] == 0.04
+
+
 def test_a_closing_on_nothing_is_a_miss_and_a_later_grasp_counts_as_any():
     r = _events([OPEN] * 10 + [0.03, EMPTY] + [EMPTY] * 8 + [OPEN] * 10 + [CAN] * 12)
     assert r["grasp"] == "missed" and r["width_m"] == EMPTY

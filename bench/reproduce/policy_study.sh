@@ -22,6 +22,14 @@
 #   joints300  ws-joints ws-clean's demonstrations     noaug300 reading the joints too: --set state=pose+joints
 #   rel300     ws-rel    ws-clean's demonstrations     joints300 predicting offsets from the joints:
 #              --set joint_targets=relative
+#   joints300x8 ws-joints-x8 joints300's run, rolled out with --action-steps 8 (a new chunk every
+#              0.8 s instead of 1.6 s: the DP's own n_action_steps of 8 of 16)
+#   mix400     ws-mix    ws-clean's 300 + 100 more with --noise $SIGMA   the joints300 recipe
+#              (DART's recovery data added to the clean demonstrations; only the 100 new
+#              episodes are recorded and cached)
+#   joints60k  ws-joints60k joints300's run trained on to STEPS=60000 (train --resume --steps:
+#              its cosine schedule stretched to the new length, so the rate rises again to
+#              half at step 30,000 and decays to 0 at 60,000)
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
 #              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
@@ -31,7 +39,8 @@
 #   smoke      ws-smoke  2 kept, --noise $SIGMA       dp, cpu-2h: the driver checked end to end
 #              (STEPS=4 VAL=1 EPISODES=1 TIME_LIMIT=1 EVAL_RECORD=1 EVAL_EPISODES=1: minutes)
 # A row on another row's demonstrations shares its files and its FSAE cache by hard links
-# (nothing is copied; both are written once and never changed in place).
+# (nothing is copied; both are written once and never changed in place); its trained runs
+# are copied.
 #
 # Knobs (environment): STUDY (runs/study), ROWS, PHASES (world record train openloop rollout),
 # SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the scenes every
@@ -85,6 +94,9 @@ row_spec() {
     grip300) echo "ws-grip 300 0 ws-clean dp cpu-2h - - gripper=binary" ;;
     joints300) echo "ws-joints 300 0 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
     rel300) echo "ws-rel 300 0 ws-clean dp cpu-2h - - state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    joints300x8) echo "ws-joints-x8 300 0 ws-joints dp cpu-2h joints300 8" ;;
+    mix400) echo "ws-mix 400 $SIGMA ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    joints60k) echo "ws-joints60k 300 0 ws-joints dp cpu-2h joints300 -" ;;
     act300) echo "ws-act 300 0 ws-clean act cpu-2h - -" ;;
     actchunk) echo "ws-actchunk 300 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h - -" ;;
@@ -138,8 +150,10 @@ world() {
   if [ "$base" != "-" ]; then  # another row's workspace: world, demos and cache by hard link
     mkdir -p "$ws"
     cp -al "$STUDY/$base/." "$ws/"
-    rm -rf "$ws/rollouts"
-    [ "$keep_runs" = 1 ] || rm -rf "$ws/policies"
+    rm -rf "$ws/rollouts" "$ws/policies"
+    # the runs copied, not linked: a run trained on appends to its train_log.jsonl, which
+    # through a link would append to the base row's too
+    if [ "$keep_runs" = 1 ]; then cp -a "$STUDY/$base/policies" "$ws/"; fi
   else
     $F init "$ws" -q
     $F sim world -w "$ws" -q
@@ -170,12 +184,13 @@ record() {
   say "record: $have demonstrations"
 }
 
-train_done() {
+train_done() {  # complete, and as long as STEPS asks (a run trained on past its end is not)
   local run_dir=$1
   [ -f "$run_dir/policy.json" ] && $PY -c '
 import json, sys
 s = json.load(open(sys.argv[1])).get("summary") or {}
-sys.exit(0 if s.get("complete") else 1)' "$run_dir/policy.json"
+want = int(sys.argv[2] or 0)
+sys.exit(0 if s.get("complete") and s.get("step", 0) >= want else 1)' "$run_dir/policy.json" "${STEPS:-}"
 }
 
 train() {
@@ -264,7 +279,8 @@ for PHASE in world record train openloop rollout; do
     [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, $policy $preset ${sets:-}"
     case $PHASE in
       world) timed world world "$ws" "$base" "$keep_runs" ;;
-      record) if [ "$base" = "-" ]; then timed record record "$ws" "$demos" "$noise"; fi ;;
+      # a row on another's demonstrations records only what it adds (mix400: noisy ones)
+      record) if [ "$base" = "-" ] || [ "$noise" != 0 ]; then timed record record "$ws" "$demos" "$noise"; fi ;;
       # shellcheck disable=SC2086 # the --set items are words
       train) if [ -z "$STEP" ]; then timed train train "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;

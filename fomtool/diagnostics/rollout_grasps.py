@@ -3,14 +3,15 @@ that decides a Collect_Can or Lid_Cup episode, from the recordings alone.
 
 Per episode: how often the gripper closed (past `--closing` m: the simulated PiPER opens
 to 70 mm, a can stops its fingers at 50-58 mm, a lid at 60-64 mm, so the thresholds are the
-task's unless given), and for the first closing the time, the
-horizontal distance from the flange to the target's placement then, and how far the fingers
-closed in the next second: stopped by an object (`grasped`, at least `--held` m open) or not
-(`missed`, closed on nothing); `never` when it never closed; `any_grasped` when any closing
-held something. The demonstrations of the same task give the reference (the scripted
-demonstrator closes once and always grasps). A policy that closes at the demonstrator's
-time a few centimetres off misses by positioning error; one that misses and never opens
-again stalls in a state no demonstration shows (a closed, empty gripper).
+task's unless given), and for the first closing the time, the horizontal distance from the
+flange to the target's placement then, the flange's speed then (the scripted demonstrator
+closes at a standstill: a policy that closes on the move closes before it has arrived), and
+how far the fingers closed in the next second: stopped by an object (`grasped`, at least
+`--held` m open) or not (`missed`, closed on nothing); `never` when it never closed;
+`any_grasped` when any closing held something. The demonstrations of the same task give the
+reference (the scripted demonstrator closes once and always grasps). A policy that closes at
+the demonstrator's time a few centimetres off misses by positioning error; one that misses
+and never opens again stalls in a state no demonstration shows (a closed, empty gripper).
 
     .venv/bin/python bench/diagnostics/rollout_grasps.py -w WS \\
         rollouts/Collect_Can/act-oracle/similar \\
@@ -46,9 +47,9 @@ def thresholds(task: str, closing: float | None, held: float | None) -> tuple[fl
 
 
 def grasp_events(gripper: np.ndarray, distance: np.ndarray, rate_hz: float, closing: float,
-                 held: float) -> dict[str, object]:  # fmt: skip
+                 held: float, speed: np.ndarray | None = None) -> dict[str, object]:  # fmt: skip
     """The closings of one gripper trace (m per tick) with the flange's horizontal distance
-    to the target (m per tick)."""
+    to the target (m per tick) and, where given, its speed (m/s per tick)."""
     closed = gripper < closing
     starts = np.flatnonzero(closed & ~np.r_[False, closed[:-1]])  # each time it closes
     row: dict[str, object] = {"closest_m": round(float(distance.min()), 4),
@@ -60,7 +61,8 @@ def grasp_events(gripper: np.ndarray, distance: np.ndarray, rate_hz: float, clos
     k = int(starts[0])
     return {**row, "grasp": "grasped" if widths[0] >= held else "missed",
             "any_grasped": any(w >= held for w in widths), "t_s": round(k / rate_hz, 2),
-            "distance_m": round(float(distance[k]), 4), "width_m": round(widths[0], 4)}  # fmt: skip
+            "distance_m": round(float(distance[k]), 4), "width_m": round(widths[0], 4),
+            **({} if speed is None else {"speed_m_s": round(float(speed[k]), 4)})}  # fmt: skip
 
 
 def grasp(path: Path, closing: float, held: float) -> dict[str, object]:
@@ -69,10 +71,12 @@ def grasp(path: Path, closing: float, held: float) -> dict[str, object]:
     ep = read_episode(path)
     tx, ty = ep.meta["placements"][ep.meta["active"]][:2]
     g = np.array([s.gripper_m for s in ep])
-    xy = np.array([s.end_pose[:2] for s in ep])
-    dist = np.hypot(xy[:, 0] - tx, xy[:, 1] - ty)
+    xyz = np.array([s.end_pose[:3] for s in ep])
+    dist = np.hypot(xyz[:, 0] - tx, xyz[:, 1] - ty)
     rate = float(ep.meta.get("rate_hz", 10.0))
-    return {"episode": path.name, **grasp_events(g, dist, rate, closing, held)}
+    # the speed over the tick that ends at each sample (0 at the first)
+    speed = np.r_[0.0, np.linalg.norm(np.diff(xyz, axis=0), axis=1) * rate]
+    return {"episode": path.name, **grasp_events(g, dist, rate, closing, held, speed)}
 
 
 def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
@@ -87,6 +91,9 @@ def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
         out["distance_m"] = [round(float(np.min(d)), 3), round(float(np.median(d)), 3),
                              round(float(np.max(d)), 3)]  # fmt: skip
         out["t_s_median"] = round(float(np.median([float(r["t_s"]) for r in closed])), 1)
+        speeds = [float(r["speed_m_s"]) for r in closed if "speed_m_s" in r]
+        if speeds:
+            out["speed_m_s_median"] = round(float(np.median(speeds)), 3)
     return out
 
 
