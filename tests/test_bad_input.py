@@ -372,6 +372,13 @@ CASES = [
     Case("record-demo-noise-on-the-real-arm", "sim",
          lambda ws, d: [*REC[:-1], "piper", "--noise", "0.02", "-w", str(ws)],
          "--noise needs --robot sim"),
+    Case("record-demo-pauses-negative", "sim",
+         lambda ws, d: [*REC, "--pauses", "-1", "-w", str(ws)], "--pauses -1"),
+    Case("record-demo-pauses-nan", "sim",
+         lambda ws, d: [*REC, "--pauses", "nan", "-w", str(ws)], "between 0 and 10"),
+    Case("record-demo-pauses-on-the-real-arm", "sim",
+         lambda ws, d: [*REC[:-1], "piper", "--pauses", "3", "-w", str(ws)],
+         "--pauses needs --robot sim"),
     # issue 36: demos export | show | viewer
     Case("demos-export-out-not-empty", "policy",
          lambda ws, d: ((d / "out").mkdir(), (d / "out/KEEP.txt").write_text("mine\n"),

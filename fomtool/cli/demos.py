@@ -57,6 +57,13 @@ def record_demo_cmd(
                           "/robot/action keeps the clean command (the label), "
                           "/robot/action_executed the executed one. 0: none."),
     ] = 0.0,
+    pauses: Annotated[
+        float,
+        typer.Option("--pauses", metavar="F",
+                     help="Simulation: the demonstrator's pauses (after arriving at a grasp, "
+                          "after closing, before releasing) F times as long as its style "
+                          "draws them. 1: as drawn."),
+    ] = 1.0,
     workspace: WorkspaceOpt = Path("."),
     json_out: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -74,7 +81,8 @@ def record_demo_cmd(
 
     ws = Workspace.open(workspace)
     summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
-                                 episodes, seed, distractors, max_seconds, noise=noise)  # fmt: skip
+                                 episodes, seed, distractors, max_seconds, noise=noise,
+                                 pauses=pauses)  # fmt: skip
     finish("record-demo", summary, json_out, quiet, rows=rows)
     signal_exit(exit_status(summary))
 

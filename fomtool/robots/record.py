@@ -29,6 +29,11 @@ follower executes the noisy command, `/robot/state` records where that took it, 
 executed one is `/robot/action_executed`. The demonstrator's closed loop does the recovering:
 its keyframes chain from its own clean plan, each motion is planned from the scene when the
 last is done, and it waits for the arm to settle (within the noise) before the next one.
+
+The demonstrator's pacing (`--pauses F`, simulation): its pauses (after arriving at a grasp,
+after closing, over the goal before releasing...) last F times as long as its style draws
+them. The scripted demonstrator closes 0.08-0.24 s after it arrives; a longer hold there shows
+a learner that a grasp closes at a standstill, where it has arrived.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ import contextlib
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -72,6 +77,7 @@ NOISE_STREAM = 0xDA27  # the noise's own random stream: the same seed places the
 # --noise: the demonstrator counts the arm as settled within this many sigmas of its clean
 # target (its own 0.01 rad tolerance would wait out every motion's 1.5 s cap under noise)
 SETTLE_SIGMAS = 3.0
+MAX_PAUSES = 10.0  # --pauses: beyond this a demonstration is mostly standing still
 MAX_NOISE_RAD = 0.5  # beyond this the follower's speed limits, not the noise, shape the motion
 EXECUTED_SCHEMA = {**SCHEMAS[ACTION_TOPIC], "title": "fomtool.RobotActionExecuted",
                    "description": "--noise: the leader's command the follower executed at one "
@@ -143,16 +149,16 @@ class ScriptedDemo:
     """The simulated lab's episode: the objects placed for the task, a scripted leader arm doing
     it on the robot's bus; over once the demonstrator is done (and POST_ROLL_S later).
     `noise` > 0: the leader's joint targets carry DART noise of that sigma (rad), the label
-    stays clean (`clean_action`)."""
+    stays clean (`clean_action`); `pauses` multiplies the style's pauses."""
 
     def __init__(self, robot: Any, task_name: str, active: str, passive: str,
-                 distractors: int = 0, noise: float = 0.0):  # fmt: skip
+                 distractors: int = 0, noise: float = 0.0, pauses: float = 1.0):  # fmt: skip
         from fomtool.sim.tasks import get_task
 
         self.robot, self.lab = robot, robot.lab
         self.task = get_task(task_name)
         self.active, self.passive, self.distractors = active, passive, distractors
-        self.noise = noise
+        self.noise, self.pauses = noise, pauses
         self._leader_bus = robot.open_leader()
         self.leader: Any = None
         self._done_at: float | None = None
@@ -164,7 +170,8 @@ class ScriptedDemo:
         rng = np.random.default_rng(list(seed))
         placements = self.lab.reset_episode(self.task, self.active, self.passive, rng,
                                             self.distractors)  # fmt: skip
-        style = Style.draw(rng)
+        style = Style.draw(rng)  # drawn as without --pauses: the same seed, the same style
+        style = replace(style, pause_scale=style.pause_scale * self.pauses)
         args = (self.task, self.lab.scene, style, self._leader_bus)
         if self.noise > 0:
             # its own stream: with and without --noise the same seed sets the same scene
@@ -179,6 +186,7 @@ class ScriptedDemo:
             "gripper": "clean", "label": ACTION_TOPIC, "executed": EXECUTED_TOPIC}}  # fmt: skip
         return {
             **noise_meta,
+            **({} if self.pauses == 1.0 else {"pauses": self.pauses}),
             "world_seed": self.lab.spec.seed,
             "placements": placements,
             "distractor_ids": [k for k in placements if k not in (self.active, self.passive)],
@@ -367,11 +375,12 @@ def record_demos(
     keys: bool | None = None,
     arm: Robot | None = None,
     noise: float = 0.0,
+    pauses: float = 1.0,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Record `episodes` episodes into demos/<task>/ (added after those already there).
     Returns (summary, one row per recorded episode). `arm`: an unconnected robot to use
-    instead of the one `robot` names. `noise`: DART noise (rad, simulation; the module
-    docstring)."""
+    instead of the one `robot` names. `noise`: DART noise (rad, simulation), `pauses`: the
+    demonstrator's pauses multiplied (simulation; both in the module docstring)."""
     if episodes < 1:
         raise FomtoolError("--episodes must be at least 1")
     if distractors < 0:
@@ -379,9 +388,16 @@ def record_demos(
     if not (math.isfinite(noise) and 0.0 <= noise <= MAX_NOISE_RAD):
         raise FomtoolError(f"--noise {noise}: give a sigma in rad between 0 and {MAX_NOISE_RAD}"
                            " (e.g. 0.02)")  # fmt: skip
-    if noise > 0 and (arm.name if arm is not None else robot) != "sim":
+    if not (math.isfinite(pauses) and 0.0 <= pauses <= MAX_PAUSES):
+        raise FomtoolError(f"--pauses {pauses}: give a factor between 0 and {MAX_PAUSES:g} "
+                           "(1: as drawn)")  # fmt: skip
+    simulated = (arm.name if arm is not None else robot) == "sim"
+    if noise > 0 and not simulated:
         raise FomtoolError("--noise needs --robot sim: on the real arm the operator's leader "
                            "arm is the command, and nothing here may move it")  # fmt: skip
+    if pauses != 1.0 and not simulated:
+        raise FomtoolError("--pauses needs --robot sim: on the real arm the operator paces "
+                           "the demonstration")  # fmt: skip
     check_writable(ws.demos_dir(task), "demos folder")  # before the robot is opened
     arm = arm or _open(ws, robot, task, active, passive, distractors)
     max_seconds = max_seconds or DEFAULT_MAX_SECONDS[arm.name]
@@ -391,8 +407,8 @@ def record_demos(
     stopped_by = None
     try:
         arm.connect()
-        scene = (ScriptedDemo(arm, task, active, passive, distractors, noise) if arm.simulated
-                 else OperatorDemo())  # fmt: skip
+        scene = (ScriptedDemo(arm, task, active, passive, distractors, noise, pauses)
+                 if arm.simulated else OperatorDemo())  # fmt: skip
         with Controls(keys) as controls:
             attempt = 0
             while len(rows) < episodes:
@@ -428,6 +444,7 @@ def record_demos(
         "overruns": sum(r["overruns"] for r in rows),
         "stopped_by": stopped_by,
         "noise_rad": noise or None,
+        "pauses": pauses,
     }
     if not arm.simulated:
         summary.pop("simulated_s")
