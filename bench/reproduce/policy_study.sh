@@ -27,6 +27,8 @@
 #   mix400     ws-mix    ws-clean's 300 + 100 more with --noise $SIGMA   the joints300 recipe
 #              (DART's recovery data added to the clean demonstrations; only the 100 new
 #              episodes are recorded and cached)
+#   pause300   ws-pause  300 recorded with --pauses 3   the joints300 recipe (the demonstrator
+#              holds 3x as long at the grasp before closing, and at its other pauses)
 #   joints60k  ws-joints60k joints300's run trained on to STEPS=60000 (train --resume --steps:
 #              its cosine schedule stretched to the new length, so the rate rises again to
 #              half at step 30,000 and decays to 0 at 60,000)
@@ -83,23 +85,25 @@ export OMP_NUM_THREADS=$THREADS
 PY=.venv/bin/python
 F=.venv/bin/fomtool
 
-# row -> "workspace demos noise base policy preset run action-steps --set..." (run "-": the
-# row's name; action-steps "-": the run's own)
+# row -> "workspace demos noise pauses base policy preset run action-steps --set..." (noise
+# and pauses: record-demo's --noise and --pauses; run "-": the row's name; action-steps "-":
+# the run's own)
 row_spec() {
   case $1 in
-    clean300) echo "ws-clean 300 0 - dp cpu-2h - -" ;;
-    dart300) echo "ws-dart 300 $SIGMA - dp cpu-2h - -" ;;
-    wide300) echo "ws-wide 300 0 ws-clean dp cpu-2h - - down_dims=[64,128,256]" ;;
-    noaug300) echo "ws-noaug 300 0 ws-clean dp cpu-2h - - fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    grip300) echo "ws-grip 300 0 ws-clean dp cpu-2h - - gripper=binary" ;;
-    joints300) echo "ws-joints 300 0 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    rel300) echo "ws-rel 300 0 ws-clean dp cpu-2h - - state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    joints300x8) echo "ws-joints-x8 300 0 ws-joints dp cpu-2h joints300 8" ;;
-    mix400) echo "ws-mix 400 $SIGMA ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    joints60k) echo "ws-joints60k 300 0 ws-joints dp cpu-2h joints300 -" ;;
-    act300) echo "ws-act 300 0 ws-clean act cpu-2h - -" ;;
-    actchunk) echo "ws-actchunk 300 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
-    smoke) echo "ws-smoke 2 $SIGMA - dp cpu-2h - -" ;;
+    clean300) echo "ws-clean 300 0 1 - dp cpu-2h - -" ;;
+    dart300) echo "ws-dart 300 $SIGMA 1 - dp cpu-2h - -" ;;
+    wide300) echo "ws-wide 300 0 1 ws-clean dp cpu-2h - - down_dims=[64,128,256]" ;;
+    noaug300) echo "ws-noaug 300 0 1 ws-clean dp cpu-2h - - fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    grip300) echo "ws-grip 300 0 1 ws-clean dp cpu-2h - - gripper=binary" ;;
+    joints300) echo "ws-joints 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    rel300) echo "ws-rel 300 0 1 ws-clean dp cpu-2h - - state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    joints300x8) echo "ws-joints-x8 300 0 1 ws-joints dp cpu-2h joints300 8" ;;
+    mix400) echo "ws-mix 400 $SIGMA 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    pause300) echo "ws-pause 300 0 3 - dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    joints60k) echo "ws-joints60k 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
+    act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - -" ;;
+    actchunk) echo "ws-actchunk 300 0 1 ws-act act cpu-2h act300 $ACT_EXEC" ;;
+    smoke) echo "ws-smoke 2 $SIGMA 1 - dp cpu-2h - -" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }
@@ -161,7 +165,7 @@ world() {
 }
 
 record() {
-  local ws=$1 want=$2 noise=$3
+  local ws=$1 want=$2 noise=$3 pauses=$4
   local tries=0 have
   have=$(kept_demos "$ws" "$noise")
   while [ "$have" -lt "$want" ]; do
@@ -177,7 +181,7 @@ record() {
     fi
     say "record: $have of $want, recording $((want - have)) (noise $noise)"
     $F record-demo -w "$ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" --robot sim \
-      --episodes $((want - have)) --seed 0 --noise "$noise" --json -q \
+      --episodes $((want - have)) --seed 0 --noise "$noise" --pauses "$pauses" --json -q \
       > "$STUDY/$ROW/record-$(date +%s).json"
     have=$(kept_demos "$ws" "$noise")
   done
@@ -268,7 +272,7 @@ for PHASE in world record train openloop rollout; do
   has_phase "$PHASE" || continue
   for ROW in $ROWS; do
     STEP=""
-    read -r wsname demos noise base policy preset run exec sets <<< "$(row_spec "${ROW%@*}")"
+    read -r wsname demos noise pauses base policy preset run exec sets <<< "$(row_spec "${ROW%@*}")"
     RUN=${ROW%@*} keep_runs=0
     if [ "$run" != "-" ]; then RUN=$run keep_runs=1; fi
     if [[ $ROW == *@* ]]; then  # a checkpoint of a trained row: its own workspace, by links
@@ -276,11 +280,11 @@ for PHASE in world record train openloop rollout; do
     fi
     ws="$STUDY/$wsname"
     mkdir -p "$STUDY/$ROW"
-    [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, $policy $preset ${sets:-}"
+    [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, pauses $pauses, $policy $preset ${sets:-}"
     case $PHASE in
       world) timed world world "$ws" "$base" "$keep_runs" ;;
       # a row on another's demonstrations records only what it adds (mix400: noisy ones)
-      record) if [ "$base" = "-" ] || [ "$noise" != 0 ]; then timed record record "$ws" "$demos" "$noise"; fi ;;
+      record) if [ "$base" = "-" ] || [ "$noise" != 0 ]; then timed record record "$ws" "$demos" "$noise" "$pauses"; fi ;;
       # shellcheck disable=SC2086 # the --set items are words
       train) if [ -z "$STEP" ]; then timed train train "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;
