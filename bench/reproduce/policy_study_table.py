@@ -28,8 +28,8 @@ TASK = "Collect_Can"
 
 
 def spec(row: str) -> list[str]:
-    """The driver's own description of a row (workspace demos noise base policy preset run
-    action-steps --set...): asked of the script, so the two never disagree."""
+    """The driver's own description of a row (workspace demos noise pauses base policy preset
+    run action-steps --set...): asked of the script, so the two never disagree."""
     script = (f"source <(sed -n '/^row_spec()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
               f"ACT_EXEC=${{ACT_EXEC:-30}} SIGMA=${{SIGMA:-0.02}} row_spec {shlex.quote(row)}")
     out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
@@ -55,12 +55,13 @@ def last_json(text: str | None) -> Any:
 
 def row_of(study: Path, row: str, kept: Path | None = None) -> dict[str, Any]:
     name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
-    ws, demos, noise, base, policy, _preset, run, exec_, *sets = spec(name)
+    ws, demos, noise, pauses, base, policy, _preset, run, exec_, *sets = spec(name)
     run = name if run == "-" else run
     if step:
         ws = f"ws-{name}-s{step}"
     out: dict[str, Any] = {"row": row, "policy": policy, "noise_rad": float(noise),
-                           "demos": int(demos), "sets": sets, "action_steps": exec_,
+                           "pauses": float(pauses), "demos": int(demos), "sets": sets,
+                           "action_steps": exec_, "run": run,
                            "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
     mine = kept / row if kept is not None else None  # the row's outputs, kept by the driver
@@ -109,7 +110,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             "|---|---|---|---|---|---|---|---|")  # fmt: skip
     lines = [head]
     for r in rows:
-        change = ", ".join(filter(None, [f"--noise {r['noise_rad']}" if r["noise_rad"] else "",
+        change = ", ".join(filter(None, [f"{r['run']}'s run" if r["run"] != r["row"] else "",
+                                         f"--noise {r['noise_rad']}" if r["noise_rad"] else "",
+                                         f"--pauses {r['pauses']:g}" if r["pauses"] != 1 else "",
                                          " ".join(r["sets"]),
                                          "" if r["action_steps"] == "-" else
                                          f"--action-steps {r['action_steps']}"]))  # fmt: skip
