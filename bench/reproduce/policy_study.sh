@@ -283,8 +283,9 @@ for PHASE in world record train openloop rollout; do
     [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, pauses $pauses, $policy $preset ${sets:-}"
     case $PHASE in
       world) timed world world "$ws" "$base" "$keep_runs" ;;
-      # a row on another's demonstrations records only what it adds (mix400: noisy ones)
-      record) if [ "$base" = "-" ] || [ "$noise" != 0 ]; then timed record record "$ws" "$demos" "$noise" "$pauses"; fi ;;
+      # tops up to the row's count: nothing for a row on another's demonstrations unless it
+      # asks for more (mix400: its noisy ones)
+      record) timed record record "$ws" "$demos" "$noise" "$pauses" ;;
       # shellcheck disable=SC2086 # the --set items are words
       train) if [ -z "$STEP" ]; then timed train train "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;
