@@ -1,6 +1,7 @@
 """The rollout diagnostics in bench/: rollout_grasps.py (the closings of a gripper trace),
 segmenter_on_scenes.py (which object a detection lands on), fsae_mask_agreement.py (the
-truth it reads from the recordings) and segmenter_in_rollouts.py (recorded outlines)."""
+truth it reads from the recordings), segmenter_in_rollouts.py (recorded outlines) and
+replay_demo.py (a replay against its demonstration)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import torch
 from fomtool.diagnostics import (
     fill_policy_cache,
     fsae_mask_agreement,
+    replay_demo,
     rollout_grasps,
     segmenter_in_rollouts,
     segmenter_on_scenes,
@@ -148,3 +150,16 @@ def test_a_recorded_outline_fills_back_to_its_mask():
     ys, xs = np.nonzero(mask)
     assert (ys.min(), ys.max(), xs.min(), xs.max()) == (2, 6, 4, 12)
     assert m.outline_mask([[0.1, 0.1], [0.2, 0.2]], (10, 10)) is None  # no area: no detection
+
+
+def test_replay_fidelity_finds_the_ticks_a_replay_runs_late():
+    t = np.linspace(0, 1, 40)[:, None]
+    demo = np.hstack([0.3 * t**2, 0.1 * t, 0 * t])  # m: a flange path, one sample a tick
+    late = np.vstack([demo[:1], demo[:-1]])  # the same path a tick late
+    assert replay_demo.fidelity(demo, demo) == {"mean_mm": 0.0, "max_mm": 0.0, "shift_ticks": 0}
+    r = replay_demo.fidelity(late, demo)
+    assert r["shift_ticks"] == 1 and r["max_mm"] == pytest.approx(
+        1000 * np.linalg.norm(demo[-1] - demo[-2]), abs=0.01)
+    actions = np.arange(5.0)[:, None]
+    replayed = replay_demo.RecordedActions(actions, offset=1)
+    assert [float(replayed.step()[0]) for _ in range(6)] == [1, 2, 3, 4, 4, 4]

@@ -159,6 +159,22 @@ def test_limit_joint_targets_pure():
         limit_joint_targets([0, 0], q, 0.1)
 
 
+def test_joint_caps_step_from_the_last_command_and_bound_the_lead():
+    """The step caps the command stream (from the last command), the lead how far a target
+    runs ahead of the measured arm: a stream can run ahead of a lagging arm, as a
+    teleoperator's leader does, but never further than the lead."""
+    q = np.zeros(6)
+    previous = np.array([0.2, 0.2, 0.0, 0.2, 0.2, 0.2])
+    t = limit_joint_targets([1] * 6, q, 0.05, previous_rad=previous, max_lead_rad=0.25)
+    assert t == pytest.approx([0.25, 0.25, 0.0, 0.25, 0.25, 0.25])  # 0.2 + 0.05, J3 limit 0
+    t = limit_joint_targets([1] * 6, q, 0.05, previous_rad=previous + 0.1, max_lead_rad=0.25)
+    assert t == pytest.approx([0.25, 0.25, 0.0, 0.25, 0.25, 0.25])  # the lead binds
+    t = limit_joint_targets([0.1] * 6, q, 0.05, previous_rad=previous, max_lead_rad=0.25)
+    assert t == pytest.approx([0.15, 0.15, 0.0, 0.15, 0.15, 0.15])  # back down at the step
+    # without a previous command the step counts from the measured position
+    assert limit_joint_targets([1] * 6, q, 0.05, max_lead_rad=0.25)[0] == pytest.approx(0.05)
+
+
 def test_gripper_clamped_and_capped(arm):
     driver, follower, plant = arm
     ready(driver)

@@ -170,7 +170,8 @@ def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
     raw = R.read_mcap(folder / "episode_000000.mcap")
     chunks = [json.loads(m.data) for m in raw.messages["/policy/chunk"]]
     assert [c["replanned"] for c in chunks] == [True, False, True, False, True]
-    assert all(len(c["actions"]) == 30 for c in chunks if c["replanned"])
+    # the chunk from its step 1 on (action_offset): the arm heads for step 1 over the tick
+    assert all(len(c["actions"]) == 29 for c in chunks if c["replanned"])
 
 
 def test_act_executes_k_actions_of_each_chunk_or_ensembles():

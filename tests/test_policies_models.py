@@ -58,7 +58,7 @@ def test_paper_act_encoder_reads_258_tokens():
     seen = []
     model.encoder[0].register_forward_hook(lambda m, a, o: seen.append(a[0].shape))
     out = model.predict_chunk(fsae_batch(1, 64, 30))
-    assert seen == [torch.Size([1, 258, 512])] and out.shape == (1, 30, 7)
+    assert seen == [torch.Size([1, 258, 512])] and out.shape == (1, 29, 7)  # from step 1
     assert act_preset("cpu").encoder_tokens == 258
 
 
@@ -75,6 +75,21 @@ def test_ddim_35_steps_give_finite_actions_inside_the_range():
     act = model.predict_chunk(batch, generator=torch.Generator().manual_seed(1))
     assert act.shape == (3, 16, 7)
     assert (act >= lo - 1e-5).all() and (act <= hi + 1e-5).all()
+    # the executed steps start at the action offset (1): the sample's steps 1..16
+    assert torch.allclose(act, model.action_norm.inverse(x[:, 1:17]), atol=1e-6)
+    model.config.action_offset = 0
+    act0 = model.predict_chunk(batch, generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(act0, model.action_norm.inverse(x[:, :16]), atol=1e-6)
+
+
+def test_action_offset_bounds_the_executed_steps():
+    with pytest.raises(FomtoolError, match="less the action offset"):
+        dp_preset("cpu", n_action_steps=24).validate()  # 24 of a 24-step horizon, offset 1
+    assert dp_preset("cpu", n_action_steps=24, action_offset=0).validate().n_action_steps == 24
+    with pytest.raises(FomtoolError, match="action_offset must be 0 or 1"):
+        act_preset("cpu", action_offset=2).validate()
+    with pytest.raises(FomtoolError, match="less the action offset"):
+        act_preset("cpu", n_action_steps=30).validate()
 
 
 def test_temporal_ensembling_against_hand_computed_values():

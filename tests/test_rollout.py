@@ -22,7 +22,7 @@ from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
 
 from fomtool.data import episodes as R
 from fomtool.data.images import read_image
-from fomtool.diagnostics import policy_open_loop, segmenter_in_rollouts
+from fomtool.diagnostics import policy_open_loop, replay_demo, segmenter_in_rollouts
 from fomtool.errors import FomtoolError
 from fomtool.policies.inference import DetectionHold
 from fomtool.policies.train import TrainOptions, train
@@ -179,11 +179,13 @@ def test_dp_rollout_runs_an_episode_and_records_it(ws, seg, cli):
                                    atol=2e-5)  # fmt: skip
         times = [c["t_s"] for c in cmds["commands"]]
         np.testing.assert_allclose(times, tick * 0.1 + np.arange(5) * 0.02, atol=1e-9)
-    # the driver's cap: no command sent more than 0.05 rad from the joints measured before it
+    # the driver's caps: no command more than the lead (0.25 rad) from the joints measured
+    # before it, none more than the step (0.05 rad) from the one before
     joints = ep.joints
     sent = np.array([c["sent_joints_rad"] for t in _by_tick(ep, COMMANDS_TOPIC)
                      for c in t["commands"]])  # fmt: skip
-    assert np.abs(sent[::5] - joints).max() <= 0.05 + 1e-6
+    assert np.abs(sent[::5] - joints).max() <= 0.25 + 1e-6
+    assert np.abs(np.diff(sent, axis=0)).max() <= 0.05 + 1e-6
     dets = _by_tick(ep, DETECTIONS_TOPIC.format("static"))
     assert {d["role"] for d in dets[0]["fos"]} == {"active", "passive"}
     assert {d["fo"] for d in dets[0]["fos"]} == {ACTIVE, PASSIVE}
@@ -213,7 +215,8 @@ def test_act_oracle_similar_via_the_cli(ws, cli):
     assert ep.complete and len(ep) == 5
     assert ep.meta["scenario"]["confusers"] == [MATE]  # the SimilarFO beside the target
     chunks = _by_tick(ep, CHUNK_TOPIC)
-    assert all(c["replanned"] and len(c["actions"]) == 30 for c in chunks)  # ACT: every tick
+    # ACT: every tick, the chunk from its step 1 on (the action offset)
+    assert all(c["replanned"] and len(c["actions"]) == 29 for c in chunks)
     dets = [d for t in _by_tick(ep, DETECTIONS_TOPIC.format("static")) for d in t["fos"]]
     assert {d["state"] for d in dets} <= {"oracle", "lost"} and any(
         d["state"] == "oracle" and d["box_xyxy"] for d in dets)  # fmt: skip
@@ -251,7 +254,7 @@ def test_baseline_rollout_in_the_similar_setting(ws, seg, policy, tmp_path):
     assert ep.complete and len(ep) == 5 and ep.meta["scenario"]["confusers"] == [MATE]
     chunks = _by_tick(ep, CHUNK_TOPIC)
     assert chunks[0]["replanned"] and np.isfinite(chunks[0]["actions"]).all()
-    assert len(chunks[0]["actions"]) == (16 if fam == "dp" else 30)
+    assert len(chunks[0]["actions"]) == (16 if fam == "dp" else 29)  # ACT: from step 1
     ticks = _by_tick(ep, DETECTIONS_TOPIC.format("static"))
     if policy == "act-scene":  # whole images: no FO is ever looked for
         assert all(not t["fos"] for t in ticks) and ep.meta["detections"] == {}
@@ -361,15 +364,30 @@ def test_the_open_loop_bench_replans_a_dp_as_often_as_asked(ws):
     open_loop.set_action_steps(policy, 1)
     every_tick = open_loop.episode_errors(policy, w, episode, oracle)
     assert every_tick["plans"] == every_tick["ticks"] > chunked["plans"]
-    with pytest.raises(ValueError, match="1 to 24"):
-        open_loop.set_action_steps(policy, 25)
+    with pytest.raises(ValueError, match="1 to 23"):  # a 24-step horizon from its step 1
+        open_loop.set_action_steps(policy, 24)
     # ACT: its chunked execution (k of each chunk) instead of the temporal ensemble (0)
     _, act, _ = open_loop.load_run(str(ws), str(runs["act"]), 1)
     open_loop.set_action_steps(act, 10)
     chunked = open_loop.episode_errors(act, w, episode, oracle)
     assert chunked["plans"] == math.ceil(chunked["ticks"] / 10)
-    with pytest.raises(ValueError, match="0 .temporal ensembling. or 1 to 30"):
-        open_loop.set_action_steps(act, 31)
+    with pytest.raises(ValueError, match="0 .temporal ensembling. or 1 to 29"):
+        open_loop.set_action_steps(act, 30)
+
+
+def test_the_runner_reproduces_a_demonstration_a_perfect_imitator_replays(ws):
+    """A demonstration's own actions through the runner: with the action offset and the
+    driver's lead cap the flange follows the demonstration tick for tick; the runner before
+    them (no offset, 0.05 rad from the measured arm) ran it a tick late and slower."""
+    w = Workspace.open(ws)
+    path = sorted(w.demos_dir(TASK).glob("*.mcap"))[0]
+    now = replay_demo.replay(w, path)
+    before = replay_demo.replay(w, path, offset=0, max_step=None, max_lead=0.05)
+    assert now["shift_ticks"] == 0 and before["shift_ticks"] == 1
+    assert now["mean_mm"] < before["mean_mm"] / 2
+    assert now["peak_joint_speed_rad_s"] == pytest.approx(now["demo_peak_joint_speed_rad_s"],
+                                                          rel=0.05)  # fmt: skip
+    assert before["peak_joint_speed_rad_s"] < now["peak_joint_speed_rad_s"]
 
 
 def test_the_open_loop_bench_splits_a_dps_error_into_the_samplers_spread(ws):

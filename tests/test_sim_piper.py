@@ -72,9 +72,8 @@ def test_enable_and_move(live):
 def test_targets_clamped_at_the_limits(live):
     driver, sim, arm = live
     driver.enable()
-    # J1 travels 150 deg: the arm brakes onto every target, so a target at most max_step_rad
-    # ahead moves it at sqrt(2 x 5 rad/s^2 x max_step_rad), 1.4 rad/s with 0.2 rad
-    driver.max_step_rad = 0.2
+    # J1 travels 150 deg: the arm brakes onto every target, so a target at most max_lead_rad
+    # ahead moves it at sqrt(2 x 5 rad/s^2 x max_lead_rad), 1.6 rad/s with 0.25 rad
     driver.set_mode_can_joint(speed_percent=100)
     wild = np.array([3.5, 3.6, 0.5, -2.5, 2.0, 9.0])  # every joint beyond its range
     sent = driver.send_joint_targets(wild)

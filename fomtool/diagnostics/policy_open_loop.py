@@ -43,8 +43,12 @@ from fomtool.workspace import Workspace  # noqa: E402
 
 
 def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[str, float]:
-    """Mean |action - demonstrator's| of the policy and of holding still, over one episode."""
+    """Mean |action - demonstrator's| of the policy and of holding still, over one episode.
+    The demonstrator's action of tick i + the run's action offset is the one the policy's
+    action at tick i stands for (the chunk's step the arm heads for over the tick)."""
     ep = read_episode(path)
+    offset = policy.model.config.action_offset
+    labels = np.c_[ep.action_joints, ep.action_gripper]
     active, passive = ep.meta["active"], ep.meta["passive"]
     if policy.vision.told_fos:
         if oracle:
@@ -58,7 +62,7 @@ def episode_errors(policy: Policy, ws: Workspace, path, oracle: bool) -> dict[st
         a = policy.step({v: ep.image(v, i) for v in VIEWS}, s.end_pose, s.gripper_m, truth,
                         s.joints_rad)
         plans += policy.replanned
-        want = np.r_[s.action_joints_rad, s.action_gripper_m]
+        want = labels[min(i + offset, len(ep) - 1)]
         err.append(np.abs(a - want))
         hold.append(np.abs(np.r_[s.joints_rad, s.gripper_m] - want))
     e, h = np.mean(err, 0), np.mean(hold, 0)
@@ -81,7 +85,8 @@ def chunk_spread(policy: Policy, ws: Workspace, path, oracle: bool, samples: int
         policy.set_fos(bank.load(ws, ep.meta["active"], policy.seg),
                        bank.load(ws, ep.meta["passive"], policy.seg))  # fmt: skip
     policy.reset()
-    want = np.asarray(ep.action_joints)
+    offset = policy.model.config.action_offset
+    want = np.asarray(ep.action_joints)[offset:]  # label k of a chunk is tick i + offset + k
     rows = []
     for i, s in enumerate(ep):
         truth = {v: ep.masks(v, i) for v in VIEWS} if oracle else None
@@ -91,7 +96,9 @@ def chunk_spread(policy: Policy, ws: Workspace, path, oracle: bool, samples: int
                   [0, :, :6].cpu().numpy() for k in range(samples) if i % every == 0]  # fmt: skip
         if not chunks:
             continue
-        c = np.stack(chunks)[:, : len(ep) - i]  # near the end: the part with labels
+        c = np.stack(chunks)[:, : len(want) - i]  # near the end: the part with labels
+        if not c.shape[1]:
+            continue
         labels = want[i : i + c.shape[1]]
         rows.append([c.std(0).mean(), np.abs(c.mean(0) - labels).mean(),
                      np.abs(c - labels).mean(), np.abs(c[:, 0] - labels[0]).mean()])  # fmt: skip

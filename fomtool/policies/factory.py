@@ -28,7 +28,8 @@ PRESETS = ("paper", "cpu", "cpu-2h")
 # range is one line here, not a ZeroDivisionError or an endless loop deep in the model.
 MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
                "temporal_ensemble_coeff", "betas", "ema_max_decay", "image_shift",
-               "fsae_shift", "box_noise", "feature_noise", "n_action_steps"}  # fmt: skip
+               "fsae_shift", "box_noise", "feature_noise", "n_action_steps",
+               "action_offset"}  # fmt: skip
 BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
 # `gripper`: the commanded opening as recorded, or snapped open or closed (dataset.gripper_as)
 GRIPPER_MODES = ("width", "binary")

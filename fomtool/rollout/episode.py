@@ -67,8 +67,9 @@ EXTRA_SCHEMAS: dict[str, dict[str, Any]] = {
     CHUNK_TOPIC: {
         "title": "fomtool.PolicyChunk",
         "description": "The chunk the policy predicted at this tick (leader joint targets in "
-                       "rad and gripper in m per step): DP its 16 executed steps when it "
-                       "replanned, ACT its whole chunk every tick.",
+                       "rad and gripper in m per step), from the step the arm heads for over "
+                       "the tick on (the run's action_offset): DP its 16 executed steps when "
+                       "it replanned, ACT the rest of its chunk every tick.",
         "type": "object",
         "properties": {"tick": {"type": "integer"}, "replanned": {"type": "boolean"},
                        "actions": {"type": "array", "items": _VEC},

@@ -58,6 +58,7 @@ from fomtool.robots.controls import Controls
 from fomtool.robots.interpolate import COMMAND_HZ
 from fomtool.robots.loop import PERIOD_S
 from fomtool.robots.open import open_robot
+from fomtool.robots.piper.driver import MAX_LEAD_RAD
 from fomtool.robots.robot import ROBOTS, Robot
 from fomtool.rollout.episode import (
     EXTRA_SCHEMAS,
@@ -80,6 +81,9 @@ MASKS = ("segmenter", "oracle")
 # capped speed; a policy that has not finished by then has failed.
 TIME_LIMIT_S = {"Collect_Can": 40.0, "Push_Box": 40.0, "Lid_Cup": 45.0}
 HOLD_TICKS = 3
+# what a rollout summary written before the runner had them ran with: no action offset, and
+# the driver's step cap measured from the arm (no lead cap: fomtool/robots/piper/driver.py)
+BEFORE_RUNNER = {"action_offset": 0, "max_lead_rad": None}
 
 @dataclass
 class RolloutOptions:
@@ -233,11 +237,11 @@ def _load_policy(ws: Workspace, opts: RolloutOptions, p: dict[str, Any], segment
 
 def set_action_steps(policy: Any, k: int | None) -> int:
     """How the model runs its chunks (`--action-steps`): DP executes k of its horizon's
-    actions before it replans (1 to the horizon); ACT predicts a chunk at every tick and
-    ensembles them (0) or executes k of each chunk (1 to its chunk size). None keeps the
-    run's. Returns the value in force."""
+    actions before it replans (1 to the horizon less the action offset); ACT predicts a chunk
+    at every tick and ensembles them (0) or executes k of each chunk (1 to its chunk size
+    less the offset). None keeps the run's. Returns the value in force."""
     cfg = policy.model.config
-    horizon = int(getattr(cfg, "horizon", getattr(cfg, "chunk_size", 0)))
+    horizon = int(getattr(cfg, "horizon", getattr(cfg, "chunk_size", 0))) - cfg.action_offset
     low = 0 if hasattr(cfg, "chunk_size") else 1
     if k is not None:
         if not low <= k <= horizon:
@@ -285,7 +289,7 @@ def run_rollouts(
     folder = output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting)
     summary = _start_summary(folder, opts, p["run_dir"], (demo_fo, target, passive),
                              p["time_limit_s"], opts.masks if p["vision"].fsae else None,
-                             action_steps)  # fmt: skip
+                             action_steps, policy.model.config.action_offset)  # fmt: skip
     arm = arm or open_robot(ws, opts.robot, drive=True, paced=opts.paced, segmented=oracle)
     keys = os.isatty(0) if keys is None else keys
     wall0 = time.monotonic()
@@ -331,18 +335,21 @@ def run_rollouts(
 
 def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
                    fos: tuple[str, str, str], limit: float, masks: str | None,
-                   action_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
+                   action_steps: int | None = None, action_offset: int = 1
+                   ) -> dict[str, Any]:  # fmt: skip
     """A fresh summary, or (--resume) the earlier one, whose settings must match. `masks`:
     where FSAE's masks come from (None: a policy without FSAE), as train's summary says;
     `action_steps`: the actions executed per chunk, and `step` the checkpoint's (None:
     last.pt); a summary written before they were recorded has neither, and is continued as
-    it was."""
+    it was. One written before the runner's action offset and joint lead cap (RUNNER) was
+    made by a runner without them (BEFORE_RUNNER), and is not continued by this one."""
     demo_fo, target, passive = fos
     base = {"task": opts.task, "policy": opts.policy, "run": run_dir.name,
             "setting": opts.setting, "masks": masks, "demo_fo": demo_fo,
             "target": target, "passive": passive, "seed": opts.seed, "robot": opts.robot,
             "time_limit_s": limit, "hold_ticks": opts.hold_ticks,
-            "action_steps": action_steps, "step": opts.step}  # fmt: skip
+            "action_steps": action_steps, "step": opts.step,
+            "action_offset": action_offset, "max_lead_rad": MAX_LEAD_RAD}  # fmt: skip
     path = folder / "summary.json"
     existing = folder.is_dir() and (path.exists() or episode_paths(folder))
     if existing and not opts.resume:
@@ -351,6 +358,7 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
     if not existing:
         return {**base, "episodes": [], "successes": 0, "n": 0, "stopped_by": None}
     old = read_json(path, "rollout summary") if path.exists() else {"episodes": []}
+    old = {**BEFORE_RUNNER, **old}
     changed = [k for k, v in base.items() if k in old and old[k] != v]
     if changed:
         raise FomtoolError(f"--resume continues {folder} with its own settings; "

@@ -39,6 +39,7 @@ class ACTConfig:
     # predicted, no ensembling (LeRobot's default execution: 87.6 % on transfer-cube against
     # 70.8 % ensembled, its PR #319)
     n_action_steps: int = 0
+    action_offset: int = 1  # the chunk's first executed step, as DiffusionConfig's
     scene_size: int = 224
     scene_width: int = 64
     gripper: str = "width"  # width: the commanded opening (m); binary: open or closed
@@ -68,9 +69,12 @@ class ACTConfig:
 
     def validate(self) -> ACTConfig:
         vision = get_vision(self.vision, VISIONS)
-        if not 0 <= self.n_action_steps <= self.chunk_size:
+        if self.action_offset not in (0, 1):
+            raise FomtoolError(f"action_offset must be 0 or 1, got {self.action_offset}")
+        if not 0 <= self.n_action_steps <= self.chunk_size - self.action_offset:
             raise FomtoolError(f"n_action_steps must be 0 (temporal ensembling) to chunk_size "
-                               f"{self.chunk_size}, got {self.n_action_steps}")  # fmt: skip
+                               f"less the action offset ({self.chunk_size - self.action_offset}"
+                               f"), got {self.n_action_steps}")  # fmt: skip
         self.state_dim = arm_state_dim(self.state, self.joint_targets, self.gripper)
         if self.dim_model % self.n_heads:
             raise FomtoolError("dim_model must divide by n_heads")

@@ -165,17 +165,19 @@ class ACTPolicy(nn.Module):
     @torch.no_grad()
     def predict_chunk(self, batch: dict[str, Tensor],
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
-        """(B, chunk, A) in robot units, latent zero (deterministic: no generator needed)."""
-        x = targets_out(self.config.joint_targets, self.action_norm.inverse(self(batch)[0]),
-                        batch["state"])  # fmt: skip
+        """(B, chunk - action_offset, A) in robot units from the step `action_offset` on,
+        latent zero (deterministic: no generator needed)."""
+        x = self.action_norm.inverse(self(batch)[0][:, self.config.action_offset:])
+        x = targets_out(self.config.joint_targets, x, batch["state"])
         return gripper_as(self.config.gripper, x, self.action_norm)
 
     # -- running actions (a rollout) --------------------------------------------------------
 
     def reset(self) -> None:
         """A new episode: the ensembled chunks (or the queued actions) are forgotten."""
-        self.ensembler = ACTTemporalEnsembler(self.config.temporal_ensemble_coeff,
-                                              self.config.chunk_size)  # fmt: skip
+        cfg = self.config
+        self.ensembler = ACTTemporalEnsembler(cfg.temporal_ensemble_coeff,
+                                              cfg.chunk_size - cfg.action_offset)  # fmt: skip
         self._queue: deque[Tensor] = deque()
 
     @property

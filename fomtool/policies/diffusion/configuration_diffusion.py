@@ -22,6 +22,10 @@ class DiffusionConfig:
     action_dim: int = 7
     horizon: int = 24  # predicted actions
     n_action_steps: int = 16  # executed per chunk
+    # the chunk's first executed step: its actions are the demonstrator's commands at each
+    # tick, and a rollout moves the arm to an action over the tick after it, so the action
+    # for the tick that starts now is the chunk's next one (docs/rollout.md)
+    action_offset: int = 1
     down_dims: tuple[int, ...] = (512, 1024, 2048)
     kernel_size: int = 5
     n_groups: int = 8
@@ -74,8 +78,11 @@ class DiffusionConfig:
             raise FomtoolError(f"horizon {self.horizon} must divide by "
                                f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "
                                "U-Net levels")  # fmt: skip
-        if not 1 <= self.n_action_steps <= self.horizon:
-            raise FomtoolError("the execution horizon must be between 1 and the horizon")
+        if self.action_offset not in (0, 1):
+            raise FomtoolError(f"action_offset must be 0 or 1, got {self.action_offset}")
+        if not 1 <= self.n_action_steps <= self.horizon - self.action_offset:
+            raise FomtoolError(f"the execution horizon must be between 1 and the horizon less "
+                               f"the action offset ({self.horizon - self.action_offset})")
         self.state_dim = arm_state_dim(self.state, self.joint_targets, self.gripper)
         if self.num_inference_steps > self.num_train_timesteps:
             raise FomtoolError("more denoising steps than training timesteps")

@@ -165,8 +165,10 @@ class DiffusionPolicy(nn.Module):
     @torch.no_grad()
     def predict_chunk(self, batch: dict[str, Tensor], steps: int | None = None,
                       generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
-        """(B, n_action_steps, action_dim) actions in robot units: what a rollout executes."""
-        x = self.sample(batch, steps, generator)[:, : self.config.n_action_steps]
+        """(B, n_action_steps, action_dim) actions in robot units: what a rollout executes,
+        from the step `action_offset` on."""
+        cfg = self.config
+        x = self.sample(batch, steps, generator)[:, cfg.action_offset:][:, : cfg.n_action_steps]
         x = targets_out(self.config.joint_targets, self.action_norm.inverse(x), batch["state"])
         return gripper_as(self.config.gripper, x, self.action_norm)
 

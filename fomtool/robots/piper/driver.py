@@ -3,8 +3,9 @@ sequence, clamped and step-capped joint/gripper commands, a watchdog, quick stop
 and a passive `LeaderSniffer` for teleoperation.
 
 Safety rules this file keeps (docs/robot-io.md):
-- every command is clamped to the joint limits and moves at most `max_step_rad` per call
-  from the last *measured* position;
+- every command is clamped to the joint limits, moves at most `max_step_rad` per call from
+  the last command sent (from the *measured* position before the first), and never leads
+  the measured position by more than `max_lead_rad`;
 - feedback older than `watchdog_s` latches the driver as lost: it sends nothing more and
   raises `RobotLost` until reconnected;
 - SIGINT/SIGTERM under `stop_on_signals()` send a quick stop (the arm sinks slowly under
@@ -35,6 +36,14 @@ INTERFACES = ("socketcan", "virtual")
 BRING_UP = "sudo ip link set {ch} up type can bitrate 1000000"
 # The PiPER's zero pose is its folded rest pose; motor power may only be cut near it.
 REST_POSE_RAD = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# The joint caps of every command. The step caps the command stream's rate (0.05 rad per
+# 20 ms command: 2.5 rad/s, under the arm's 3 rad/s); the lead caps how far a target may run
+# ahead of the measured arm. A teleoperated leader runs up to 0.19 rad ahead of its follower
+# (300 simulated demonstrations), and the arm brakes to stop on its target, so it moves at
+# most at sqrt(2 x 5 rad/s^2 x lead): a 0.05 rad lead, the earlier single cap, held a
+# rollout to 0.7 rad/s where the demonstrations reach 1.1 (bench/diagnostics/replay_demo.py).
+MAX_STEP_RAD = 0.05
+MAX_LEAD_RAD = 0.25
 REST_TOLERANCE_RAD = math.radians(5.0)
 
 # Feedback groups: a group's time is that of its oldest frame, so a group is only as fresh
@@ -350,17 +359,24 @@ def limit_joint_targets(
     measured_rad: Sequence[float],
     max_step_rad: float | None,
     limits_rad: Sequence[tuple[float, float]] = P.JOINT_LIMITS_RAD,
+    previous_rad: Sequence[float] | None = None,
+    max_lead_rad: float | None = None,
 ) -> np.ndarray:
-    """Clamp to the joint limits, then move at most max_step_rad from the measured position."""
+    """Clamp to the joint limits, then move at most max_step_rad from the previous command
+    (the measured position when there is none) and lead the measured position by at most
+    max_lead_rad."""
     t = np.asarray(target_rad, dtype=float)
     if t.shape != (6,) or not np.all(np.isfinite(t)):
         raise FomtoolError(f"joint targets must be 6 finite numbers (rad), got {target_rad!r}")
     lo, hi = np.asarray(limits_rad, dtype=float).T
     t = np.clip(t, lo, hi)
+    q = np.asarray(measured_rad, dtype=float)
     if max_step_rad is not None:
-        q = np.asarray(measured_rad, dtype=float)
-        t = np.clip(q + np.clip(t - q, -max_step_rad, max_step_rad), lo, hi)
-    return t
+        start = q if previous_rad is None else np.asarray(previous_rad, dtype=float)
+        t = start + np.clip(t - start, -max_step_rad, max_step_rad)
+    if max_lead_rad is not None:
+        t = q + np.clip(t - q, -max_lead_rad, max_lead_rad)
+    return np.clip(t, lo, hi)
 
 
 class PiperDriver(_BusClient):
@@ -379,13 +395,15 @@ class PiperDriver(_BusClient):
         self,
         bus_or_channel: can.BusABC | str = "can0",
         interface: str = "socketcan",
-        max_step_rad: float | None = 0.05,
+        max_step_rad: float | None = MAX_STEP_RAD,
+        max_lead_rad: float | None = MAX_LEAD_RAD,
         max_gripper_step_m: float | None = 0.02,
         watchdog_s: float = 0.25,
         limits_rad: Sequence[tuple[float, float]] = P.JOINT_LIMITS_RAD,
     ):
         super().__init__(bus_or_channel, interface, watchdog_s)
-        self.max_step_rad = max_step_rad
+        self.max_step_rad, self.max_lead_rad = max_step_rad, max_lead_rad
+        self._last_sent: np.ndarray | None = None  # the joint targets of the last command
         self.max_gripper_step_m = max_gripper_step_m
         self.limits_rad = tuple(limits_rad)
         self.speed_percent: int | None = None
@@ -468,6 +486,7 @@ class PiperDriver(_BusClient):
             s = entry[0] if entry and entry[1] > start else None
             if s is not None and s.control_mode == 1 and s.move_mode == 1:  # type: ignore[union-attr]
                 self.speed_percent = speed_percent
+                self._last_sent = None  # the first command steps from where the arm is
                 return
             self.check_watchdog()
             if time.monotonic() - start > timeout:
@@ -480,15 +499,18 @@ class PiperDriver(_BusClient):
     # -- motion -----------------------------------------------------------------------------
     def send_joint_targets(self, q_rad: Sequence[float]) -> np.ndarray:
         """Send six joint targets (rad): clamped to the limits, at most max_step_rad from the
-        measured position. Returns what was sent (rad)."""
+        last command sent and max_lead_rad from the measured position. Returns what was sent
+        (rad)."""
         if self.speed_percent is None:
             raise FomtoolError("call set_mode_can_joint() before sending joint targets")
         state = self._ready_for_motion()
-        sent = limit_joint_targets(q_rad, state.joints_rad, self.max_step_rad, self.limits_rad)  # type: ignore[arg-type]
+        sent = limit_joint_targets(q_rad, state.joints_rad, self.max_step_rad,  # type: ignore[arg-type]
+                                   self.limits_rad, self._last_sent, self.max_lead_rad)
         # Motion control goes with every joint group, as the vendor's examples do.
         self._send(P.encode_motion_control(1, 1, self.speed_percent))
         for msg in P.encode_joint_targets(P.rad_to_mdeg(sent)):
             self._send(msg)
+        self._last_sent = sent
         return sent
 
     def send_gripper(self, width_m: float, effort_nm: float = 1.0) -> float:
