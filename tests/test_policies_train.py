@@ -264,6 +264,43 @@ def test_state_with_joints_trains_on_the_recorded_joints_and_needs_them_to_act(w
     assert np.allclose(obs["state"][0, 20:26].numpy(), s.joints_rad)
 
 
+@pytest.mark.parametrize("policy", ["dp", "act"])
+def test_box_norm_maps_the_found_boxes_of_the_training_episodes_to_minus_one_one(ws, seg,
+                                                                                  policy):
+    """`--set box_norm=true`: each FO-view's box range over the training episodes' found
+    boxes, frozen into the checkpoint; the policy acts with it."""
+    from fomtool.data.episodes import episode_paths, read_episode
+    from fomtool.policies.inference import Policy
+    from fomtool.policies.train import _cache, get_policy
+
+    w = Workspace.open(ws)
+    out = lib_train(ws, seg, policy, f"boxes_{policy}",
+                    overrides={"steps": 2, "batch_size": 4, "box_norm": True})  # fmt: skip
+    ck = load_checkpoint(Path(out["run_dir"]) / "last.pt")
+    paths = episode_paths(w.demos_dir(TASK))
+    spec = get_policy(policy)
+    config = spec.make_config("cpu", {**TINY_OVERRIDES[policy], "box_norm": True})
+    data = _cache(w, spec, TrainOptions(policy, TASK), config, (paths, {}, {}), seg)
+    train_eps = [data.episodes[i] for i in data.train_idx]
+    boxes = torch.cat([e["boxes"] for e in train_eps])
+    found = torch.cat([e["present"] for e in train_eps]).bool()
+    lo, hi = ck["model"]["box_norm.lo"].reshape(4, 4), ck["model"]["box_norm.hi"].reshape(4, 4)
+    for v in range(4):
+        if found[:, v].any():
+            assert torch.allclose(lo[v], boxes[found[:, v], v].min(0).values)
+            assert torch.allclose(hi[v], boxes[found[:, v], v].max(0).values)
+    assert "box_norm.lo" not in load_checkpoint(
+        Path(lib_train(ws, seg, policy, f"raw_{policy}", overrides={"steps": 1, "batch_size": 4}
+                       )["run_dir"]) / "last.pt")["model"]  # fmt: skip
+    p = Policy.load(w, f"policies/{TASK}/{policy}/boxes_{policy}", segmenter=seg)
+    ep = read_episode(paths[0])
+    p.fo_ids = (ep.meta["active"], ep.meta["passive"])
+    s = ep[0]
+    views = {"static": s.images["static"], "wrist": s.images["wrist"]}
+    a = p.step(views, s.end_pose, s.gripper_m, {v: ep.masks(v, 0) for v in views})
+    assert a.shape == (7,) and np.isfinite(a).all()
+
+
 def test_relative_targets_round_trip_and_their_labels_reach_further_ahead():
     """`targets_in` subtracts the joints now (state columns 20-25) from the six joint columns
     and leaves the gripper; `targets_out` undoes it; the normaliser's labels are every step of

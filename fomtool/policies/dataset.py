@@ -484,6 +484,31 @@ class Normalizer(torch.nn.Module):
         return (x + 1) / 2 * self._span() + self.lo
 
 
+class BoxNormalizer(Normalizer):
+    """Min-max of each FO-view's box [cx, cy, w, h] to [-1, 1] (`box_norm`), fitted on the
+    boxes of the FO-views that were found (an absent one's zeros are no box): an FO's box
+    spans a few hundredths of the frame across placements (the can's cy in the static view,
+    std 0.057), where the normalised state spans [-1, 1]."""
+
+    def __init__(self, fo_views: int):
+        super().__init__(fo_views * 4)
+        self.fo_views = fo_views
+
+    def fit_present(self, boxes: Tensor, present: Tensor) -> BoxNormalizer:
+        """boxes (N, V, 4), present (N, V): each FO-view's range over the rows it was found."""
+        lo, hi = torch.zeros(self.fo_views, 4), torch.ones(self.fo_views, 4)
+        for v in range(self.fo_views):
+            found = boxes[present[:, v].bool(), v].float()
+            if len(found):
+                lo[v], hi[v] = found.min(0).values, found.max(0).values
+        self.lo.copy_(lo.flatten())
+        self.hi.copy_(hi.flatten())
+        return self
+
+    def forward(self, boxes: Tensor) -> Tensor:
+        return super().forward(boxes.flatten(-2)).reshape(boxes.shape)
+
+
 def binary_gripper(actions: Tensor, norm: Normalizer) -> Tensor:
     """`actions` (robot units) with the gripper, the last column, at the open or the closed
     end of its training range, whichever is nearer: `gripper=binary`'s labels and outputs

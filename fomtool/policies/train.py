@@ -392,6 +392,9 @@ def _fit(spec: PolicySpec, opts: TrainOptions, config: Any, data: _Data, run: Ru
     model = spec.build_model(config)
     model.state_norm.fit(torch.cat([episodes[i]["state"] for i in train_idx]))
     model.action_norm.fit(model_labels([episodes[i] for i in train_idx], h, config.joint_targets))
+    if getattr(model, "box_norm", None) is not None:
+        model.box_norm.fit_present(torch.cat([episodes[i]["boxes"] for i in train_idx]),
+                                   torch.cat([episodes[i]["present"] for i in train_idx]))
     model.to(device)
     ema = EMA(model, config.ema_power, config.ema_max_decay) if spec.family.ema else None
     optim = spec.family.optimizer(model, config)

@@ -48,6 +48,7 @@ class ACTConfig:
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
     box_noise: float = 0.0  # FSAE: Gaussian noise on the normalised box [cx, cy, w, h]
+    box_norm: bool = False  # FSAE: each FO-view's box min-max to [-1, 1] (dataset.BoxNormalizer)
     feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     # training
     steps: int = 100_000
@@ -69,6 +70,8 @@ class ACTConfig:
 
     def validate(self) -> ACTConfig:
         vision = get_vision(self.vision, VISIONS)
+        if self.box_norm and not get_vision(self.vision).fsae:
+            raise FomtoolError(f"box_norm normalises FSAE's boxes: {self.vision} reads none")
         if self.action_offset not in (0, 1):
             raise FomtoolError(f"action_offset must be 0 or 1, got {self.action_offset}")
         if not 0 <= self.n_action_steps <= self.chunk_size - self.action_offset:

@@ -15,7 +15,13 @@ from torch import Tensor, nn
 
 from fomtool.policies.act.configuration_act import ACTConfig
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer, gripper_as, targets_in, targets_out
+from fomtool.policies.dataset import (
+    BoxNormalizer,
+    Normalizer,
+    gripper_as,
+    targets_in,
+    targets_out,
+)
 from fomtool.policies.fsae import FSAEACT
 from fomtool.policies.scene import STRIDE, SceneTokens
 from fomtool.policies.vision import get_vision
@@ -81,6 +87,7 @@ class ACTPolicy(nn.Module):
         d = cfg.dim_model
         self.state_norm = Normalizer(cfg.state_dim)
         self.action_norm = Normalizer(cfg.action_dim)
+        self.box_norm = BoxNormalizer(cfg.fo_views) if cfg.box_norm else None
         # CVAE encoder
         self.vae_cls = nn.Parameter(torch.zeros(1, 1, d))
         self.vae_state = nn.Linear(cfg.state_dim, d)
@@ -111,7 +118,8 @@ class ACTPolicy(nn.Module):
 
     def _visual_tokens(self, batch: dict[str, Tensor]) -> Tensor:
         if self.vision.fsae:
-            tok = self.visual(batch["fsae"], batch["boxes"], batch["present"].bool())
+            boxes = batch["boxes"] if self.box_norm is None else self.box_norm(batch["boxes"])
+            tok = self.visual(batch["fsae"], boxes, batch["present"].bool())
             return tok.reshape(len(tok), self.config.fo_views, -1, tok.shape[-1])
         return self.visual(batch)  # (B, 2, cells, d)
 

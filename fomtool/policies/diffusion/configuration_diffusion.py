@@ -45,6 +45,7 @@ class DiffusionConfig:
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
     box_noise: float = 0.0  # FSAE: Gaussian noise on the normalised box [cx, cy, w, h]
+    box_norm: bool = False  # FSAE: each FO-view's box min-max to [-1, 1] (dataset.BoxNormalizer)
     feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     # training
     steps: int = 150_000
@@ -74,6 +75,8 @@ class DiffusionConfig:
 
     def validate(self) -> DiffusionConfig:
         get_vision(self.vision)
+        if self.box_norm and not get_vision(self.vision).fsae:
+            raise FomtoolError(f"box_norm normalises FSAE's boxes: {self.vision} reads none")
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise FomtoolError(f"horizon {self.horizon} must divide by "
                                f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "

@@ -15,7 +15,13 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
 from fomtool.policies.augment import augment
-from fomtool.policies.dataset import Normalizer, gripper_as, targets_in, targets_out
+from fomtool.policies.dataset import (
+    BoxNormalizer,
+    Normalizer,
+    gripper_as,
+    targets_in,
+    targets_out,
+)
 from fomtool.policies.diffusion.configuration_diffusion import DiffusionConfig
 from fomtool.policies.fsae import FSAEDiffusion
 from fomtool.policies.scene import SceneKeypoints
@@ -122,13 +128,15 @@ class DiffusionPolicy(nn.Module):
         self.unet = ConditionalUnet1D(cfg)
         self.state_norm = Normalizer(cfg.state_dim)
         self.action_norm = Normalizer(cfg.action_dim)
+        self.box_norm = BoxNormalizer(cfg.fo_views) if cfg.box_norm else None
         self.ddpm, self.ddim = _schedulers(cfg)
         self.reset()
 
     def global_condition(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, 164) in the paper preset: the visual condition and the normalised state."""
         if self.vision.fsae:
-            vis = self.encoder(batch["fsae"], batch["boxes"], batch["present"].bool())
+            boxes = batch["boxes"] if self.box_norm is None else self.box_norm(batch["boxes"])
+            vis = self.encoder(batch["fsae"], boxes, batch["present"].bool())
         else:
             vis = self.encoder(batch)
         return torch.cat([vis, self.state_norm(batch["state"])], -1)
