@@ -22,7 +22,12 @@ from policy_fixtures import ACTIVE, PASSIVE, TASK, make_policy_ws, write_memory
 
 from fomtool.data import episodes as R
 from fomtool.data.images import read_image
-from fomtool.diagnostics import policy_open_loop, replay_demo, segmenter_in_rollouts
+from fomtool.diagnostics import (
+    policy_box_gain,
+    policy_open_loop,
+    replay_demo,
+    segmenter_in_rollouts,
+)
 from fomtool.errors import FomtoolError
 from fomtool.policies.inference import DetectionHold
 from fomtool.policies.train import TrainOptions, train
@@ -388,6 +393,60 @@ def test_the_runner_reproduces_a_demonstration_a_perfect_imitator_replays(ws):
     assert now["peak_joint_speed_rad_s"] == pytest.approx(now["demo_peak_joint_speed_rad_s"],
                                                           rel=0.05)  # fmt: skip
     assert before["peak_joint_speed_rad_s"] < now["peak_joint_speed_rad_s"]
+
+
+def test_a_run_rolls_out_on_the_scenes_of_its_own_demonstrations(ws, seg, tmp_path):
+    """`run_rollouts(scenes=...)` (bench/diagnostics/rollout_on_demo_scenes.py): each episode
+    stands a demonstration's scene again, its placements exactly; other scenes are refused."""
+    from fomtool.diagnostics.rollout_on_demo_scenes import demonstration_scenes
+    from fomtool.rollout.runner import RolloutOptions, run_rollouts
+
+    copy = tmp_path / "ws"
+    shutil.copytree(ws, copy, ignore=shutil.ignore_patterns("rollouts"))
+    w = Workspace.open(copy)
+    scenes = demonstration_scenes(w, TASK, [2, 0])
+    opts = RolloutOptions(policy="dp", task=TASK, masks="oracle", episodes=2, time_limit_s=0.3,
+                          threads=1)  # fmt: skip
+    summary, rows = run_rollouts(w, opts, segmenter=seg, keys=False, scenes=scenes)
+    assert summary["n"] == 2
+    demos = sorted(w.demos_dir(TASK).glob("*.mcap"))
+    for row, demo in zip(rows, (demos[2], demos[0]), strict=True):
+        ep = R.read_episode(w.rollout_dir(TASK, "dp-oracle", "demo") / row["file"])
+        want = R.read_episode(demo).meta["placements"]
+        assert {k: pytest.approx(v, abs=1e-4) for k, v in want.items()} == ep.meta["placements"]
+    with pytest.raises(FomtoolError, match="scenes for the demo setting"):
+        run_rollouts(w, RolloutOptions(policy="dp", task=TASK, masks="oracle", episodes=1,
+                                       setting="similar"), segmenter=seg, keys=False,
+                     scenes=scenes[:1])  # fmt: skip
+    with pytest.raises(FomtoolError, match="holds 3 demonstrations"):
+        demonstration_scenes(w, TASK, [3])
+
+
+def test_the_box_gain_probe_reads_the_plan_where_the_arm_is(ws):
+    """policy_box_gain.py: the TCP of a joint vector is the recorded flange's, moved along its
+    approach axis; a probe needs a closing demonstration and ten masks for its slope."""
+    from scipy.spatial.transform import Rotation
+
+    from fomtool.sim.arm import TCP_OFFSET_M
+
+    w = Workspace.open(ws)
+    demos = sorted(w.demos_dir(TASK).glob("*.mcap"))
+    ep = R.read_episode(demos[0])
+    for i in (0, len(ep) - 1):
+        approach = Rotation.from_euler("xyz", ep.end_pose[i, 3:]).as_matrix()[:, 2]
+        flange = ep.end_pose[i, :3] + approach * TCP_OFFSET_M
+        assert policy_box_gain.tcp_xy(ep.joints[i]) == pytest.approx(flange[:2], abs=2e-4)
+    with pytest.raises(FomtoolError, match="the slope needs at least 10"):
+        policy_box_gain.box_slope(w, TASK)
+    runs = {p: next((ws / "policies" / TASK / p).glob("*/policy.json")).parent
+            for p in ("dp",)}  # fmt: skip
+    _, policy, _ = policy_open_loop.load_run(str(ws), str(runs["dp"]), 1)
+    if (ep.action_gripper < ep.action_gripper[0] - 1e-3).any():
+        r = policy_box_gain.probe(policy, demos[0], 0.02, np.eye(2), 1)
+        assert r["plan_from_target_mm"] >= 0 and np.isfinite(r["gain"])
+    else:  # 1.5 s demonstrations end before the grasp
+        with pytest.raises(FomtoolError, match="never closes"):
+            policy_box_gain.probe(policy, demos[0], 0.02, np.eye(2), 1)
 
 
 def test_the_open_loop_bench_splits_a_dps_error_into_the_samplers_spread(ws):

@@ -32,6 +32,9 @@
 #   joints60k  ws-joints60k joints300's run trained on to STEPS=60000 (train --resume --steps:
 #              its cosine schedule stretched to the new length, so the rate rises again to
 #              half at step 30,000 and decays to 0 at 60,000)
+#   joints300f ws-joints-f joints300's run rolled out by the runner of 2026-12-24 (its chunks from
+#              step 1, the driver's lead cap: docs/rollout.md, the runner's fidelity); every
+#              row rolled out before it ran under the runner before
 #   boxnorm300 ws-boxnorm ws-clean's demonstrations  the joints300 recipe with box_norm (each
 #              FO-view's box min-max normalised to [-1, 1], as the state is)
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
@@ -103,6 +106,7 @@ row_spec() {
     mix400) echo "ws-mix 400 $SIGMA 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
     pause300) echo "ws-pause 300 0 3 - dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
     joints60k) echo "ws-joints60k 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
+    joints300f) echo "ws-joints-f 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
     boxnorm300) echo "ws-boxnorm 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - -" ;;
     actchunk) echo "ws-actchunk 300 0 1 ws-act act cpu-2h act300 $ACT_EXEC" ;;

@@ -88,13 +88,11 @@ def replay(ws: Workspace, path: Path, offset: int = 1, max_step: float | None = 
     from fomtool.sim.tasks import get_task
 
     demo = read_episode(path)
-    meta = demo.meta
-    if "placements" not in meta:
-        raise FomtoolError(f"{path.name} records no placements: only a simulated "
-                           "demonstration can be replayed")  # fmt: skip
-    task = get_task(meta["task"])
-    scenario = Scenario(task.name, "demo", 0, 0, meta["active"], meta["active"],
-                        meta["passive"], [], {k: tuple(v) for k, v in meta["placements"].items()})
+    try:
+        scenario = Scenario.of_demonstration(demo.meta)
+    except FomtoolError as e:
+        raise FomtoolError(f"{path.name}: {e}") from None
+    task = get_task(scenario.task)
     arm = open_robot(ws, "sim", drive=True)
     arm.connect()
     arm.client.max_step_rad, arm.client.max_lead_rad = max_step, max_lead

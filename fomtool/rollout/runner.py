@@ -275,14 +275,24 @@ def run_rollouts(
     segmenter: Any = None,
     keys: bool | None = None,
     arm: Robot | None = None,
+    scenes: list[Any] | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run `opts.episodes` episodes; returns (summary, one row per episode). The summary is
     also `rollouts/<task>/<policy>/<setting>/summary.json`, rewritten after every episode.
-    `arm`: an unconnected robot to use instead of the one `opts.robot` names."""
+    `arm`: an unconnected robot to use instead of the one `opts.robot` names. `scenes`
+    (simulation, the demo setting): the scenarios of the episodes instead of the setting's
+    draws, one per episode, each with the run's FOs (a diagnostic's: the scenes of the
+    demonstrations it trained on, `Scenario.of_demonstration`)."""
     p = _prepare(ws, opts)
     policy = _load_policy(ws, opts, p, segmenter)
     action_steps = set_action_steps(policy, opts.action_steps)
     (demo_fo, target, passive), scenarios = _fos(ws, opts, p, policy.meta)
+    if scenes is not None:
+        wrong = [s.episode for s in scenes if (s.target, s.passive) != (target, passive)]
+        if opts.setting != "demo" or len(scenes) != opts.episodes or wrong:
+            raise FomtoolError(f"scenes for the demo setting, {opts.episodes} of them, with "
+                               f"{target} and {passive}")  # fmt: skip
+        scenarios = scenes
     oracle = opts.masks == "oracle"
     _tell_fos(ws, policy, p, (target, passive), oracle, opts.hold_ticks)
     labels = dict(zip(policy.fo_ids, (("active", target), ("passive", passive)), strict=True))

@@ -79,6 +79,19 @@ class Scenario:
         _check_setting(s.setting)
         return s
 
+    @classmethod
+    def of_demonstration(cls, meta: dict[str, Any], episode: int = 0) -> Scenario:
+        """The scene a simulated demonstration was recorded in (its metadata's task, FOs and
+        placements), as the `demo` setting's episode `episode`: to roll a policy out on
+        the scenes it trained on, or to replay the demonstration."""
+        if "placements" not in meta:
+            raise FomtoolError("the recording has no placements: only a simulated "
+                               "demonstration's scene can be stood again")  # fmt: skip
+        active, passive = str(meta["active"]), str(meta["passive"])
+        placed = {str(k): _pose(v) for k, v in meta["placements"].items()}
+        return cls(str(meta["task"]), "demo", episode, 0, active, active, passive,
+                   [k for k in placed if k not in (active, passive)], placed)  # fmt: skip
+
 
 def _pose(v: Any) -> tuple[float, float, float]:
     x, y, yaw = (float(c) for c in v)

@@ -1,0 +1,146 @@
+"""Does a trained FSAE policy read where its target is? Its first chunk, planned at tick 0 of
+a demonstration, against the demonstration: where the TCP is at the step the demonstrator
+starts closing (mm from the target's placement), and how far that point moves when the
+target's static-view box moves by `--shift` of the frame, against how far the target moves in
+the demonstrations for the same shift of its box (a linear fit of the placement on the box
+centre at tick 0 over the workspace's demonstrations).
+
+    .venv/bin/python bench/diagnostics/policy_box_gain.py -w WS policies/Collect_Can/dp/RUN \\
+        --demos DEMO_WS --episodes 270,271,272 [--shift 0.02] [--samples 4] [--json]
+
+`gain` is the plan's shift projected on the demonstrations' shift, over the latter's length
+(1: the plan follows the box as the target would; 0: it ignores it). The chunk is read from
+its step 0 (the tick it was planned at), as the demonstration's ticks are. Oracle-mask runs
+only (the recorded masks are what FSAE reads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from fomtool.data.episodes import read_episode  # noqa: E402
+from fomtool.diagnostics.policy_open_loop import load_run  # noqa: E402
+from fomtool.errors import FomtoolError  # noqa: E402
+from fomtool.policies.dataset import VIEWS  # noqa: E402
+from fomtool.policies.fsae import mask_box  # noqa: E402
+from fomtool.sim.arm import TCP_OFFSET_M, piper_fk_matrix  # noqa: E402
+from fomtool.workspace import Workspace  # noqa: E402
+
+STATIC_TARGET = 0  # FO-view 0: the target (active FO) in the static view
+
+
+def tcp_xy(joints: np.ndarray) -> np.ndarray:
+    """The TCP's (x, y) in m for six joint angles (the flange's DH pose, TCP_OFFSET_M along
+    its approach axis)."""
+    t = piper_fk_matrix(joints)
+    return (t[:3, 3] / 1000.0 + t[:3, 2] * TCP_OFFSET_M)[:2]
+
+
+def box_slope(demos: Workspace, task: str, limit: int = 100) -> np.ndarray:
+    """(2, 2): d(target x, y) / d(box cx, cy) of the target's static-view box at tick 0, fitted
+    over the first `limit` demonstrations (their recorded masks)."""
+    rows, places = [], []
+    for path in sorted(demos.demos_dir(task).glob("episode_*.mcap"))[:limit]:
+        ep = read_episode(path)
+        if not ep.has_masks or not len(ep):
+            continue
+        mask = ep.masks("static", 0).get(ep.meta["active"])
+        box = None if mask is None else mask_box(torch.from_numpy(mask))
+        if box is not None:
+            rows.append([1.0, float(box[0]), float(box[1])])
+            places.append(ep.meta["placements"][ep.meta["active"]][:2])
+    if len(rows) < 10:
+        raise FomtoolError(f"{demos.demos_dir(task)}: {len(rows)} demonstrations with the "
+                           "target's mask at tick 0; the slope needs at least 10")  # fmt: skip
+    coef, *_ = np.linalg.lstsq(np.array(rows), np.array(places), rcond=None)
+    return coef[1:].T  # rows: x, y; columns: cx, cy
+
+
+def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int
+          ) -> dict[str, Any]:  # fmt: skip
+    ep = read_episode(path)
+    meta = ep.meta
+    target = np.asarray(meta["placements"][meta["active"]][:2])
+    closing = np.flatnonzero(ep.action_gripper < ep.action_gripper[0] - 1e-3)
+    if not len(closing):
+        raise FomtoolError(f"{path.name}: the demonstrator never closes")
+    policy.fo_ids = (meta["active"], meta["passive"])
+    policy.reset()
+    s = ep[0]
+    obs = policy.observation({v: ep.image(v, 0) for v in VIEWS}, s.end_pose, s.gripper_m,
+                             {v: ep.masks(v, 0) for v in VIEWS}, s.joints_rad)  # fmt: skip
+    step = int(closing[0])
+
+    def planned(o: dict[str, torch.Tensor]) -> np.ndarray:
+        chunks = [policy.model.predict_chunk(o, generator=torch.Generator().manual_seed(k))[0]
+                  for k in range(samples)]  # fmt: skip
+        mean = torch.stack(chunks).mean(0).numpy()
+        return tcp_xy(mean[min(step, len(mean) - 1), :6])
+
+    here = planned(obs)
+    moved = {k: v.clone() for k, v in obs.items()}
+    moved["boxes"][0, STATIC_TARGET, 0] += shift
+    delta = planned(moved) - here
+    want = slope[:, 0] * shift
+    return {"episode": path.name, "closing_step": step,
+            "plan_from_target_mm": round(float(np.linalg.norm(here - target)) * 1000, 1),
+            "demonstrator_from_target_mm": round(float(np.linalg.norm(
+                tcp_xy(ep.action_joints[step]) - target)) * 1000, 1),
+            "plan_shift_mm": np.round(delta * 1000, 1).tolist(),
+            "target_shift_mm": np.round(want * 1000, 1).tolist(),
+            "gain": round(float(delta @ want / (want @ want)), 3)}  # fmt: skip
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="a trained run folder or checkpoint (relative to -w)")
+    ap.add_argument("-w", "--workspace", default=".")
+    ap.add_argument("--demos", help="the workspace of the demonstrations [-w]")
+    ap.add_argument("--task", default="Collect_Can")
+    ap.add_argument("--episodes", required=True, help="demonstration indices, 270,271")
+    ap.add_argument("--shift", type=float, default=0.02)
+    ap.add_argument("--samples", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    try:
+        ws, policy, oracle = load_run(args.workspace, args.run, args.threads)
+        if not (oracle and policy.vision.fsae):
+            raise FomtoolError("the probe reads recorded masks: an FSAE run trained on oracle "
+                               "masks")  # fmt: skip
+        policy.model.config.action_offset = 0  # step k of the chunk is tick k
+        demos = Workspace.open(args.demos) if args.demos else ws
+        paths = sorted(demos.demos_dir(args.task).glob("episode_*.mcap"))
+        picked = [int(i) for i in args.episodes.split(",") if i.strip()]
+        if not picked or max(picked) >= len(paths):
+            raise FomtoolError(f"{demos.demos_dir(args.task)} holds {len(paths)} "
+                               "demonstrations")  # fmt: skip
+        slope = box_slope(demos, args.task)
+        rows = [probe(policy, paths[i], args.shift, slope, args.samples) for i in picked]
+    except FomtoolError as e:
+        print(f"policy_box_gain: error: {e}", file=sys.stderr)
+        return 1
+    summary = {"run": args.run, "shift": args.shift, "n": len(rows),
+               "gain_median": round(float(np.median([r["gain"] for r in rows])), 3),
+               "plan_from_target_mm_median": round(float(np.median(
+                   [r["plan_from_target_mm"] for r in rows])), 1)}  # fmt: skip
+    if args.json:
+        print(json.dumps({"summary": summary, "episodes": rows}))
+    else:
+        for r in rows:
+            print(json.dumps(r))
+        print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
