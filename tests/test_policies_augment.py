@@ -80,6 +80,36 @@ def test_augmentation_is_on_in_training_and_off_at_inference(i):
     assert float(model.loss(b).detach()) != with_aug
 
 
+def test_state_noise_reaches_the_condition_in_training_only():
+    """`state_noise`: the normalised state the DP conditions on (ACT's state token) draws noise
+    of that sigma while training; in eval it is the state as normalised."""
+    small = {"down_dims": (16, 32, 64), "feature_dim": 8}
+    model = DiffusionPolicy(dp_preset("cpu", state_noise=0.1, **small))
+    b = batch(64, 24)
+    state_part = slice(model.config.visual_dim, None)
+    model.eval()
+    with torch.no_grad():
+        clean = model.global_condition(b)[:, state_part]
+    assert torch.allclose(clean, model.state_norm(b["state"]))
+    model.train()
+    torch.manual_seed(0)
+    noisy = model.global_condition(b)[:, state_part].detach()
+    assert float((noisy - clean).std()) == pytest.approx(0.1, rel=0.1)
+    model.config.state_noise = 0.0
+    assert torch.equal(model.global_condition(b)[:, state_part].detach(), clean)
+    act = ACTPolicy(act_preset("cpu", feature_dim=8, state_noise=0.1))
+    bb = batch(2, 30)
+    act.eval()
+    with torch.no_grad():
+        assert torch.equal(act(bb)[0], act(bb)[0])
+    act.train()
+    torch.manual_seed(0)
+    one = act(bb, bb["action"])[0]
+    act.config.state_noise = 0.0
+    torch.manual_seed(0)
+    assert not torch.allclose(one, act(bb, bb["action"])[0])
+
+
 def test_fsae_grid_and_box_move_together():
     h = torch.zeros(1, 1, 1, 16, 16)
     h[0, 0, 0, 8, 8] = 1.0

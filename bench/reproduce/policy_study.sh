@@ -37,6 +37,8 @@
 #              row rolled out before it ran under the runner before
 #   boxnorm300 ws-boxnorm ws-clean's demonstrations  the joints300 recipe with box_norm (each
 #              FO-view's box min-max normalised to [-1, 1], as the state is)
+#   snoise300  ws-snoise ws-clean's demonstrations   the joints300 recipe with state_noise 0.1
+#              (noise on the normalised state in training: the cameras the reliable input)
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
 #              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
@@ -107,6 +109,7 @@ row_spec() {
     pause300) echo "ws-pause 300 0 3 - dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
     joints60k) echo "ws-joints60k 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
     joints300f) echo "ws-joints-f 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
+    snoise300) echo "ws-snoise 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
     boxnorm300) echo "ws-boxnorm 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - -" ;;
     actchunk) echo "ws-actchunk 300 0 1 ws-act act cpu-2h act300 $ACT_EXEC" ;;

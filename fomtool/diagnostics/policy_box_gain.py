@@ -1,12 +1,13 @@
-"""Does a trained FSAE policy read where its target is? Its first chunk, planned at tick 0 of
-a demonstration, against the demonstration: where the TCP is at the step the demonstrator
-starts closing (mm from the target's placement), and how far that point moves when the
-target's static-view box moves by `--shift` of the frame, against how far the target moves in
+"""Does a trained FSAE policy read where its target is? Its chunk planned at tick `--tick`
+(0: its first) of a demonstration, against the demonstration: where the TCP is at the step
+the demonstrator starts closing (mm from the target's placement), and how far that point moves
+when the target's static-view box moves by `--shift` of the frame, against how far the target
+moves in
 the demonstrations for the same shift of its box (a linear fit of the placement on the box
 centre at tick 0 over the workspace's demonstrations).
 
     .venv/bin/python bench/diagnostics/policy_box_gain.py -w WS policies/Collect_Can/dp/RUN \\
-        --demos DEMO_WS --episodes 270,271,272 [--shift 0.02] [--samples 4] [--json]
+        --demos DEMO_WS --episodes 270,271,272 [--tick 0] [--shift 0.02] [--samples 4] [--json]
 
 `gain` is the plan's shift projected on the demonstrations' shift, over the latter's length
 (1: the plan follows the box as the target would; 0: it ignores it). The chunk is read from
@@ -65,8 +66,9 @@ def box_slope(demos: Workspace, task: str, limit: int = 100) -> np.ndarray:
     return coef[1:].T  # rows: x, y; columns: cx, cy
 
 
-def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int
-          ) -> dict[str, Any]:  # fmt: skip
+def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
+          tick: int = 0) -> dict[str, Any]:  # fmt: skip
+    """One demonstration's row: the chunk planned at `tick` from its recorded observation."""
     ep = read_episode(path)
     meta = ep.meta
     target = np.asarray(meta["placements"][meta["active"]][:2])
@@ -74,11 +76,14 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int
     if not len(closing):
         raise FomtoolError(f"{path.name}: the demonstrator never closes")
     policy.fo_ids = (meta["active"], meta["passive"])
+    if not 0 <= tick < min(int(closing[0]), len(ep)):
+        raise FomtoolError(f"{path.name}: --tick {tick} is not before the demonstrator's "
+                           f"closing (tick {int(closing[0])})")  # fmt: skip
     policy.reset()
-    s = ep[0]
-    obs = policy.observation({v: ep.image(v, 0) for v in VIEWS}, s.end_pose, s.gripper_m,
-                             {v: ep.masks(v, 0) for v in VIEWS}, s.joints_rad)  # fmt: skip
-    step = int(closing[0])
+    s = ep[tick]
+    obs = policy.observation({v: ep.image(v, tick) for v in VIEWS}, s.end_pose, s.gripper_m,
+                             {v: ep.masks(v, tick) for v in VIEWS}, s.joints_rad)  # fmt: skip
+    step = int(closing[0]) - tick
 
     def planned(o: dict[str, torch.Tensor]) -> np.ndarray:
         chunks = [policy.model.predict_chunk(o, generator=torch.Generator().manual_seed(k))[0]
@@ -94,7 +99,7 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int
     return {"episode": path.name, "closing_step": step,
             "plan_from_target_mm": round(float(np.linalg.norm(here - target)) * 1000, 1),
             "demonstrator_from_target_mm": round(float(np.linalg.norm(
-                tcp_xy(ep.action_joints[step]) - target)) * 1000, 1),
+                tcp_xy(ep.action_joints[tick + step]) - target)) * 1000, 1),
             "plan_shift_mm": np.round(delta * 1000, 1).tolist(),
             "target_shift_mm": np.round(want * 1000, 1).tolist(),
             "gain": round(float(delta @ want / (want @ want)), 3)}  # fmt: skip
@@ -107,6 +112,7 @@ def main() -> int:
     ap.add_argument("--demos", help="the workspace of the demonstrations [-w]")
     ap.add_argument("--task", default="Collect_Can")
     ap.add_argument("--episodes", required=True, help="demonstration indices, 270,271")
+    ap.add_argument("--tick", type=int, default=0, help="the tick the chunk is planned at")
     ap.add_argument("--shift", type=float, default=0.02)
     ap.add_argument("--samples", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
@@ -125,11 +131,12 @@ def main() -> int:
             raise FomtoolError(f"{demos.demos_dir(args.task)} holds {len(paths)} "
                                "demonstrations")  # fmt: skip
         slope = box_slope(demos, args.task)
-        rows = [probe(policy, paths[i], args.shift, slope, args.samples) for i in picked]
+        rows = [probe(policy, paths[i], args.shift, slope, args.samples, args.tick)
+                for i in picked]
     except FomtoolError as e:
         print(f"policy_box_gain: error: {e}", file=sys.stderr)
         return 1
-    summary = {"run": args.run, "shift": args.shift, "n": len(rows),
+    summary = {"run": args.run, "tick": args.tick, "shift": args.shift, "n": len(rows),
                "gain_median": round(float(np.median([r["gain"] for r in rows])), 3),
                "plan_from_target_mm_median": round(float(np.median(
                    [r["plan_from_target_mm"] for r in rows])), 1)}  # fmt: skip

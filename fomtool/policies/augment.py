@@ -15,6 +15,14 @@ keeping the action is the cheapest way to make nearby observations mean the same
   a little off the object would have given. `box_noise` adds Gaussian noise to B (the
   segmenter's boxes are not exact), `feature_noise` Gaussian noise of that fraction of each
   FO-view's feature RMS. FO-views the segmenter did not find are left as they are.
+- the arm's state (both families): `state_noise` Gaussian noise on the normalised state
+  ([-1, 1] over the training range), added where the model normalises it (`noisy_state`).
+  A policy reading the state at t and t - 1 can predict most of a chunk by continuing the
+  arm's motion and learn to ignore the cameras (the copycat problem of behaviour cloning
+  from observation histories: Wen et al. 2020); noise on the state leaves the cameras as
+  the reliable input. joints300 planned its first chunk, from the one state every episode
+  starts in, 36 mm from the can, following the can's static-view box at 0.13 of its gain
+  (`bench/diagnostics/policy_box_gain.py`).
 
 All draws come from torch's global generator, which the training state saves, so a resumed
 run draws what the uninterrupted one would have.
@@ -84,6 +92,13 @@ def jitter_fsae(h_in: Tensor, boxes: Tensor, present: Tensor, shift: int, box_no
         noisy = h + feature_noise * rms * torch.randn_like(h)
         h = torch.where(keep[..., None, None, None], noisy, h)
     return h, bx
+
+
+def noisy_state(state: Tensor, config: Any) -> Tensor:
+    """The normalised state with `state_noise` Gaussian noise (training only: the models call
+    it while `training` is set)."""
+    sigma = float(getattr(config, "state_noise", 0.0))
+    return state + sigma * torch.randn_like(state) if sigma > 0 else state
 
 
 def augment(batch: dict[str, Tensor], config: Any) -> dict[str, Tensor]:

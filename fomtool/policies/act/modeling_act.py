@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fomtool.policies.act.configuration_act import ACTConfig
-from fomtool.policies.augment import augment
+from fomtool.policies.augment import augment, noisy_state
 from fomtool.policies.dataset import (
     BoxNormalizer,
     Normalizer,
@@ -129,6 +129,7 @@ class ACTPolicy(nn.Module):
         """Normalised chunk (B, chunk, A), and (mu, logvar) when training actions are given."""
         cfg = self.config
         state = self.state_norm(batch["state"])
+        state = noisy_state(state, cfg) if self.training else state
         b = len(state)
         mu = logvar = None
         if actions is not None:

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
-from fomtool.policies.augment import augment
+from fomtool.policies.augment import augment, noisy_state
 from fomtool.policies.dataset import (
     BoxNormalizer,
     Normalizer,
@@ -139,7 +139,8 @@ class DiffusionPolicy(nn.Module):
             vis = self.encoder(batch["fsae"], boxes, batch["present"].bool())
         else:
             vis = self.encoder(batch)
-        return torch.cat([vis, self.state_norm(batch["state"])], -1)
+        state = self.state_norm(batch["state"])
+        return torch.cat([vis, noisy_state(state, self.config) if self.training else state], -1)
 
     def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """The batch with the configuration's augmentation while training, else as it is."""
