@@ -2,9 +2,8 @@
 (0: its first) of a demonstration, against the demonstration: where the TCP is at the step
 the demonstrator starts closing (mm from the target's placement), and how far that point moves
 when the target's static-view box moves by `--shift` of the frame, against how far the target
-moves in
-the demonstrations for the same shift of its box (a linear fit of the placement on the box
-centre at tick 0 over the workspace's demonstrations).
+moves in the demonstrations for the same shift of its box (a linear fit of the placement on
+the box centre at tick 0 over the workspace's demonstrations).
 
     .venv/bin/python bench/diagnostics/policy_box_gain.py -w WS policies/Collect_Can/dp/RUN \\
         --demos DEMO_WS --episodes 270,271,272 [--tick 0] [--shift 0.02] [--samples 4] [--json]
