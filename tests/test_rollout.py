@@ -422,6 +422,33 @@ def test_a_run_rolls_out_on_the_scenes_of_its_own_demonstrations(ws, seg, tmp_pa
         demonstration_scenes(w, TASK, [3])
 
 
+def test_the_grasp_diagnostic_reads_the_chunks_a_rollout_planned(ws, seg, tmp_path):
+    """rollout_grasps.planned_closings: each replanned chunk's closing tick (none here: the
+    tiny policy never closes) and the TCP's distance from the target at its last action."""
+    from fomtool.diagnostics import rollout_grasps
+    from fomtool.rollout.runner import RolloutOptions, run_rollouts
+    from fomtool.sim.arm import piper_tcp
+
+    copy = tmp_path / "ws"
+    shutil.copytree(ws, copy, ignore=shutil.ignore_patterns("rollouts"))
+    w = Workspace.open(copy)
+    opts = RolloutOptions(policy="dp", task=TASK, masks="oracle", episodes=1, time_limit_s=2.0,
+                          threads=1)  # fmt: skip
+    _, rows = run_rollouts(w, opts, segmenter=seg, keys=False)
+    path = w.rollout_dir(TASK, "dp-oracle", "demo") / rows[0]["file"]
+    ep = R.read_episode(path)
+    target = np.asarray(ep.meta["placements"][ep.meta["active"]][:2])
+    plans = rollout_grasps.planned_closings(path, target, 19, closing=-1.0, offset=1)
+    chunks = [c for c in _by_tick(ep, CHUNK_TOPIC) if c["replanned"]]
+    assert [p["tick"] for p in plans] == [c["tick"] for c in chunks] == [0, 16]
+    last = np.asarray(chunks[1]["actions"][-1][:6])
+    assert plans[1]["tcp_distance_m"] == pytest.approx(
+        float(np.linalg.norm(piper_tcp(last)[:2] - target)), abs=1e-4)
+    assert all(p["closes_at_tick"] is None for p in plans)
+    opened = rollout_grasps.planned_closings(path, target, 19, closing=1.0, offset=1)
+    assert [p["closes_at_tick"] for p in opened] == [1, 17]  # every action "closed": step 0
+
+
 def test_the_box_gain_probe_reads_the_plan_where_the_arm_is(ws):
     """policy_box_gain.py: the TCP of a joint vector is the recorded flange's, moved along its
     approach axis; a probe needs a closing demonstration and ten masks for its slope."""

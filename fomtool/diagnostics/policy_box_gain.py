@@ -32,17 +32,15 @@ from fomtool.diagnostics.policy_open_loop import load_run  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
 from fomtool.policies.fsae import mask_box  # noqa: E402
-from fomtool.sim.arm import TCP_OFFSET_M, piper_fk_matrix  # noqa: E402
+from fomtool.sim.arm import piper_tcp  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 STATIC_TARGET = 0  # FO-view 0: the target (active FO) in the static view
 
 
 def tcp_xy(joints: np.ndarray) -> np.ndarray:
-    """The TCP's (x, y) in m for six joint angles (the flange's DH pose, TCP_OFFSET_M along
-    its approach axis)."""
-    t = piper_fk_matrix(joints)
-    return (t[:3, 3] / 1000.0 + t[:3, 2] * TCP_OFFSET_M)[:2]
+    """The TCP's (x, y) in m for six joint angles."""
+    return piper_tcp(joints)[:2]
 
 
 def box_slope(demos: Workspace, task: str, limit: int = 100) -> np.ndarray:

@@ -8,9 +8,12 @@ flange to the target's placement then, the flange's speed then (the scripted dem
 closes at a standstill: a policy that closes on the move closes before it has arrived), and
 how far the fingers closed in the next second: stopped by an object (`grasped`, at least
 `--held` m open) or not (`missed`, closed on nothing); `never` when it never closed;
-`any_grasped` when any closing held something. The demonstrations of the same task give the
-reference (the scripted demonstrator closes once and always grasps). A policy that closes at
-the demonstrator's time a few centimetres off misses by positioning error; one that misses
+`any_grasped` when any closing held something; the TCP's horizontal distance from the target
+at the first closing (`tcp_distance_m`), and where a rollout recorded its chunks, each chunk
+replanned up to then (`plans`: the tick it planned to close at, and the TCP's distance from
+the target there). The demonstrations of the same task give the reference (the scripted
+demonstrator closes once and always grasps). A policy that closes at the demonstrator's time
+a few centimetres off misses by positioning error; one that misses
 and never opens again stalls in a state no demonstration shows (a closed, empty gripper).
 
     .venv/bin/python bench/diagnostics/rollout_grasps.py -w WS \\
@@ -31,6 +34,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
+from fomtool.data.episodes.reader import read_mcap  # noqa: E402
+from fomtool.sim.arm import piper_tcp  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 # (closing, held) in m per task: closing sits between the open gripper (70 mm) and the
@@ -65,18 +70,52 @@ def grasp_events(gripper: np.ndarray, distance: np.ndarray, rate_hz: float, clos
             **({} if speed is None else {"speed_m_s": round(float(speed[k]), 4)})}  # fmt: skip
 
 
-def grasp(path: Path, closing: float, held: float) -> dict[str, object]:
+def planned_closings(path: Path, target_xy: np.ndarray, until_tick: int, closing: float,
+                     offset: int) -> list[dict[str, object]]:  # fmt: skip
+    """A rollout's chunks replanned up to `until_tick` (/policy/chunk; a recording without
+    them has none): the tick each planned to close at (its first action under `closing`
+    m; None when it does not) and the TCP's horizontal distance from the target there (at its
+    last action when it does not close). `offset`: the run's action offset (the chunk's
+    first recorded action is for tick + offset)."""
+    rec = read_mcap(path)
+    plans = []
+    for msg in rec.messages.get("/policy/chunk", []):
+        chunk = json.loads(msg.data)
+        if not chunk.get("replanned") or not chunk["actions"] or chunk["tick"] > until_tick:
+            continue
+        actions = np.asarray(chunk["actions"])
+        shut = np.flatnonzero(actions[:, 6] < closing)
+        i = int(shut[0]) if len(shut) else len(actions) - 1
+        gap = np.linalg.norm(piper_tcp(actions[i, :6])[:2] - target_xy)
+        plans.append({"tick": chunk["tick"],
+                      "closes_at_tick": chunk["tick"] + offset + i if len(shut) else None,
+                      "tcp_distance_m": round(float(gap), 4)})  # fmt: skip
+    return plans
+
+
+def grasp(path: Path, closing: float, held: float, offset: int = 0) -> dict[str, object]:
     """The grasp of one recording (a demonstration or a rollout episode: both name the
-    object they handle `active` and record where everything was placed)."""
+    object they handle `active` and record where everything was placed): `grasp_events` of
+    the flange, the TCP's horizontal distance from the target at the first closing
+    (`tcp_distance_m`: the demonstrator's is a few mm), and a rollout's chunks planned up to
+    then (`planned_closings`)."""
     ep = read_episode(path)
-    tx, ty = ep.meta["placements"][ep.meta["active"]][:2]
+    target = np.asarray(ep.meta["placements"][ep.meta["active"]][:2])
     g = np.array([s.gripper_m for s in ep])
     xyz = np.array([s.end_pose[:3] for s in ep])
-    dist = np.hypot(xyz[:, 0] - tx, xyz[:, 1] - ty)
+    dist = np.hypot(xyz[:, 0] - target[0], xyz[:, 1] - target[1])
     rate = float(ep.meta.get("rate_hz", 10.0))
     # the speed over the tick that ends at each sample (0 at the first)
     speed = np.r_[0.0, np.linalg.norm(np.diff(xyz, axis=0), axis=1) * rate]
-    return {"episode": path.name, **grasp_events(g, dist, rate, closing, held, speed)}
+    row = {"episode": path.name, **grasp_events(g, dist, rate, closing, held, speed)}
+    if row["grasp"] != "never":
+        k = round(float(row["t_s"]) * rate)
+        row["tcp_distance_m"] = round(float(np.linalg.norm(piper_tcp(ep.joints[k])[:2]
+                                                           - target)), 4)  # fmt: skip
+        plans = planned_closings(path, target, k, closing, offset)
+        if plans:
+            row["plans"] = plans
+    return row
 
 
 def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
@@ -91,6 +130,9 @@ def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
         out["distance_m"] = [round(float(np.min(d)), 3), round(float(np.median(d)), 3),
                              round(float(np.max(d)), 3)]  # fmt: skip
         out["t_s_median"] = round(float(np.median([float(r["t_s"]) for r in closed])), 1)
+        tcp = [float(r["tcp_distance_m"]) for r in closed if "tcp_distance_m" in r]
+        if tcp:
+            out["tcp_distance_m_median"] = round(float(np.median(tcp)), 4)
         speeds = [float(r["speed_m_s"]) for r in closed if "speed_m_s" in r]
         if speeds:
             out["speed_m_s_median"] = round(float(np.median(speeds)), 3)
@@ -123,8 +165,9 @@ def main() -> int:
             print(f"rollout_grasps: error: {e}", file=sys.stderr)
             return 1
         rows = []
+        offset = int(summary.get("action_offset", 0))  # 0: rolled out before it existed
         for r in summary["episodes"]:
-            rows.append({**grasp(folder / r["file"], closing, held),
+            rows.append({**grasp(folder / r["file"], closing, held, offset),
                          "success": r["success"]})  # fmt: skip
         results[name] = {"summary": summarise(rows), "episodes": rows}
     demo_rows = []

@@ -152,6 +152,13 @@ def piper_fk(q: Sequence[float], dh_is_offset: int = 1) -> tuple[np.ndarray, np.
     return t[:3, 3].copy(), matrix_to_rpy_deg(t[:3, :3])
 
 
+def piper_tcp(q: Sequence[float]) -> np.ndarray:
+    """The TCP's position (m, the base frame) for joints q (rad): the flange's, moved
+    TCP_OFFSET_M along its approach axis (between the finger pads)."""
+    t = piper_fk_matrix(q)
+    return t[:3, 3] / 1000.0 + t[:3, 2] * TCP_OFFSET_M
+
+
 # ---------------------------------------------------------------------------------------------
 # Small rotation helpers (MuJoCo quaternions, w first)
 
