@@ -167,7 +167,9 @@ def _rollout(
         typer.Option("--action-steps", metavar="K",
                      help="Actions executed per predicted chunk [default: the run's: DP 16, "
                           "ACT 0]. ACT: 0 predicts a chunk every tick and temporally "
-                          "ensembles, K >= 1 executes K of each chunk; DP: 1 to its horizon."),
+                          "ensembles, K >= 1 executes K of each chunk; DP: 1 to its horizon. "
+                          "Both execute from the chunk's step 1 (the run's action_offset), so "
+                          "K is at most the chunk less one."),
     ] = None,
     step: Annotated[
         int | None,
