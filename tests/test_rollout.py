@@ -291,6 +291,15 @@ def test_an_earlier_rollout_is_continued_only_with_resume(ws, seg, cli):
     out = json.loads(r.stdout)
     assert [e["index"] for e in out["episodes"]] == [0, 1] and out["n"] == 2
     assert len(R.episode_paths(Workspace.open(ws).rollout_dir(TASK, "dp", "distractors"))) == 2
+    assert (out["action_offset"], out["max_lead_rad"]) == (1, 0.25)
+    # a summary of the runner before the action offset and the lead cap is not continued
+    folder = Workspace.open(ws).rollout_dir(TASK, "dp", "distractors")
+    old = json.loads((folder / "summary.json").read_text())
+    for key in ("action_offset", "max_lead_rad"):
+        old.pop(key)
+    (folder / "summary.json").write_text(json.dumps(old))
+    assert "action_offset, max_lead_rad differ" in one_line_error(
+        cli(*args, "--episodes", "3", "--resume"))  # fmt: skip
 
 
 def test_bad_inputs_give_one_line(ws, seg, cli):
