@@ -17,7 +17,6 @@ only (the recorded masks are what FSAE reads).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from typing import Any
@@ -28,6 +27,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
+from fomtool.diagnostics import print_rows  # noqa: E402
 from fomtool.diagnostics.policy_open_loop import load_run  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
@@ -137,12 +137,7 @@ def main() -> int:
                "gain_median": round(float(np.median([r["gain"] for r in rows])), 3),
                "plan_from_target_mm_median": round(float(np.median(
                    [r["plan_from_target_mm"] for r in rows])), 1)}  # fmt: skip
-    if args.json:
-        print(json.dumps({"summary": summary, "episodes": rows}))
-    else:
-        for r in rows:
-            print(json.dumps(r))
-        print(json.dumps(summary))
+    print_rows(rows, summary, args.json)
     return 0
 
 

@@ -20,7 +20,6 @@ arm per command).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -32,6 +31,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 
 from fomtool.data.episodes import EpisodeWriter, read_episode  # noqa: E402
+from fomtool.diagnostics import print_rows  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.robots.controls import Controls  # noqa: E402
 from fomtool.robots.open import open_robot  # noqa: E402
@@ -63,7 +63,7 @@ class RecordedActions:
         return action
 
 
-def fidelity(replay: np.ndarray, demo: np.ndarray, rate_hz: float = 10.0) -> dict[str, Any]:
+def fidelity(replay: np.ndarray, demo: np.ndarray) -> dict[str, Any]:
     """How far the flange positions `replay` (T, 3) are from `demo` (T', 3) tick by tick, and
     the shift of the replay (ticks, within MAX_SHIFT_TICKS) that brings them closest."""
     n = min(len(replay), len(demo))
@@ -149,12 +149,7 @@ def main() -> int:
                "mean_mm": round(float(np.mean([r["mean_mm"] for r in rows])), 2),
                "max_mm": max(r["max_mm"] for r in rows),
                "shift_ticks": [r["shift_ticks"] for r in rows]}  # fmt: skip
-    if args.json:
-        print(json.dumps({"summary": summary, "episodes": rows}))
-    else:
-        for r in rows:
-            print(json.dumps(r))
-        print(json.dumps(summary))
+    print_rows(rows, summary, args.json)
     return 0
 
 
