@@ -477,9 +477,15 @@ def test_the_box_gain_probe_reads_the_plan_where_the_arm_is(ws):
     runs = {p: next((ws / "policies" / TASK / p).glob("*/policy.json")).parent
             for p in ("dp",)}  # fmt: skip
     _, policy, _ = policy_open_loop.load_run(str(ws), str(runs["dp"]), 1)
+    policy_box_gain.read_whole_chunks(policy)
+    obs = policy.observation({v: ep.image(v, 0) for v in ("static", "wrist")}, ep[0].end_pose,
+                             ep[0].gripper_m, {v: ep.masks(v, 0) for v in ("static", "wrist")},
+                             ep[0].joints_rad)  # fmt: skip
+    assert len(policy.model.predict_chunk(obs)[0]) == policy.model.config.horizon
     if (ep.action_gripper < ep.action_gripper[0] - 1e-3).any():
         r = policy_box_gain.probe(policy, demos[0], 0.02, np.eye(2), 1)
         assert r["plan_from_target_mm"] >= 0 and np.isfinite(r["gain"])
+        assert r["read_step"] == min(r["closing_step"], policy.model.config.horizon - 1)
     else:  # 1.5 s demonstrations end before the grasp
         with pytest.raises(FomtoolError, match="never closes"):
             policy_box_gain.probe(policy, demos[0], 0.02, np.eye(2), 1)

@@ -10,8 +10,11 @@ the box centre at tick 0 over the workspace's demonstrations).
 
 `gain` is the plan's shift projected on the demonstrations' shift, over the latter's length
 (1: the plan follows the box as the target would; 0: it ignores it). The chunk is read from
-its step 0 (the tick it was planned at), as the demonstration's ticks are. Oracle-mask runs
-only (the recorded masks are what FSAE reads).
+its step 0 (the tick it was planned at), as the demonstration's ticks are, over the whole
+predicted horizon (a Diffusion Policy's 24 steps, not only the 16 a rollout executes), so the
+closing step is read where the horizon reaches it; `read_step` says which step was read
+(the horizon's last where the closing lies beyond it). Oracle-mask runs only (the recorded
+masks are what FSAE reads).
 """
 
 from __future__ import annotations
@@ -63,6 +66,15 @@ def box_slope(demos: Workspace, task: str, limit: int = 100) -> np.ndarray:
     return coef[1:].T  # rows: x, y; columns: cx, cy
 
 
+def read_whole_chunks(policy: Any) -> None:
+    """The loaded policy's chunks from step 0 (step k is tick k, as in a demonstration) and,
+    for a Diffusion Policy, over its whole horizon rather than its executed steps."""
+    cfg = policy.model.config
+    cfg.action_offset = 0
+    if hasattr(cfg, "horizon"):
+        cfg.n_action_steps = cfg.horizon
+
+
 def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
           tick: int = 0) -> dict[str, Any]:  # fmt: skip
     """One demonstration's row: the chunk planned at `tick` from its recorded observation."""
@@ -83,20 +95,25 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
     step = int(closing[0]) - tick
 
     def planned(o: dict[str, torch.Tensor]) -> np.ndarray:
+        """(steps, 2): the TCP's (x, y) at each step of the chunk, the mean of `samples`."""
         chunks = [policy.model.predict_chunk(o, generator=torch.Generator().manual_seed(k))[0]
                   for k in range(samples)]  # fmt: skip
-        mean = torch.stack(chunks).mean(0).numpy()
-        return tcp_xy(mean[min(step, len(mean) - 1), :6])
+        return np.array([tcp_xy(a[:6]) for a in torch.stack(chunks).mean(0).numpy()])
 
-    here = planned(obs)
+    plan = planned(obs)
+    read = min(step, len(plan) - 1)
+    here = plan[read]
     moved = {k: v.clone() for k, v in obs.items()}
     moved["boxes"][0, STATIC_TARGET, 0] += shift
-    delta = planned(moved) - here
+    delta = planned(moved)[read] - here
     want = slope[:, 0] * shift
-    return {"episode": path.name, "closing_step": step,
+    demonstrator = tcp_xy(ep.action_joints[tick + read])
+    return {"episode": path.name, "closing_step": step, "read_step": read,
             "plan_from_target_mm": round(float(np.linalg.norm(here - target)) * 1000, 1),
             "demonstrator_from_target_mm": round(float(np.linalg.norm(
-                tcp_xy(ep.action_joints[tick + step]) - target)) * 1000, 1),
+                demonstrator - target)) * 1000, 1),
+            "plan_from_demonstrator_mm": round(float(np.linalg.norm(
+                here - demonstrator)) * 1000, 1),
             "plan_shift_mm": np.round(delta * 1000, 1).tolist(),
             "target_shift_mm": np.round(want * 1000, 1).tolist(),
             "gain": round(float(delta @ want / (want @ want)), 3)}  # fmt: skip
@@ -120,7 +137,7 @@ def main() -> int:
         if not (oracle and policy.vision.fsae):
             raise FomtoolError("the probe reads recorded masks: an FSAE run trained on oracle "
                                "masks")  # fmt: skip
-        policy.model.config.action_offset = 0  # step k of the chunk is tick k
+        read_whole_chunks(policy)
         demos = Workspace.open(args.demos) if args.demos else ws
         paths = sorted(demos.demos_dir(args.task).glob("episode_*.mcap"))
         picked = [int(i) for i in args.episodes.split(",") if i.strip()]
