@@ -301,6 +301,33 @@ def test_box_norm_maps_the_found_boxes_of_the_training_episodes_to_minus_one_one
     assert a.shape == (7,) and np.isfinite(a).all()
 
 
+def test_start_repeat_draws_the_first_ticks_windows_more_often_in_training_only(ws, seg):
+    """`--set start_repeat=3`: each window of an episode's first 16 ticks is three items of
+    the training set (the same window each time); the held-out windows and the rest once."""
+    from fomtool.data.episodes import read_episode
+    from fomtool.errors import FomtoolError
+    from fomtool.policies.dataset import START_TICKS, Windows
+
+    eps = [{"state": torch.arange(n, dtype=torch.float32)[:, None],
+            "action": torch.arange(n, dtype=torch.float32)[:, None].repeat(1, 7)}
+           for n in (30, 5)]  # fmt: skip
+    assert START_TICKS == 16
+    plain, repeated = Windows(eps, 4), Windows(eps, 4, start_repeat=3)
+    assert len(plain) == 35 and len(repeated) == 35 + 2 * 16 + 2 * 5
+    ticks = [int(repeated[i]["state"][0]) for i in range(len(repeated))]
+    assert ticks.count(0) == 6 and ticks.count(15) == 3 and ticks.count(16) == 1
+    assert torch.equal(repeated[1]["action"], plain[0]["action"])  # the same window again
+    with pytest.raises(FomtoolError, match="start_repeat must be at least 1"):
+        Windows(eps, 4, start_repeat=0)
+    out = lib_train(ws, seg, "dp", "early", overrides={"steps": 1, "batch_size": 4,
+                                                       "start_repeat": 3})  # fmt: skip
+    base = lib_train(ws, seg, "dp", "flat", overrides={"steps": 1, "batch_size": 4})
+    names = json.loads((Path(base["run_dir"]) / "policy.json").read_text())["train_episodes"]
+    firsts = sum(min(START_TICKS, len(read_episode(Workspace.open(ws).demos_dir(TASK) / n)))
+                 for n in names)  # fmt: skip
+    assert out["train_samples"] - base["train_samples"] == 2 * firsts > 0
+
+
 def test_relative_targets_round_trip_and_their_labels_reach_further_ahead():
     """`targets_in` subtracts the joints now (state columns 20-25) from the six joint columns
     and leaves the gripper; `targets_out` undoes it; the normaliser's labels are every step of

@@ -54,6 +54,10 @@ CACHE_VERSION = 1
 MASK_SOURCES = ("fom", "oracle")
 DEFAULT_THRESHOLD = 0.5  # score below which an FO counts as not found in a view
 FRAMES_PER_BATCH = 8
+# `start_repeat`'s span: the ticks a rollout's first chunk covers (a Diffusion Policy's 16
+# executed steps), planned from the resting arm, where only the cameras say where the target
+# is and the state says nothing (docs/policies.md)
+START_TICKS = 16
 
 
 # ---------------------------------------------------------------------------------------------
@@ -560,11 +564,15 @@ def model_labels(episodes: list[dict[str, Tensor]], horizon: int, mode: str) -> 
 
 class Windows(torch.utils.data.Dataset):
     """One item per tick of every episode: its observation and the next `horizon` actions
-    (past the episode's end the last action repeats; `action_is_pad` marks those)."""
+    (past the episode's end the last action repeats; `action_is_pad` marks those). With
+    `start_repeat` k, the windows of an episode's first START_TICKS ticks are k items each."""
 
-    def __init__(self, episodes: list[dict[str, Tensor]], horizon: int):
+    def __init__(self, episodes: list[dict[str, Tensor]], horizon: int, start_repeat: int = 1):
+        if start_repeat < 1:
+            raise FomtoolError(f"start_repeat must be at least 1, got {start_repeat}")
         self.episodes, self.horizon = episodes, horizon
-        self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(len(ep["state"]))]
+        self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(len(ep["state"]))
+                      for _ in range(start_repeat if t < START_TICKS else 1)]  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.index)

@@ -386,7 +386,7 @@ def _fit(spec: PolicySpec, opts: TrainOptions, config: Any, data: _Data, run: Ru
     rank, world = distributed.rank_world()
     episodes, train_idx = data.episodes, data.train_idx
     h = spec.family.horizon(config)
-    train_data = Windows([episodes[i] for i in train_idx], h)
+    train_data = Windows([episodes[i] for i in train_idx], h, config.start_repeat)
     val_data = Windows([episodes[i] for i in data.val_idx], h)
     torch.manual_seed(opts.seed + rank)
     model = spec.build_model(config)

@@ -48,6 +48,8 @@ class DiffusionConfig:
     box_norm: bool = False  # FSAE: each FO-view's box min-max to [-1, 1] (dataset.BoxNormalizer)
     feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     state_noise: float = 0.0  # Gaussian noise on the normalised state (augment.noisy_state)
+    # training windows of an episode's first dataset.START_TICKS ticks drawn this many times
+    start_repeat: int = 1
     # training
     steps: int = 150_000
     batch_size: int = 16
