@@ -45,8 +45,10 @@
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actbn300   ws-actbn  ws-clean's demonstrations     act with the boxnorm300 recipe (joints,
 #              box_norm, the FSAE augmentation off)
-#   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (30: the
-#              whole chunk, no temporal ensembling, as LeRobot's ACT runs by default)
+#   actchunk   ws-actchunk act300's run, rolled out with --action-steps $ACT_EXEC (29: the
+#              whole chunk less its action offset, no temporal ensembling, as LeRobot's ACT
+#              runs by default)
+#   actbnchunk ws-actbnchunk actbn300's run, rolled out as actchunk
 #   ROW@N      ws-ROW-sN ROW's run at its checkpoint of step N (rollout --step N, the open loop
 #              of checkpoints/step_N.pt): the curve of success against training steps, e.g.
 #              ROWS="clean300@6000 clean300@15000" after clean300 (its checkpoints: every 3,000)
@@ -87,7 +89,7 @@ EPISODES=${EPISODES:-10}
 SEED=${SEED:-0}
 EVAL_EPISODES=${EVAL_EPISODES:-5}
 EVAL_RECORD=${EVAL_RECORD:-10}
-ACT_EXEC=${ACT_EXEC:-30}
+ACT_EXEC=${ACT_EXEC:-29}
 VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
 THREADS=${THREADS:-1}
 KEEP=${KEEP:-results/policy-study}
@@ -121,6 +123,7 @@ row_spec() {
     actbn300) echo "ws-actbn 300 0 1 ws-clean act cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - -" ;;
     actchunk) echo "ws-actchunk 300 0 1 ws-act act cpu-2h act300 $ACT_EXEC" ;;
+    actbnchunk) echo "ws-actbnchunk 300 0 1 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
     smoke) echo "ws-smoke 2 $SIGMA 1 - dp cpu-2h - -" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
