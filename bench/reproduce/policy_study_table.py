@@ -31,7 +31,7 @@ def spec(row: str) -> list[str]:
     """The driver's own description of a row (workspace demos noise pauses base policy preset
     run action-steps --set...): asked of the script, so the two never disagree."""
     script = (f"source <(sed -n '/^row_spec()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
-              f"ACT_EXEC=${{ACT_EXEC:-30}} SIGMA=${{SIGMA:-0.02}} row_spec {shlex.quote(row)}")
+              f"ACT_EXEC=${{ACT_EXEC:-29}} SIGMA=${{SIGMA:-0.02}} row_spec {shlex.quote(row)}")
     out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
     return out.stdout.split()
 
