@@ -58,18 +58,31 @@
 # (nothing is copied; both are written once and never changed in place); its trained runs
 # are copied.
 #
-# Knobs (environment): STUDY (runs/study), ROWS, PHASES (world record train openloop rollout),
-# SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the scenes every
-# method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
+# Knobs (environment): TASK (Collect_Can; Push_Box, Lid_Cup: each its own STUDY and KEEP, the
+# task's DemoFO and passive object as in reproduce_table2.sh, or ACTIVE, PASSIVE), STUDY
+# (runs/study; runs/study-TASK for another task), ROWS, PHASES (world record train openloop
+# rollout), SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the
+# scenes every method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
 # trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
-# KEEP (results/policy-study: each row's small outputs are copied there after every phase, to
-# be committed; the workspaces under $STUDY are not, and a lost machine takes them).
+# KEEP (results/policy-study, results/policy-study/TASK for another task: each row's small
+# outputs are copied there after every phase, to be committed; the workspaces under $STUDY
+# are not, and a lost machine takes them).
 set -euo pipefail
 
 ROOT=${POLICY_STUDY_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)}
 cd "$ROOT"
-STUDY=${STUDY:-runs/study}
+TASK=${TASK:-Collect_Can}
+case $TASK in  # reproduce_table2.sh's DemoFO and passive object of each task
+  Collect_Can) ACTIVE=${ACTIVE:-black_can_1} PASSIVE=${PASSIVE:-basket} ;;
+  Push_Box) ACTIVE=${ACTIVE:-blue_box_1} PASSIVE=${PASSIVE:-goal_pad} ;;
+  Lid_Cup) ACTIVE=${ACTIVE:-black_lid_1} PASSIVE=${PASSIVE:-pink_cup_1} ;;
+  *) echo "policy_study.sh: TASK must be Collect_Can, Push_Box or Lid_Cup, got $TASK" >&2; exit 2 ;;
+esac
+# another task's rows live beside Collect_Can's, not among them
+STUDY_DEFAULT=runs/study
+[ "$TASK" = Collect_Can ] || STUDY_DEFAULT=runs/study-$TASK
+STUDY=${STUDY:-$STUDY_DEFAULT}
 # run from a copy: bash reads a script as it goes, so editing this file under a running study
 # would change what it runs next; one copy per driver, since two may run side by side (one row
 # each, one core each)
@@ -92,8 +105,9 @@ EVAL_RECORD=${EVAL_RECORD:-10}
 ACT_EXEC=${ACT_EXEC:-29}
 VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
 THREADS=${THREADS:-1}
-KEEP=${KEEP:-results/policy-study}
-TASK=Collect_Can ACTIVE=black_can_1 PASSIVE=basket
+KEEP_DEFAULT=results/policy-study
+[ "$TASK" = Collect_Can ] || KEEP_DEFAULT=results/policy-study/$TASK
+KEEP=${KEEP:-$KEEP_DEFAULT}
 export HF_HUB_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl} FOMTOOL_THREADS=$THREADS
 export OMP_NUM_THREADS=$THREADS
 PY=.venv/bin/python

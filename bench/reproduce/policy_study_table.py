@@ -3,8 +3,8 @@ demonstrations, its training, its open-loop error (its own training and held-out
 the clean held-out set of ws-eval, against holding still) and its rollout successes with their
 95 % Wilson interval. Reads only what the driver wrote; a phase not run yet is a dash.
 
-    .venv/bin/python bench/reproduce/policy_study_table.py [--study runs/study] [--json] \
-        [--kept results/policy-study]
+    .venv/bin/python bench/reproduce/policy_study_table.py [--task Collect_Can] [--json] \
+        [--study runs/study] [--kept results/policy-study]
 
 `--kept`: where the driver copies each row's small outputs (its KEEP); a row whose workspace is
 gone is read from there.
@@ -24,7 +24,6 @@ from fomtool.rollout.report import wilson
 
 ROOT = Path(__file__).resolve().parents[2]
 DRIVER = ROOT / "bench" / "reproduce" / "policy_study.sh"
-TASK = "Collect_Can"
 
 
 def spec(row: str) -> list[str]:
@@ -53,7 +52,8 @@ def last_json(text: str | None) -> Any:
     return None
 
 
-def row_of(study: Path, row: str, kept: Path | None = None) -> dict[str, Any]:
+def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect_Can"
+           ) -> dict[str, Any]:  # fmt: skip
     name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
     ws, demos, noise, pauses, base, policy, _preset, run, exec_, *sets = spec(name)
     run = name if run == "-" else run
@@ -65,7 +65,7 @@ def row_of(study: Path, row: str, kept: Path | None = None) -> dict[str, Any]:
                            "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
     mine = kept / row if kept is not None else None  # the row's outputs, kept by the driver
-    pj = read(folder / "policies" / TASK / policy / run / "policy.json")
+    pj = read(folder / "policies" / task / policy / run / "policy.json")
     if pj is None and mine is not None and not step:
         pj = read(mine / "policy.json")
     if step:
@@ -83,7 +83,7 @@ def row_of(study: Path, row: str, kept: Path | None = None) -> dict[str, Any]:
         if ol:
             out[f"open_loop_{name}"] = ol["mean"]
     cells = {}
-    summaries = sorted((folder / "rollouts" / TASK).glob(f"{policy}-oracle/*/summary.json"))
+    summaries = sorted((folder / "rollouts" / task).glob(f"{policy}-oracle/*/summary.json"))
     if not summaries and mine is not None:
         summaries = sorted(mine.glob("rollout-*-summary.json"))
     for summary in summaries:
@@ -133,13 +133,17 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--study", default=str(ROOT / "runs" / "study"))
+    ap.add_argument("--task", default="Collect_Can", help="the driver's TASK")
+    ap.add_argument("--study", help="the driver's STUDY [runs/study, runs/study-TASK]")
     ap.add_argument("--rows", default="clean300 dart300 wide300 noaug300 grip300 joints300 rel300 "
                     "act300 actchunk")
-    ap.add_argument("--kept", default=str(ROOT / "results" / "policy-study"))
+    ap.add_argument("--kept", help="the driver's KEEP [results/policy-study(/TASK)]")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    rows = [row_of(Path(args.study), r, Path(args.kept)) for r in args.rows.split()]
+    own = args.task == "Collect_Can"  # another task's rows: their own folders, as the driver's
+    study = Path(args.study or ROOT / "runs" / ("study" if own else f"study-{args.task}"))
+    kept = Path(args.kept or ROOT / "results" / "policy-study" / ("" if own else args.task))
+    rows = [row_of(study, r, kept, args.task) for r in args.rows.split()]
     print(json.dumps(rows, indent=2) if args.json else markdown(rows))
     return 0
 
