@@ -12,6 +12,7 @@ from fomtool.policies.fsae import (
     FSAEACT,
     FSAEDiffusion,
     SpatialSoftmax,
+    box_code,
     mask_box,
     roi_align,
     roi_features,
@@ -111,3 +112,25 @@ def test_dp_and_act_encodings_sizes_and_absent_fos():
     tok = act(h_in, boxes, present)
     assert tok.shape == (3, 256, 32)
     torch.testing.assert_close(tok[1, 64:128], act.absent.expand(64, 32))
+
+
+def test_box_fourier_codes_the_box_with_its_bands_in_both_heads():
+    """`box_fourier` k: B, then sin and cos of pi 2^j B (j < k) per coordinate; 0 is B alone
+    (the paper); the DP's encoding and ACT's box projection widen to match."""
+    boxes = torch.tensor([[0.25, -0.5, 0.1, 1.0]])
+    assert torch.equal(box_code(boxes, 0), boxes)
+    code = box_code(boxes, 2)
+    assert code.shape == (1, 4 + 16)
+    torch.testing.assert_close(code[0, :4], boxes[0])
+    angles = torch.tensor([math.pi * f * b for b in boxes[0].tolist() for f in (1, 2)])
+    torch.testing.assert_close(code[0, 4:12], angles.sin())
+    torch.testing.assert_close(code[0, 12:], angles.cos())
+    h_in, present = torch.randn(2, 4, 8, 16, 16), torch.ones(2, 4, dtype=torch.bool)
+    b = torch.rand(2, 4, 4)
+    dp = FSAEDiffusion(8, box_fourier=3)
+    assert dp.out_dim == 36 + 24 and dp(h_in, b, present).shape == (2, 4 * 60)
+    moved = b.clone()
+    moved[:, 0, 0] += 0.01
+    assert not torch.allclose(dp(h_in, b, present)[:, 32:60], dp(h_in, moved, present)[:, 32:60])
+    act = FSAEACT(8, 16, box_fourier=3)
+    assert act.box.in_features == 28 and act(h_in, b, present).shape == (2, 256, 16)

@@ -328,6 +328,30 @@ def test_start_repeat_draws_the_first_ticks_windows_more_often_in_training_only(
     assert out["train_samples"] - base["train_samples"] == 2 * firsts > 0
 
 
+@pytest.mark.parametrize("policy", ["dp", "act"])
+def test_box_fourier_trains_acts_and_is_refused_without_fsae(ws, seg, policy):
+    """`--set box_fourier=2` (with box_norm): the run trains and acts, its checkpoint keeps the
+    setting; a scene-level policy, which reads no box, refuses it in one line."""
+    from fomtool.data.episodes import episode_paths, read_episode
+    from fomtool.errors import FomtoolError
+    from fomtool.policies.inference import Policy
+    from fomtool.policies.train import get_policy
+
+    out = lib_train(ws, seg, policy, f"fourier_{policy}", overrides={
+        "steps": 1, "batch_size": 4, "box_norm": True, "box_fourier": 2})  # fmt: skip
+    assert load_checkpoint(Path(out["run_dir"]) / "last.pt")["config"]["box_fourier"] == 2
+    w = Workspace.open(ws)
+    p = Policy.load(w, f"policies/{TASK}/{policy}/fourier_{policy}", segmenter=seg)
+    ep = read_episode(episode_paths(w.demos_dir(TASK))[0])
+    p.fo_ids = (ep.meta["active"], ep.meta["passive"])
+    s = ep[0]
+    views = {"static": s.images["static"], "wrist": s.images["wrist"]}
+    a = p.step(views, s.end_pose, s.gripper_m, {v: ep.masks(v, 0) for v in views})
+    assert a.shape == (7,) and np.isfinite(a).all()
+    with pytest.raises(FomtoolError, match="box_fourier codes FSAE's boxes"):
+        get_policy(f"{policy}-scene").make_config("cpu", {"box_fourier": 2})
+
+
 def test_relative_targets_round_trip_and_their_labels_reach_further_ahead():
     """`targets_in` subtracts the joints now (state columns 20-25) from the six joint columns
     and leaves the gripper; `targets_out` undoes it; the normaliser's labels are every step of

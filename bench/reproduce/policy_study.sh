@@ -41,6 +41,8 @@
 #              (noise on the normalised state in training: the cameras the reliable input)
 #   start300   ws-start  ws-clean's demonstrations   boxnorm300 with start_repeat 4 (the windows
 #              of each episode's first 16 ticks drawn 4 times as often)
+#   fourier300 ws-fourier ws-clean's demonstrations  start300 with box_fourier 4 (each box with
+#              its Fourier features: sin, cos of pi 2^j B, j < 4)
 #   widebn300  ws-widebn ws-clean's demonstrations   boxnorm300 with the U-Net 64/128/256 wide
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actbn300   ws-actbn  ws-clean's demonstrations     act with the boxnorm300 recipe (joints,
@@ -133,6 +135,7 @@ row_spec() {
     snoise300) echo "ws-snoise 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
     boxnorm300) echo "ws-boxnorm 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     start300) echo "ws-start 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
+    fourier300) echo "ws-fourier 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
     widebn300) echo "ws-widebn 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
     actbn300) echo "ws-actbn 300 0 1 ws-clean act cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - -" ;;

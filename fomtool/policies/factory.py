@@ -29,7 +29,7 @@ PRESETS = ("paper", "cpu", "cpu-2h")
 MAY_BE_ZERO = {"warmup_steps", "weight_decay", "dropout", "kl_weight", "ema_power",
                "temporal_ensemble_coeff", "betas", "ema_max_decay", "image_shift",
                "fsae_shift", "box_noise", "feature_noise", "n_action_steps",
-               "action_offset", "state_noise"}  # fmt: skip
+               "action_offset", "state_noise", "box_fourier"}  # fmt: skip
 BELOW_ONE = {"dropout": "< 1", "betas": "< 1", "ema_max_decay": "<= 1"}
 # `gripper`: the commanded opening as recorded, or snapped open or closed (dataset.gripper_as)
 GRIPPER_MODES = ("width", "binary")

@@ -14,6 +14,8 @@ An FO the segmenter does not find in a view gets a defined encoding: zeros plus 
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -121,33 +123,49 @@ class SpatialSoftmax(nn.Module):
         return attn @ grid
 
 
-class FSAEDiffusion(nn.Module):
-    """v_DP = Concat(SSP(Conv1x1(H_inFO)), B): 2 * keypoints + 4 numbers per FO-view."""
+def box_code(boxes: Tensor, bands: int) -> Tensor:
+    """(..., 4) -> (..., 4 + 8 * bands): the box B and, with `box_fourier` bands, sin and cos
+    of pi 2^k B for k < bands (Fourier features, Tancik et al. 2020), so that a small network
+    can follow a box across the frame instead of a blurred average of it."""
+    boxes = boxes.float()
+    if not bands:
+        return boxes
+    freqs = math.pi * 2.0 ** torch.arange(bands, device=boxes.device, dtype=boxes.dtype)
+    x = (boxes[..., None] * freqs).flatten(-2)
+    return torch.cat([boxes, x.sin(), x.cos()], -1)
 
-    def __init__(self, feature_dim: int, keypoints: int = DP_KEYPOINTS):
+
+class FSAEDiffusion(nn.Module):
+    """v_DP = Concat(SSP(Conv1x1(H_inFO)), B): 2 * keypoints + 4 numbers per FO-view (and B's
+    Fourier features with `box_fourier`)."""
+
+    def __init__(self, feature_dim: int, keypoints: int = DP_KEYPOINTS, box_fourier: int = 0):
         super().__init__()
         self.proj = nn.Conv2d(feature_dim, keypoints, 1)
         self.ssp = SpatialSoftmax()
-        self.out_dim = 2 * keypoints + 4
+        self.box_fourier = box_fourier
+        self.out_dim = 2 * keypoints + 4 + 8 * box_fourier
         self.absent = nn.Parameter(torch.zeros(self.out_dim))
 
     def forward(self, h_in: Tensor, boxes: Tensor, present: Tensor) -> Tensor:
         """h_in (B, V, D, S, S), boxes (B, V, 4), present (B, V) -> (B, V * out_dim)."""
         b, v = h_in.shape[:2]
         kp = self.ssp(self.proj(h_in.flatten(0, 1).float())).reshape(b, v, -1)
-        enc = torch.cat([kp, boxes.float()], -1)
+        enc = torch.cat([kp, box_code(boxes, self.box_fourier)], -1)
         p = present.float()[..., None]
         return (enc * p + self.absent * (1 - p)).flatten(1)
 
 
 class FSAEACT(nn.Module):
-    """v_ACT = {pool8x8(H_inFO) projected to d_model + Linear(B)}: pool^2 tokens per FO-view."""
+    """v_ACT = {pool8x8(H_inFO) projected to d_model + Linear(B)}: pool^2 tokens per FO-view
+    (Linear of B and its Fourier features with `box_fourier`)."""
 
-    def __init__(self, feature_dim: int, d_model: int, pool: int = ACT_POOL):
+    def __init__(self, feature_dim: int, d_model: int, pool: int = ACT_POOL, box_fourier: int = 0):
         super().__init__()
         self.pool = pool
         self.proj = nn.Linear(feature_dim, d_model)
-        self.box = nn.Linear(4, d_model)
+        self.box_fourier = box_fourier
+        self.box = nn.Linear(4 + 8 * box_fourier, d_model)
         self.absent = nn.Parameter(torch.zeros(d_model))
 
     def forward(self, h_in: Tensor, boxes: Tensor, present: Tensor) -> Tensor:
@@ -155,6 +173,6 @@ class FSAEACT(nn.Module):
         b, v = h_in.shape[:2]
         x = F.adaptive_avg_pool2d(h_in.flatten(0, 1).float(), self.pool)  # (B V, D, p, p)
         tok = self.proj(x.flatten(2).transpose(1, 2)).reshape(b, v, self.pool**2, -1)
-        tok = tok + self.box(boxes.float())[:, :, None]
+        tok = tok + self.box(box_code(boxes, self.box_fourier))[:, :, None]
         p = present.float()[..., None, None]
         return (tok * p + self.absent * (1 - p)).flatten(1, 2)

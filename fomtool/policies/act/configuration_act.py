@@ -49,6 +49,7 @@ class ACTConfig:
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
     box_noise: float = 0.0  # FSAE: Gaussian noise on the normalised box [cx, cy, w, h]
     box_norm: bool = False  # FSAE: each FO-view's box min-max to [-1, 1] (dataset.BoxNormalizer)
+    box_fourier: int = 0  # FSAE: B with this many Fourier bands (fsae.box_code); 0 as the paper
     feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     state_noise: float = 0.0  # Gaussian noise on the normalised state (augment.noisy_state)
     # training windows of an episode's first dataset.START_TICKS ticks drawn this many times
@@ -73,8 +74,9 @@ class ACTConfig:
 
     def validate(self) -> ACTConfig:
         vision = get_vision(self.vision, VISIONS)
-        if self.box_norm and not get_vision(self.vision).fsae:
-            raise FomtoolError(f"box_norm normalises FSAE's boxes: {self.vision} reads none")
+        for knob in ("box_norm", "box_fourier"):
+            if getattr(self, knob) and not get_vision(self.vision).fsae:
+                raise FomtoolError(f"{knob} codes FSAE's boxes: {self.vision} reads none")
         if self.action_offset not in (0, 1):
             raise FomtoolError(f"action_offset must be 0 or 1, got {self.action_offset}")
         if not 0 <= self.n_action_steps <= self.chunk_size - self.action_offset:

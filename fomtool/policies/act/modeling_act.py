@@ -99,7 +99,7 @@ class ACTPolicy(nn.Module):
         # observation encoder
         self.vision = get_vision(cfg.vision)
         if self.vision.fsae:
-            self.visual: nn.Module = FSAEACT(cfg.feature_dim, d, cfg.pool)
+            self.visual: nn.Module = FSAEACT(cfg.feature_dim, d, cfg.pool, cfg.box_fourier)
             cells, slots = cfg.pool, cfg.fo_views  # positions per FO-view and per cell
         else:
             self.visual = SceneTokens("s2mask" in self.vision.reads, cfg.scene_width, d)

@@ -46,6 +46,7 @@ class DiffusionConfig:
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
     box_noise: float = 0.0  # FSAE: Gaussian noise on the normalised box [cx, cy, w, h]
     box_norm: bool = False  # FSAE: each FO-view's box min-max to [-1, 1] (dataset.BoxNormalizer)
+    box_fourier: int = 0  # FSAE: B with this many Fourier bands (fsae.box_code); 0 as the paper
     feature_noise: float = 0.0  # FSAE: Gaussian noise, this fraction of the features' RMS
     state_noise: float = 0.0  # Gaussian noise on the normalised state (augment.noisy_state)
     # training windows of an episode's first dataset.START_TICKS ticks drawn this many times
@@ -65,7 +66,7 @@ class DiffusionConfig:
     @property
     def visual_dim(self) -> int:
         if get_vision(self.vision).fsae:
-            return self.fo_views * (2 * self.keypoints + 4)  # 4 x 36 = 144
+            return self.fo_views * (2 * self.keypoints + 4 + 8 * self.box_fourier)  # paper: 4 x 36
         return 2 * 2 * self.scene_keypoints  # two views, (x, y) per keypoint
 
     @property
@@ -78,8 +79,9 @@ class DiffusionConfig:
 
     def validate(self) -> DiffusionConfig:
         get_vision(self.vision)
-        if self.box_norm and not get_vision(self.vision).fsae:
-            raise FomtoolError(f"box_norm normalises FSAE's boxes: {self.vision} reads none")
+        for knob in ("box_norm", "box_fourier"):
+            if getattr(self, knob) and not get_vision(self.vision).fsae:
+                raise FomtoolError(f"{knob} codes FSAE's boxes: {self.vision} reads none")
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise FomtoolError(f"horizon {self.horizon} must divide by "
                                f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "

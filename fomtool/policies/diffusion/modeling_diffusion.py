@@ -121,7 +121,8 @@ class DiffusionPolicy(nn.Module):
         self.config = cfg.validate()
         self.vision = get_vision(cfg.vision)
         if self.vision.fsae:
-            self.encoder: nn.Module = FSAEDiffusion(cfg.feature_dim, cfg.keypoints)
+            self.encoder: nn.Module = FSAEDiffusion(cfg.feature_dim, cfg.keypoints,
+                                                   cfg.box_fourier)  # fmt: skip
         else:
             self.encoder = SceneKeypoints("s2mask" in self.vision.reads, cfg.scene_width,
                                           cfg.scene_keypoints)  # fmt: skip
