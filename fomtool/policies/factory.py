@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.vision import FSAE, S2, SCENE, Vision
+from fomtool.policies.vision import FSAE, S2, SCENE, Vision, get_vision
 
 if TYPE_CHECKING:  # the registry itself imports no torch: the CLI's help reads it
     import torch
@@ -58,6 +58,19 @@ def arm_state_dim(state: str, joint_targets: str, gripper: str) -> int:
     if gripper not in GRIPPER_MODES:
         raise FomtoolError(f"gripper must be one of {', '.join(GRIPPER_MODES)}, got {gripper!r}")
     return STATE_LAYOUTS[state]
+
+
+def box_code_dim(bands: int) -> int:
+    """How many numbers `fsae.box_code` makes of one box with `box_fourier` bands."""
+    return 4 + 8 * bands
+
+
+def check_box_settings(config: Any) -> None:
+    """`box_norm` and `box_fourier` code FSAE's boxes: a policy that reads none refuses them
+    (both families' settings: one line)."""
+    for knob in ("box_norm", "box_fourier"):
+        if getattr(config, knob) and not get_vision(config.vision).fsae:
+            raise FomtoolError(f"{knob} codes FSAE's boxes: {config.vision} reads none")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fomtool.policies.factory import box_code_dim
+
 ROI_SIZE = 16  # the paper's unified resolution of H_inFO
 DP_KEYPOINTS = 16
 ACT_POOL = 8
@@ -144,7 +146,7 @@ class FSAEDiffusion(nn.Module):
         self.proj = nn.Conv2d(feature_dim, keypoints, 1)
         self.ssp = SpatialSoftmax()
         self.box_fourier = box_fourier
-        self.out_dim = 2 * keypoints + 4 + 8 * box_fourier
+        self.out_dim = 2 * keypoints + box_code_dim(box_fourier)
         self.absent = nn.Parameter(torch.zeros(self.out_dim))
 
     def forward(self, h_in: Tensor, boxes: Tensor, present: Tensor) -> Tensor:
@@ -165,7 +167,7 @@ class FSAEACT(nn.Module):
         self.pool = pool
         self.proj = nn.Linear(feature_dim, d_model)
         self.box_fourier = box_fourier
-        self.box = nn.Linear(4 + 8 * box_fourier, d_model)
+        self.box = nn.Linear(box_code_dim(box_fourier), d_model)
         self.absent = nn.Parameter(torch.zeros(d_model))
 
     def forward(self, h_in: Tensor, boxes: Tensor, present: Tensor) -> Tensor:

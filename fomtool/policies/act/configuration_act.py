@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import arm_state_dim
+from fomtool.policies.factory import arm_state_dim, check_box_settings
 from fomtool.policies.scene import STRIDE
 from fomtool.policies.vision import get_vision
 
@@ -74,9 +74,7 @@ class ACTConfig:
 
     def validate(self) -> ACTConfig:
         vision = get_vision(self.vision, VISIONS)
-        for knob in ("box_norm", "box_fourier"):
-            if getattr(self, knob) and not get_vision(self.vision).fsae:
-                raise FomtoolError(f"{knob} codes FSAE's boxes: {self.vision} reads none")
+        check_box_settings(self)
         if self.action_offset not in (0, 1):
             raise FomtoolError(f"action_offset must be 0 or 1, got {self.action_offset}")
         if not 0 <= self.n_action_steps <= self.chunk_size - self.action_offset:

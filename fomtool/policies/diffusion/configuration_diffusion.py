@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import arm_state_dim
+from fomtool.policies.factory import arm_state_dim, box_code_dim, check_box_settings
 from fomtool.policies.vision import get_vision
 
 
@@ -66,7 +66,8 @@ class DiffusionConfig:
     @property
     def visual_dim(self) -> int:
         if get_vision(self.vision).fsae:
-            return self.fo_views * (2 * self.keypoints + 4 + 8 * self.box_fourier)  # paper: 4 x 36
+            # the paper: 4 x 36 = 144
+            return self.fo_views * (2 * self.keypoints + box_code_dim(self.box_fourier))
         return 2 * 2 * self.scene_keypoints  # two views, (x, y) per keypoint
 
     @property
@@ -79,9 +80,7 @@ class DiffusionConfig:
 
     def validate(self) -> DiffusionConfig:
         get_vision(self.vision)
-        for knob in ("box_norm", "box_fourier"):
-            if getattr(self, knob) and not get_vision(self.vision).fsae:
-                raise FomtoolError(f"{knob} codes FSAE's boxes: {self.vision} reads none")
+        check_box_settings(self)
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise FomtoolError(f"horizon {self.horizon} must divide by "
                                f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "
