@@ -1,6 +1,7 @@
 """Training augmentation (fomtool/policies/augment.py): on in training batches, off at
 inference (eval mode, select_action, validation); the FSAE grid and its box move together;
-the `paper` preset trains without it and `cpu-2h` with it."""
+the `paper` and `cpu-2h` presets train without the FSAE augmentation (cpu-2h shifts scene
+images), and `cpu-2h` is the policy study's recipe."""
 
 from __future__ import annotations
 
@@ -33,12 +34,13 @@ def batch(b: int, t: int, d: int = 8, size: int = 32) -> dict[str, torch.Tensor]
 
 
 def models() -> list[torch.nn.Module]:
-    small = {"down_dims": (16, 32, 64), "feature_dim": 8, "scene_size": 32, "scene_width": 8}
-    act = {"feature_dim": 8, "scene_size": 32, "scene_width": 8}
-    return [DiffusionPolicy(dp_preset("cpu-2h", **small)),
-            DiffusionPolicy(dp_preset("cpu-2h", vision="scene", **small)),
-            ACTPolicy(act_preset("cpu-2h", **act)),
-            ACTPolicy(act_preset("cpu-2h", vision="scene", **act))]  # fmt: skip
+    small = {"down_dims": (16, 32, 64), "feature_dim": 8, "scene_size": 32, "scene_width": 8,
+             "state": "pose"}  # the batch's 20-D state
+    act = {"feature_dim": 8, "scene_size": 32, "scene_width": 8, "state": "pose"}
+    return [DiffusionPolicy(dp_preset("cpu-2h", **small, **AUG)),
+            DiffusionPolicy(dp_preset("cpu-2h", vision="scene", **small, **AUG)),
+            ACTPolicy(act_preset("cpu-2h", **act, **AUG)),
+            ACTPolicy(act_preset("cpu-2h", vision="scene", **act, **AUG))]  # fmt: skip
 
 
 def features(model: torch.nn.Module, b: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -142,26 +144,36 @@ def test_image_shift_keeps_image_and_mask_aligned():
     assert any(not torch.equal(out[i, v], img[i, v]) for i in range(2) for v in range(2))
 
 
-def test_paper_preset_trains_without_augmentation_and_cpu_2h_with_it():
+def test_paper_preset_trains_without_augmentation_and_cpu_2h_is_the_study_recipe():
     for name in ("dp", "act", "dp-scene", "act-scene", "dp-s2"):
         spec = get_policy(name)
         paper = spec.make_config("paper", {})
         assert (paper.image_shift, paper.fsae_shift, paper.box_noise,
                 paper.feature_noise) == (0, 0, 0.0, 0.0)  # fmt: skip
+        assert (paper.state, paper.box_norm) == ("pose", False)
         b = batch(2, 30)
         assert augment(b, paper) == b
         cpu2h = spec.make_config("cpu-2h", {})
-        assert (cpu2h.image_shift, cpu2h.fsae_shift) == (4, 1)
+        # the study's recipe (docs/policies.md): joints read, boxes normalised where there are
+        # boxes to read, the FSAE augmentation off, scene images shifted
+        assert (cpu2h.image_shift, cpu2h.fsae_shift, cpu2h.box_noise,
+                cpu2h.feature_noise) == (4, 0, 0.0, 0.0)  # fmt: skip
+        assert cpu2h.state == "pose+joints" and cpu2h.state_dim == 32
+        assert cpu2h.box_norm == spec.vision.fsae  # a scene-level policy reads no box
         cpu = spec.make_config("cpu", {})
         # the same network as `cpu` (so `make demo` rolls it out as fast), trained longer
         assert cpu2h.steps > 5 * cpu.steps and cpu2h.scene_size == cpu.scene_size
         assert getattr(cpu2h, "down_dims", None) == getattr(cpu, "down_dims", None)
         assert getattr(cpu2h, "dim_model", None) == getattr(cpu, "dim_model", None)
+    # what a user sets is never dropped: a box code asked of a scene-level policy is refused
+    with pytest.raises(FomtoolError, match="box_norm codes FSAE's boxes"):
+        get_policy("dp-scene").make_config("cpu-2h", {"box_norm": True})
+    assert get_policy("act").make_config("cpu-2h", {"box_norm": False}).box_norm is False
 
 
 def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
-    """What `make demo` does with the preset, at test size: trained with cpu-2h (augmentation
-    on) on oracle masks through the CLI, then rolled out in the simulated lab."""
+    """What `make demo` does with the preset, at test size: trained with cpu-2h (the study's
+    recipe) on oracle masks through the CLI, then rolled out in the simulated lab."""
     import json
 
     from policy_fixtures import TASK, make_policy_ws
@@ -177,7 +189,8 @@ def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
         assert r.exit_code == 0, r.stderr
         meta = json.loads((Workspace.open(ws).root / "policies" / TASK / policy / "run1" /
                            "policy.json").read_text())  # fmt: skip
-        assert meta["options"]["preset"] == "cpu-2h" and meta["config"]["fsae_shift"] == 1
+        assert meta["options"]["preset"] == "cpu-2h"
+        assert meta["config"]["state"] == "pose+joints" and meta["config"]["box_norm"] is True
         r = cli("rollout", "--policy", policy, "--task", TASK, "--masks", "oracle", "--episodes",
                 "1", "--time-limit", "0.5", "--threads", "1", "-w", ws, "--json")  # fmt: skip
         assert r.exit_code == 0, r.stderr

@@ -119,29 +119,33 @@ F=.venv/bin/fomtool
 # and pauses: record-demo's --noise and --pauses; run "-": the row's name; action-steps "-":
 # the run's own)
 row_spec() {
+  # the `cpu-2h` preset as the study began with it (until 2026-12-24, when the preset took the
+  # study's recipe: boxnorm300's and actbn300's settings), set under every row's own settings
+  # so that each row trains what it trained then
+  local BASELINE="state=pose box_norm=false fsae_shift=1 box_noise=0.01 feature_noise=0.05"
   case $1 in
-    clean300) echo "ws-clean 300 0 1 - dp cpu-2h - -" ;;
-    dart300) echo "ws-dart 300 $SIGMA 1 - dp cpu-2h - -" ;;
-    wide300) echo "ws-wide 300 0 1 ws-clean dp cpu-2h - - down_dims=[64,128,256]" ;;
-    noaug300) echo "ws-noaug 300 0 1 ws-clean dp cpu-2h - - fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    grip300) echo "ws-grip 300 0 1 ws-clean dp cpu-2h - - gripper=binary" ;;
-    joints300) echo "ws-joints 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    rel300) echo "ws-rel 300 0 1 ws-clean dp cpu-2h - - state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    clean300) echo "ws-clean 300 0 1 - dp cpu-2h - - $BASELINE" ;;
+    dart300) echo "ws-dart 300 $SIGMA 1 - dp cpu-2h - - $BASELINE" ;;
+    wide300) echo "ws-wide 300 0 1 ws-clean dp cpu-2h - - $BASELINE down_dims=[64,128,256]" ;;
+    noaug300) echo "ws-noaug 300 0 1 ws-clean dp cpu-2h - - $BASELINE fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    grip300) echo "ws-grip 300 0 1 ws-clean dp cpu-2h - - $BASELINE gripper=binary" ;;
+    joints300) echo "ws-joints 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    rel300) echo "ws-rel 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
     joints300x8) echo "ws-joints-x8 300 0 1 ws-joints dp cpu-2h joints300 8" ;;
-    mix400) echo "ws-mix 400 $SIGMA 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    pause300) echo "ws-pause 300 0 3 - dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    mix400) echo "ws-mix 400 $SIGMA 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    pause300) echo "ws-pause 300 0 3 - dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
     joints60k) echo "ws-joints60k 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
     joints300f) echo "ws-joints-f 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
-    snoise300) echo "ws-snoise 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
-    boxnorm300) echo "ws-boxnorm 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
-    start300) echo "ws-start 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
-    fourier300) echo "ws-fourier 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
-    widebn300) echo "ws-widebn 300 0 1 ws-clean dp cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
-    actbn300) echo "ws-actbn 300 0 1 ws-clean act cpu-2h - - state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
-    act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - -" ;;
+    snoise300) echo "ws-snoise 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
+    boxnorm300) echo "ws-boxnorm 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    start300) echo "ws-start 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
+    fourier300) echo "ws-fourier 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
+    widebn300) echo "ws-widebn 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
+    actbn300) echo "ws-actbn 300 0 1 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     actbnchunk) echo "ws-actbnchunk 300 0 1 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
-    smoke) echo "ws-smoke 2 $SIGMA 1 - dp cpu-2h - -" ;;
+    smoke) echo "ws-smoke 2 $SIGMA 1 - dp cpu-2h - - $BASELINE" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }

@@ -55,7 +55,10 @@ def last_json(text: str | None) -> Any:
 def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect_Can"
            ) -> dict[str, Any]:  # fmt: skip
     name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
-    ws, demos, noise, pauses, base, policy, _preset, run, exec_, *sets = spec(name)
+    ws, demos, noise, pauses, base, policy, _preset, run, exec_, *items = spec(name)
+    # what the run was set to: the row's own settings over the study's baseline (a later --set
+    # of a key wins, as in train)
+    sets = [f"{k}={v}" for k, v in dict(i.partition("=")[::2] for i in items).items()]
     run = name if run == "-" else run
     if step:
         ws = f"ws-{name}-s{step}"

@@ -60,6 +60,20 @@ def arm_state_dim(state: str, joint_targets: str, gripper: str) -> int:
     return STATE_LAYOUTS[state]
 
 
+def preset_values(presets: dict[str, dict[str, Any]], name: str, overrides: dict[str, Any],
+                  default_vision: str) -> dict[str, Any]:
+    """A preset's values under `overrides`. A preset's box codes (`box_norm`, `box_fourier`)
+    apply only to a policy that reads FSAE's boxes: `cpu-2h` normalises them, and its
+    scene-level policies, which read none, take the rest of the recipe."""
+    if name not in presets:
+        raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(presets)}")
+    values = dict(presets[name])
+    if not get_vision(overrides.get("vision", values.get("vision", default_vision))).fsae:
+        for knob in ("box_norm", "box_fourier"):
+            values.pop(knob, None)
+    return {**values, **overrides}
+
+
 def box_code_dim(bands: int) -> int:
     """How many numbers `fsae.box_code` makes of one box with `box_fourier` bands."""
     return 4 + 8 * bands

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import arm_state_dim, check_box_settings
+from fomtool.policies.factory import arm_state_dim, check_box_settings, preset_values
 from fomtool.policies.scene import STRIDE
 from fomtool.policies.vision import get_vision
 
@@ -103,14 +103,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "scene_width": 16},  # fmt: skip
 }
 # `cpu-2h`: the `cpu` sizes trained to be used, in about 2 hours on one core of the project's
-# CPU machine (docs/policies.md): 7.5x the steps (Ours-ACT with oracle masks runs 2.0-2.6
-# steps/s here) and the same augmentation as the Diffusion Policy's `cpu-2h`
-# (configuration_diffusion.py says why each value).
-PRESETS["cpu-2h"] = {**PRESETS["cpu"], "steps": 15_000, "image_shift": 4, "fsae_shift": 1,
-                     "box_noise": 0.01, "feature_noise": 0.05}  # fmt: skip
+# CPU machine (docs/policies.md): 7.5x the steps (Ours-ACT with oracle masks runs 1.8-2.6
+# steps/s here) and the Diffusion Policy's `cpu-2h` recipe (configuration_diffusion.py says
+# why each value): with it Ours-ACT on oracle masks did Collect_Can 9/10 from 300
+# demonstrations (the study's actbn300), where the `cpu` preset on 120 did 1/10.
+PRESETS["cpu-2h"] = {**PRESETS["cpu"], "steps": 15_000, "image_shift": 4,
+                     "state": "pose+joints", "box_norm": True}  # fmt: skip
 
 
 def preset(name: str, **overrides: Any) -> ACTConfig:
-    if name not in PRESETS:
-        raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
-    return ACTConfig(**{**PRESETS[name], **overrides}).validate()
+    return ACTConfig(**preset_values(PRESETS, name, overrides, ACTConfig.vision)).validate()

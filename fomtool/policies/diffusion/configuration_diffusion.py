@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import arm_state_dim, box_code_dim, check_box_settings
+from fomtool.policies.factory import arm_state_dim, box_code_dim, check_box_settings, preset_values
 from fomtool.policies.vision import get_vision
 
 
@@ -113,18 +113,19 @@ PRESETS: dict[str, dict[str, Any]] = {
             "warmup_steps": 50, "scene_size": 64, "scene_width": 16},  # fmt: skip
 }
 # `cpu-2h`: the `cpu` sizes trained to be used, in about 2 hours on one core of the project's
-# CPU machine (docs/policies.md): 15x the steps (the `cpu` DP's open-loop error was still
-# falling at 10,000), the reference DP's 500 warm-up steps, and augmentation of what the
-# policy reads (fomtool/policies/augment.py): images shifted by up to 4 of 64 px (6 %: DP's
-# 84-of-96 crop, DrQ's 4 px at 84), the FSAE grid and box by 1 of 16 cells (6 %), the box
-# jittered by 0.01 (a tenth of a can's width in the static view), the features by 5 % of
-# their RMS. The U-Net stays 32/64/128 wide: 64/128/256 costs 3x the 35 DDIM steps of every
-# chunk in a rollout (2.2 s against 0.6-0.8 s here), and the width is one of the study's rows.
+# CPU machine (docs/policies.md, the policy study of issue 35): 15x the steps (the `cpu` DP's
+# open-loop error was still falling at 10,000), the reference DP's 500 warm-up steps, the
+# follower's joints in the state and each FO-view's box min-max normalised (the study's
+# boxnorm300: held-out open loop 1.9x holding still, against 5.4x with the pose alone and the
+# raw box, clean300), no FSAE augmentation (the rows that did best ran without it; with it
+# clean300 did 5/10, without noaug300 4/10: no difference at n = 10), and scene images
+# shifted by up to 4 of 64 px (6 %: DP's 84-of-96 crop, DrQ's 4 px at 84). The U-Net stays
+# 32/64/128 wide: 64/128/256 costs 3x the 35 DDIM steps of every chunk in a rollout (2.2 s
+# against 0.6-0.8 s here), and the width is one of the study's rows.
 PRESETS["cpu-2h"] = {**PRESETS["cpu"], "steps": 30_000, "warmup_steps": 500, "image_shift": 4,
-                     "fsae_shift": 1, "box_noise": 0.01, "feature_noise": 0.05}  # fmt: skip
+                     "state": "pose+joints", "box_norm": True}  # fmt: skip
 
 
 def preset(name: str, **overrides: Any) -> DiffusionConfig:
-    if name not in PRESETS:
-        raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
-    return DiffusionConfig(**{**PRESETS[name], **overrides}).validate()
+    values = preset_values(PRESETS, name, overrides, DiffusionConfig.vision)
+    return DiffusionConfig(**values).validate()
