@@ -379,6 +379,12 @@ CASES = [
     Case("record-demo-pauses-on-the-real-arm", "sim",
          lambda ws, d: [*REC[:-1], "piper", "--pauses", "3", "-w", str(ws)],
          "--pauses needs --robot sim"),
+    Case("record-demo-beside-more-than-the-world-has", "sim",
+         lambda ws, d: [*REC, "--distractors", "2", "--beside", "99", "-w", str(ws)],
+         "--distractors 2 with --beside 99"),
+    Case("record-demo-beside-on-the-real-arm", "sim",
+         lambda ws, d: [*REC[:-1], "piper", "--beside", "2", "-w", str(ws)],
+         "--beside needs --robot sim"),
     # issue 36: demos export | show | viewer
     Case("demos-export-out-not-empty", "policy",
          lambda ws, d: ((d / "out").mkdir(), (d / "out/KEEP.txt").write_text("mine\n"),

@@ -45,6 +45,13 @@ def record_demo_cmd(
         int,
         typer.Option("--distractors", min=0, help="Simulation: objects of other categories."),
     ] = 0,
+    beside: Annotated[
+        int,
+        typer.Option("--beside", min=0, metavar="N",
+                     help="Simulation: N objects of other categories 5-40 mm beside the "
+                          "active FO, where the similar setting stands its look-alikes "
+                          "(clutter the policy must read past). 0: none."),
+    ] = 0,
     max_seconds: Annotated[
         float | None,
         typer.Option("--max-seconds", min=0.1, help="Cap per episode [default: sim 30, piper 60]."),
@@ -82,7 +89,7 @@ def record_demo_cmd(
     ws = Workspace.open(workspace)
     summary, rows = record_demos(ws, task, active, passive, robot or ws.settings["robot"]["kind"],
                                  episodes, seed, distractors, max_seconds, noise=noise,
-                                 pauses=pauses)  # fmt: skip
+                                 pauses=pauses, beside=beside)  # fmt: skip
     finish("record-demo", summary, json_out, quiet, rows=rows)
     signal_exit(exit_status(summary))
 

@@ -34,6 +34,15 @@ The demonstrator's pacing (`--pauses F`, simulation): its pauses (after arriving
 after closing, over the goal before releasing...) last F times as long as its style draws
 them. The scripted demonstrator closes 0.08-0.24 s after it arrives; a longer hold there shows
 a learner that a grasp closes at a standstill, where it has arrived.
+
+Clutter beside the target (`--beside N`, simulation): N objects of other coarse categories
+stand 5-40 mm beside the active FO, where the `similar` rollout setting stands its
+look-alikes, drawn after the task's positions (the same seed puts the task's objects on the
+same spots). The backbone's features inside the target's mask see its neighbours
+(bench/diagnostics/lookalike_context.py), so a policy trained only on the target alone meets
+neighbours for the first time beside its look-alikes; these demonstrations show it
+neighbours, never look-alikes (`--distractors` stands other categories clear of the task's
+objects).
 """
 
 from __future__ import annotations
@@ -152,13 +161,14 @@ class ScriptedDemo:
     stays clean (`clean_action`); `pauses` multiplies the style's pauses."""
 
     def __init__(self, robot: Any, task_name: str, active: str, passive: str,
-                 distractors: int = 0, noise: float = 0.0, pauses: float = 1.0):  # fmt: skip
+                 distractors: int = 0, noise: float = 0.0, pauses: float = 1.0,
+                 beside: int = 0):  # fmt: skip
         from fomtool.sim.tasks import get_task
 
         self.robot, self.lab = robot, robot.lab
         self.task = get_task(task_name)
         self.active, self.passive, self.distractors = active, passive, distractors
-        self.noise, self.pauses = noise, pauses
+        self.noise, self.pauses, self.beside = noise, pauses, beside
         self._leader_bus = robot.open_leader()
         self.leader: Any = None
         self._done_at: float | None = None
@@ -169,7 +179,7 @@ class ScriptedDemo:
 
         rng = np.random.default_rng(list(seed))
         placements = self.lab.reset_episode(self.task, self.active, self.passive, rng,
-                                            self.distractors)  # fmt: skip
+                                            self.distractors, beside=self.beside)  # fmt: skip
         style = Style.draw(rng)  # drawn as without --pauses: the same seed, the same style
         style = replace(style, pause_scale=style.pause_scale * self.pauses)
         args = (self.task, self.lab.scene, style, self._leader_bus)
@@ -187,6 +197,7 @@ class ScriptedDemo:
         return {
             **noise_meta,
             **({} if self.pauses == 1.0 else {"pauses": self.pauses}),
+            **({} if not self.beside else {"beside": self.beside}),
             "world_seed": self.lab.spec.seed,
             "placements": placements,
             "distractor_ids": [k for k in placements if k not in (self.active, self.passive)],
@@ -331,7 +342,7 @@ def record_episode(
 
 
 def _open(ws: Workspace, robot: str, task: str, active: str, passive: str,
-          distractors: int) -> Robot:  # fmt: skip
+          distractors: int, beside: int = 0) -> Robot:  # fmt: skip
     """The robot, its inputs checked first (bad FO ids fail before any work)."""
     from fomtool.sim.tasks import distractors_for, get_task
 
@@ -344,9 +355,11 @@ def _open(ws: Workspace, robot: str, task: str, active: str, passive: str,
         spec = load_spec(ws)
         t.check(spec, active, passive)
         have = len(distractors_for(spec, active))
-        if distractors > have:
-            raise FomtoolError(f"--distractors {distractors}: the world has {have} beside"
-                               f" {active!r} (other categories); ask for at most {have}")
+        if distractors + beside > have:
+            asked = (f"--distractors {distractors}" if not beside else
+                     f"--distractors {distractors} with --beside {beside}")  # fmt: skip
+            raise FomtoolError(f"{asked}: the world has {have} beside {active!r} (other "
+                               f"categories); ask for at most {have} in all")  # fmt: skip
     else:
         for role, fo in (("active", active), ("passive", passive)):
             if not (ws.card_path(fo).exists() or fo in _passive_props(ws)):
@@ -376,15 +389,17 @@ def record_demos(
     arm: Robot | None = None,
     noise: float = 0.0,
     pauses: float = 1.0,
+    beside: int = 0,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Record `episodes` episodes into demos/<task>/ (added after those already there).
     Returns (summary, one row per recorded episode). `arm`: an unconnected robot to use
     instead of the one `robot` names. `noise`: DART noise (rad, simulation), `pauses`: the
-    demonstrator's pauses multiplied (simulation; both in the module docstring)."""
+    demonstrator's pauses multiplied (simulation; both in the module docstring); `beside`:
+    objects of other categories standing 5-40 mm beside the active FO (simulation)."""
     if episodes < 1:
         raise FomtoolError("--episodes must be at least 1")
-    if distractors < 0:
-        raise FomtoolError("--distractors must be 0 or more")
+    if distractors < 0 or beside < 0:
+        raise FomtoolError("--distractors and --beside must be 0 or more")
     if not (math.isfinite(noise) and 0.0 <= noise <= MAX_NOISE_RAD):
         raise FomtoolError(f"--noise {noise}: give a sigma in rad between 0 and {MAX_NOISE_RAD}"
                            " (e.g. 0.02)")  # fmt: skip
@@ -395,11 +410,14 @@ def record_demos(
     if noise > 0 and not simulated:
         raise FomtoolError("--noise needs --robot sim: on the real arm the operator's leader "
                            "arm is the command, and nothing here may move it")  # fmt: skip
+    if beside and not simulated:
+        raise FomtoolError("--beside needs --robot sim: on the real arm the operator sets "
+                           "the table")  # fmt: skip
     if pauses != 1.0 and not simulated:
         raise FomtoolError("--pauses needs --robot sim: on the real arm the operator paces "
                            "the demonstration")  # fmt: skip
     check_writable(ws.demos_dir(task), "demos folder")  # before the robot is opened
-    arm = arm or _open(ws, robot, task, active, passive, distractors)
+    arm = arm or _open(ws, robot, task, active, passive, distractors, beside)
     max_seconds = max_seconds or DEFAULT_MAX_SECONDS[arm.name]
     folder = ws.demos_dir(task)
     rows: list[dict[str, Any]] = []
@@ -407,7 +425,7 @@ def record_demos(
     stopped_by = None
     try:
         arm.connect()
-        scene = (ScriptedDemo(arm, task, active, passive, distractors, noise, pauses)
+        scene = (ScriptedDemo(arm, task, active, passive, distractors, noise, pauses, beside)
                  if arm.simulated else OperatorDemo())  # fmt: skip
         with Controls(keys) as controls:
             attempt = 0
@@ -445,6 +463,7 @@ def record_demos(
         "stopped_by": stopped_by,
         "noise_rad": noise or None,
         "pauses": pauses,
+        "beside": beside,
     }
     if not arm.simulated:
         summary.pop("simulated_s")

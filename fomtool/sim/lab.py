@@ -67,12 +67,13 @@ class SimLab:
         rng: np.random.Generator,
         distractors: int = 0,
         similar: int = 0,
+        beside: int = 0,
     ) -> dict[str, Any]:
         """A new episode: objects placed for `task`, the arm at rest in its ready pose, the
         follower fresh (in leader/follower mode), sim time 0. Returns the placements."""
         self.piper.hooks.clear()
         self.placements = place_episode(task, self.arm, self.spec, active, passive, rng,
-                                        distractors, similar, self.radii)  # fmt: skip
+                                        distractors, similar, self.radii, beside)  # fmt: skip
         self.piper.reset()
         self.task = task
         self.scene = TaskScene(self.arm, self.spec, active, passive)

@@ -458,15 +458,16 @@ def place_episode(
     distractors: int = 0,
     similar: int = 0,
     radii: dict[str, float] | None = None,
+    beside: int = 0,
 ) -> dict[str, tuple[float, float, float]]:
     """Arrange one episode: the arm at its ready pose, the active and passive objects where the
-    task wants them, `distractors` objects of other coarse categories and `similar` group mates
-    of the active FO elsewhere on the table, everything else parked. Returns id -> (x, y, yaw).
-    """
+    task wants them, `distractors` objects of other coarse categories elsewhere on the table,
+    `similar` group mates of the active FO and `beside` objects of other categories 5-40 mm
+    beside it, everything else parked. Returns id -> (x, y, yaw)."""
     task.check(world, active, passive)
     mates = [m.id for m in world.mates(active) if m.id != passive][:similar]
     placed = draw_placements(task, world, active, passive, rng, radii or footprints(arm.model),
-                             distractors, mates)  # fmt: skip
+                             distractors, mates, others_beside=beside)  # fmt: skip
     apply_placements(arm, placed)
     return placed
 
@@ -481,24 +482,27 @@ def draw_placements(
     distractors: int = 0,
     beside: list[str] | tuple[str, ...] = (),
     extra_rng: np.random.Generator | None = None,
+    others_beside: int = 0,
 ) -> dict[str, tuple[float, float, float]]:
     """The poses of one episode (pure: no simulation): the active and passive objects where
     the task wants them (drawn from `rng`), `distractors` objects of other coarse categories
-    clear of them and the objects `beside` (e.g. group mates) 5-40 mm beside the active one
-    (drawn from `extra_rng`, default `rng`: a caller that keeps the task's positions fixed
-    while the rest varies passes its own). Returns id -> (x, y, yaw); an object that finds
-    no room is left out."""
+    clear of them, the objects `beside` (e.g. group mates) 5-40 mm beside the active one and
+    after them `others_beside` more objects of other categories (drawn from `extra_rng`,
+    default `rng`: a caller that keeps the task's positions fixed while the rest varies
+    passes its own). Returns id -> (x, y, yaw); an object that finds no room is left out."""
     extra_rng = rng if extra_rng is None else extra_rng
     a, p = task.draw_positions(world.get(active), world.get(passive), rng)
     keep_out = [(a[0], a[1], radii[active] + 0.03), (p[0], p[1], radii[passive] + 0.03),
                 READY_TCP_KEEP_OUT]  # fmt: skip
     others = distractors_for(world, active)
-    chosen = extra_rng.choice(others, size=min(distractors, len(others)), replace=False)
-    extra = [str(i) for i in chosen]
+    chosen = [str(i) for i in extra_rng.choice(
+        others, size=min(distractors + others_beside, len(others)), replace=False)]  # fmt: skip
+    extra, near = chosen[:distractors], chosen[distractors:]
     # the distractors stand clear of the task's objects
     placed = draw_spots(extra, radii, extra_rng, keep_out=keep_out)
     discs = keep_out[1:] + [(x, y, radii[i]) for i, (x, y, _) in placed.items()]
-    for m in beside:  # similar FOs right beside the active one, as the paper's setting has them
+    # similar FOs right beside the active one, as the paper's setting has them; then others
+    for m in [*beside, *near]:
         spot = _spot_beside(a, radii[active], radii[m], discs, extra_rng)
         if spot is not None:
             discs.append((spot[0], spot[1], radii[m]))
