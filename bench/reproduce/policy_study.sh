@@ -51,6 +51,10 @@
 #              whole chunk less its action offset, no temporal ensembling, as LeRobot's ACT
 #              runs by default)
 #   actbnchunk ws-actbnchunk actbn300's run, rolled out as actchunk
+#   actbeside450 ws-actbeside ws-clean's 300 + 150 recorded with --beside 2 (two objects of
+#              other categories 5-40 mm beside the can, where the similar setting stands its
+#              look-alikes)   actbn300's recipe: does seeing neighbours in training keep the
+#              success beside look-alikes?
 #   ROW@N      ws-ROW-sN ROW's run at its checkpoint of step N (rollout --step N, the open loop
 #              of checkpoints/step_N.pt): the curve of success against training steps, e.g.
 #              ROWS="clean300@6000 clean300@15000" after clean300 (its checkpoints: every 3,000)
@@ -115,37 +119,38 @@ export OMP_NUM_THREADS=$THREADS
 PY=.venv/bin/python
 F=.venv/bin/fomtool
 
-# row -> "workspace demos noise pauses base policy preset run action-steps --set..." (noise
-# and pauses: record-demo's --noise and --pauses; run "-": the row's name; action-steps "-":
-# the run's own)
+# row -> "workspace demos noise pauses beside base policy preset run action-steps --set..."
+# (noise, pauses and beside: record-demo's --noise, --pauses and --beside of the demonstrations
+# the row records; run "-": the row's name; action-steps "-": the run's own)
 row_spec() {
   # the `cpu-2h` preset as the study began with it (until 2026-12-24, when the preset took the
   # study's recipe: boxnorm300's and actbn300's settings), set under every row's own settings
   # so that each row trains what it trained then
   local BASELINE="state=pose box_norm=false fsae_shift=1 box_noise=0.01 feature_noise=0.05"
   case $1 in
-    clean300) echo "ws-clean 300 0 1 - dp cpu-2h - - $BASELINE" ;;
-    dart300) echo "ws-dart 300 $SIGMA 1 - dp cpu-2h - - $BASELINE" ;;
-    wide300) echo "ws-wide 300 0 1 ws-clean dp cpu-2h - - $BASELINE down_dims=[64,128,256]" ;;
-    noaug300) echo "ws-noaug 300 0 1 ws-clean dp cpu-2h - - $BASELINE fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    grip300) echo "ws-grip 300 0 1 ws-clean dp cpu-2h - - $BASELINE gripper=binary" ;;
-    joints300) echo "ws-joints 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    rel300) echo "ws-rel 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    joints300x8) echo "ws-joints-x8 300 0 1 ws-joints dp cpu-2h joints300 8" ;;
-    mix400) echo "ws-mix 400 $SIGMA 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    pause300) echo "ws-pause 300 0 3 - dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    joints60k) echo "ws-joints60k 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
-    joints300f) echo "ws-joints-f 300 0 1 ws-joints dp cpu-2h joints300 -" ;;
-    snoise300) echo "ws-snoise 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
-    boxnorm300) echo "ws-boxnorm 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
-    start300) echo "ws-start 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
-    fourier300) echo "ws-fourier 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
-    widebn300) echo "ws-widebn 300 0 1 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
-    actbn300) echo "ws-actbn 300 0 1 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
-    act300) echo "ws-act 300 0 1 ws-clean act cpu-2h - - $BASELINE" ;;
-    actchunk) echo "ws-actchunk 300 0 1 ws-act act cpu-2h act300 $ACT_EXEC" ;;
-    actbnchunk) echo "ws-actbnchunk 300 0 1 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
-    smoke) echo "ws-smoke 2 $SIGMA 1 - dp cpu-2h - - $BASELINE" ;;
+    clean300) echo "ws-clean 300 0 1 0 - dp cpu-2h - - $BASELINE" ;;
+    dart300) echo "ws-dart 300 $SIGMA 1 0 - dp cpu-2h - - $BASELINE" ;;
+    wide300) echo "ws-wide 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE down_dims=[64,128,256]" ;;
+    noaug300) echo "ws-noaug 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    grip300) echo "ws-grip 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE gripper=binary" ;;
+    joints300) echo "ws-joints 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    rel300) echo "ws-rel 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    joints300x8) echo "ws-joints-x8 300 0 1 0 ws-joints dp cpu-2h joints300 8" ;;
+    mix400) echo "ws-mix 400 $SIGMA 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    pause300) echo "ws-pause 300 0 3 0 - dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    joints60k) echo "ws-joints60k 300 0 1 0 ws-joints dp cpu-2h joints300 -" ;;
+    joints300f) echo "ws-joints-f 300 0 1 0 ws-joints dp cpu-2h joints300 -" ;;
+    snoise300) echo "ws-snoise 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
+    boxnorm300) echo "ws-boxnorm 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    start300) echo "ws-start 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
+    fourier300) echo "ws-fourier 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
+    widebn300) echo "ws-widebn 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
+    actbn300) echo "ws-actbn 300 0 1 0 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
+    actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
+    actbnchunk) echo "ws-actbnchunk 300 0 1 0 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
+    actbeside450) echo "ws-actbeside 450 0 1 2 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    smoke) echo "ws-smoke 2 $SIGMA 1 0 - dp cpu-2h - - $BASELINE" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }
@@ -207,7 +212,7 @@ world() {
 }
 
 record() {
-  local ws=$1 want=$2 noise=$3 pauses=$4
+  local ws=$1 want=$2 noise=$3 pauses=$4 beside=$5
   local tries=0 have
   have=$(kept_demos "$ws" "$noise")
   while [ "$have" -lt "$want" ]; do
@@ -221,9 +226,10 @@ record() {
       mkdir -p "$ws/interrupted"
       mv "$ws"/demos/"$TASK"/*.partial "$ws/interrupted/"
     fi
-    say "record: $have of $want, recording $((want - have)) (noise $noise)"
+    say "record: $have of $want, recording $((want - have)) (noise $noise, beside $beside)"
     $F record-demo -w "$ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" --robot sim \
-      --episodes $((want - have)) --seed 0 --noise "$noise" --pauses "$pauses" --json -q \
+      --episodes $((want - have)) --seed 0 --noise "$noise" --pauses "$pauses" \
+      --beside "$beside" --json -q \
       > "$STUDY/$ROW/record-$(date +%s).json"
     have=$(kept_demos "$ws" "$noise")
   done
@@ -314,7 +320,8 @@ for PHASE in world record train openloop rollout; do
   has_phase "$PHASE" || continue
   for ROW in $ROWS; do
     STEP=""
-    read -r wsname demos noise pauses base policy preset run exec sets <<< "$(row_spec "${ROW%@*}")"
+    read -r wsname demos noise pauses beside base policy preset run exec sets \
+      <<< "$(row_spec "${ROW%@*}")"
     RUN=${ROW%@*} keep_runs=0
     if [ "$run" != "-" ]; then RUN=$run keep_runs=1; fi
     if [[ $ROW == *@* ]]; then  # a checkpoint of a trained row: its own workspace, by links
@@ -322,12 +329,12 @@ for PHASE in world record train openloop rollout; do
     fi
     ws="$STUDY/$wsname"
     mkdir -p "$STUDY/$ROW"
-    [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, pauses $pauses, $policy $preset ${sets:-}"
+    [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, pauses $pauses, beside $beside, $policy $preset ${sets:-}"
     case $PHASE in
       world) timed world world "$ws" "$base" "$keep_runs" ;;
       # tops up to the row's count: nothing for a row on another's demonstrations unless it
       # asks for more (mix400: its noisy ones)
-      record) timed record record "$ws" "$demos" "$noise" "$pauses" ;;
+      record) timed record record "$ws" "$demos" "$noise" "$pauses" "$beside" ;;
       # shellcheck disable=SC2086 # the --set items are words
       train) if [ -z "$STEP" ]; then timed train train "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;

@@ -27,8 +27,8 @@ DRIVER = ROOT / "bench" / "reproduce" / "policy_study.sh"
 
 
 def spec(row: str) -> list[str]:
-    """The driver's own description of a row (workspace demos noise pauses base policy preset
-    run action-steps --set...): asked of the script, so the two never disagree."""
+    """The driver's own description of a row (workspace demos noise pauses beside base policy
+    preset run action-steps --set...): asked of the script, so the two never disagree."""
     script = (f"source <(sed -n '/^row_spec()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
               f"ACT_EXEC=${{ACT_EXEC:-29}} SIGMA=${{SIGMA:-0.02}} row_spec {shlex.quote(row)}")
     out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
@@ -55,7 +55,7 @@ def last_json(text: str | None) -> Any:
 def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect_Can"
            ) -> dict[str, Any]:  # fmt: skip
     name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
-    ws, demos, noise, pauses, base, policy, _preset, run, exec_, *items = spec(name)
+    ws, demos, noise, pauses, beside, base, policy, _preset, run, exec_, *items = spec(name)
     # what the run was set to: the row's own settings over the study's baseline (a later --set
     # of a key wins, as in train)
     sets = [f"{k}={v}" for k, v in dict(i.partition("=")[::2] for i in items).items()]
@@ -63,7 +63,8 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
     if step:
         ws = f"ws-{name}-s{step}"
     out: dict[str, Any] = {"row": row, "policy": policy, "noise_rad": float(noise),
-                           "pauses": float(pauses), "demos": int(demos), "sets": sets,
+                           "pauses": float(pauses), "beside": int(beside),
+                           "demos": int(demos), "sets": sets,
                            "action_steps": exec_, "run": run,
                            "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
@@ -116,6 +117,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         change = ", ".join(filter(None, [f"{r['run']}'s run" if r["run"] != r["row"] else "",
                                          f"--noise {r['noise_rad']}" if r["noise_rad"] else "",
                                          f"--pauses {r['pauses']:g}" if r["pauses"] != 1 else "",
+                                         f"--beside {r['beside']}" if r["beside"] else "",
                                          " ".join(r["sets"]),
                                          "" if r["action_steps"] == "-" else
                                          f"--action-steps {r['action_steps']}"]))  # fmt: skip
