@@ -1,7 +1,8 @@
 """The rollout diagnostics in bench/: rollout_grasps.py (the closings of a gripper trace),
 segmenter_on_scenes.py (which object a detection lands on), fsae_mask_agreement.py (the
-truth it reads from the recordings), segmenter_in_rollouts.py (recorded outlines) and
-replay_demo.py (a replay against its demonstration)."""
+truth it reads from the recordings), segmenter_in_rollouts.py (recorded outlines),
+replay_demo.py (a replay against its demonstration) and lookalike_context.py (the plans beside
+look-alikes)."""
 
 from __future__ import annotations
 
@@ -163,3 +164,32 @@ def test_replay_fidelity_finds_the_ticks_a_replay_runs_late():
     actions = np.arange(5.0)[:, None]
     replayed = replay_demo.RecordedActions(actions, offset=1)
     assert [float(replayed.step()[0]) for _ in range(6)] == [1, 2, 3, 4, 4, 4]
+
+
+def test_lookalike_context_plans_from_a_policy_that_reads_the_joints(tmp_path, cli, capsys,
+                                                                     one_torch_thread):
+    """lookalike_context.py on a tiny Ours-ACT of the cpu-2h recipe (it reads the follower's
+    joints): each episode's demo and similar scenes rendered, the four plans compared."""
+    import json
+
+    from policy_fixtures import ACTIVE, TASK, make_policy_ws
+
+    from fomtool.diagnostics import lookalike_context
+
+    root = make_policy_ws(tmp_path / "ws", episodes=2, seconds=1.0)
+    r = cli("train", "--policy", "act", "--task", TASK, "--preset", "cpu-2h", "--masks",
+            "oracle", "--steps", "2", "--batch-size", "4", "--threads", "1", "-w", root,
+            "--json")  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    capsys.readouterr()
+    assert lookalike_context.main(["-w", str(root), f"policies/{TASK}/act/run1",
+                                   "--episodes", "2", "--json"]) == 0  # fmt: skip
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["oracle"] and len(out["episodes"]) == 2
+    for row in out["episodes"]:
+        assert row["confusers"] and all(c.rsplit("_", 1)[0] == ACTIVE.rsplit("_", 1)[0]
+                                        for c in row["confusers"])  # its look-alikes
+        for k in ("B_similar", "C_features_only", "D_masks_only"):
+            assert np.isfinite(row[k]) and row[k] >= 0
+        assert all(v is None or 0 < v <= 1 for v in row["target_iou"].values())
+    assert out["mean"]["A_other_episode"] > 0  # the target elsewhere moves the plan
