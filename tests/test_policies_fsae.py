@@ -13,6 +13,7 @@ from fomtool.policies.fsae import (
     FSAEDiffusion,
     SpatialSoftmax,
     box_code,
+    keypoints_in_image,
     mask_box,
     roi_align,
     roi_features,
@@ -134,3 +135,42 @@ def test_box_fourier_codes_the_box_with_its_bands_in_both_heads():
     assert not torch.allclose(dp(h_in, b, present)[:, 32:60], dp(h_in, moved, present)[:, 32:60])
     act = FSAEACT(8, 16, box_fourier=3)
     assert act.box.in_features == 28 and act(h_in, b, present).shape == (2, 256, 16)
+
+
+def test_keypoints_in_the_image_frame_move_with_the_box():
+    """keypoint_frame "image": a keypoint at the box's centre lands on the box's centre in the
+    frame, one at the box's corner on its corner; moving the FO's box (the features the same)
+    moves every keypoint with it, where in the box's frame (the paper) they stay put."""
+    box = torch.tensor([[0.6, 0.25, 0.2, 0.1]])
+    kp = torch.tensor([[[0.0, 0.0], [1.0, -1.0]]])
+    torch.testing.assert_close(keypoints_in_image(kp, box),
+                               torch.tensor([[[0.2, -0.5], [0.4, -0.6]]]))  # fmt: skip
+    torch.manual_seed(0)
+    h_in, present = torch.randn(2, 4, 8, 16, 16), torch.ones(2, 4, dtype=torch.bool)
+    b = torch.rand(2, 4, 4) * 0.5 + 0.25
+    moved = b.clone()
+    moved[:, 0, :2] += 0.05
+    paper, image = FSAEDiffusion(8), FSAEDiffusion(8, keypoint_frame="image")
+    image.load_state_dict(paper.state_dict())
+    assert torch.equal(paper(h_in, b, present)[:, :32], paper(h_in, moved, present)[:, :32])
+    shift = image(h_in, moved, present)[:, :32] - image(h_in, b, present)[:, :32]
+    torch.testing.assert_close(shift, torch.full_like(shift, 0.1))  # 2 x 0.05 on [-1, 1]
+    # the model codes its boxes (box_norm) but maps the keypoints through the boxes on [0, 1]
+    coded = b * 2 - 1
+    torch.testing.assert_close(image(h_in, coded, present, b)[:, :32],
+                               image(h_in, b, present)[:, :32])  # fmt: skip
+    assert not torch.allclose(image(h_in, coded, present)[:, :32], image(h_in, b, present)[:, :32])
+
+
+def test_keypoint_frame_is_checked():
+    from fomtool.errors import FomtoolError
+    from fomtool.policies.factory import get_policy
+
+    dp = get_policy("dp")
+    assert dp.make_config("cpu", {"keypoint_frame": "image"}).keypoint_frame == "image"
+    with pytest.raises(FomtoolError, match="keypoint_frame must be one of box, image"):
+        get_policy("dp").make_config("cpu", {"keypoint_frame": "world"})
+    with pytest.raises(FomtoolError, match="keypoint_frame maps FSAE's keypoints"):
+        get_policy("dp-scene").make_config("cpu", {"keypoint_frame": "image"})
+    with pytest.raises(FomtoolError, match="not a setting of act policies"):
+        get_policy("act").make_config("cpu", {"keypoint_frame": "image"})

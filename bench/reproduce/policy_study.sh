@@ -44,6 +44,9 @@
 #   fourier300 ws-fourier ws-clean's demonstrations  start300 with box_fourier 4 (each box with
 #              its Fourier features: sin, cos of pi 2^j B, j < 4)
 #   widebn300  ws-widebn ws-clean's demonstrations   boxnorm300 with the U-Net 64/128/256 wide
+#   kpimg300   ws-kpimg  ws-clean's demonstrations   boxnorm300 with keypoint_frame image (the
+#              DP's keypoints mapped through their box onto the whole frame: every keypoint
+#              moves with the FO, as ACT's box embedding is added to every token)
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actbn300   ws-actbn  ws-clean's demonstrations     act with the boxnorm300 recipe (joints,
 #              box_norm, the FSAE augmentation off)
@@ -145,6 +148,7 @@ row_spec() {
     start300) echo "ws-start 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
     fourier300) echo "ws-fourier 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
     widebn300) echo "ws-widebn 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
+    kpimg300) echo "ws-kpimg 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true keypoint_frame=image" ;;
     actbn300) echo "ws-actbn 300 0 1 0 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;

@@ -137,23 +137,37 @@ def box_code(boxes: Tensor, bands: int) -> Tensor:
     return torch.cat([boxes, x.sin(), x.cos()], -1)
 
 
+def keypoints_in_image(kp: Tensor, boxes: Tensor) -> Tensor:
+    """(..., K, 2) keypoints on [-1, 1] over each box -> on [-1, 1] over the whole frame, for
+    boxes (..., 4) normalised [cx, cy, w, h] on [0, 1]."""
+    centre, size = boxes[..., None, :2].float(), boxes[..., None, 2:].float()
+    return 2 * (centre + kp * size / 2) - 1
+
+
 class FSAEDiffusion(nn.Module):
     """v_DP = Concat(SSP(Conv1x1(H_inFO)), B): 2 * keypoints + 4 numbers per FO-view (and B's
-    Fourier features with `box_fourier`)."""
+    Fourier features with `box_fourier`). `keypoint_frame` "image" maps each keypoint through
+    its box onto the whole frame (`keypoints_in_image`)."""
 
-    def __init__(self, feature_dim: int, keypoints: int = DP_KEYPOINTS, box_fourier: int = 0):
+    def __init__(self, feature_dim: int, keypoints: int = DP_KEYPOINTS, box_fourier: int = 0,
+                 keypoint_frame: str = "box"):  # fmt: skip
         super().__init__()
         self.proj = nn.Conv2d(feature_dim, keypoints, 1)
         self.ssp = SpatialSoftmax()
-        self.box_fourier = box_fourier
+        self.box_fourier, self.keypoint_frame = box_fourier, keypoint_frame
         self.out_dim = 2 * keypoints + box_code_dim(box_fourier)
         self.absent = nn.Parameter(torch.zeros(self.out_dim))
 
-    def forward(self, h_in: Tensor, boxes: Tensor, present: Tensor) -> Tensor:
-        """h_in (B, V, D, S, S), boxes (B, V, 4), present (B, V) -> (B, V * out_dim)."""
+    def forward(self, h_in: Tensor, boxes: Tensor, present: Tensor,
+                frame_boxes: Tensor | None = None) -> Tensor:  # fmt: skip
+        """h_in (B, V, D, S, S), boxes (B, V, 4) as the model codes them, present (B, V) ->
+        (B, V * out_dim). `frame_boxes`: the boxes on [0, 1] the keypoints are mapped through
+        with `keypoint_frame` "image" (`boxes` where not given)."""
         b, v = h_in.shape[:2]
-        kp = self.ssp(self.proj(h_in.flatten(0, 1).float())).reshape(b, v, -1)
-        enc = torch.cat([kp, box_code(boxes, self.box_fourier)], -1)
+        kp = self.ssp(self.proj(h_in.flatten(0, 1).float())).reshape(b, v, -1, 2)
+        if self.keypoint_frame == "image":
+            kp = keypoints_in_image(kp, boxes if frame_boxes is None else frame_boxes)
+        enc = torch.cat([kp.flatten(2), box_code(boxes, self.box_fourier)], -1)
         p = present.float()[..., None]
         return (enc * p + self.absent * (1 - p)).flatten(1)
 

@@ -10,6 +10,8 @@ from fomtool.errors import FomtoolError
 from fomtool.policies.factory import arm_state_dim, box_code_dim, check_box_settings, preset_values
 from fomtool.policies.vision import get_vision
 
+KEYPOINT_FRAMES = ("box", "image")
+
 
 @dataclass
 class DiffusionConfig:
@@ -17,6 +19,10 @@ class DiffusionConfig:
     feature_dim: int = 256  # D of the cached FPN map: set from the cache, never assumed
     fo_views: int = 4  # 2 FOs x 2 views
     keypoints: int = 16  # FSAE: 1x1 projection to 16 channels -> 16 keypoints
+    # FSAE: the keypoints' frame: "box" (the paper: [-1, 1] over the FO's box, so only B says
+    # where in the image the FO is) or "image" (each keypoint mapped through its box onto the
+    # whole frame, as spatial softmax is used on whole images: every keypoint moves with the FO)
+    keypoint_frame: str = "box"
     state: str = "pose"  # pose (the paper) or pose+joints (factory.STATE_LAYOUTS)
     state_dim: int = 20  # set from `state` by validate()
     action_dim: int = 7
@@ -91,6 +97,11 @@ class DiffusionConfig:
             raise FomtoolError(f"the execution horizon must be between 1 and the horizon less "
                                f"the action offset ({self.horizon - self.action_offset})")
         self.state_dim = arm_state_dim(self.state, self.joint_targets, self.gripper)
+        if self.keypoint_frame not in KEYPOINT_FRAMES:
+            raise FomtoolError(f"keypoint_frame must be one of {', '.join(KEYPOINT_FRAMES)}, "
+                               f"got {self.keypoint_frame!r}")  # fmt: skip
+        if self.keypoint_frame != "box" and not get_vision(self.vision).fsae:
+            raise FomtoolError(f"keypoint_frame maps FSAE's keypoints: {self.vision} has none")
         if self.num_inference_steps > self.num_train_timesteps:
             raise FomtoolError("more denoising steps than training timesteps")
         return self

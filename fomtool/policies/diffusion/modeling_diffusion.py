@@ -122,7 +122,7 @@ class DiffusionPolicy(nn.Module):
         self.vision = get_vision(cfg.vision)
         if self.vision.fsae:
             self.encoder: nn.Module = FSAEDiffusion(cfg.feature_dim, cfg.keypoints,
-                                                   cfg.box_fourier)  # fmt: skip
+                                                   cfg.box_fourier, cfg.keypoint_frame)  # fmt: skip
         else:
             self.encoder = SceneKeypoints("s2mask" in self.vision.reads, cfg.scene_width,
                                           cfg.scene_keypoints)  # fmt: skip
@@ -137,7 +137,7 @@ class DiffusionPolicy(nn.Module):
         """(B, 164) in the paper preset: the visual condition and the normalised state."""
         if self.vision.fsae:
             boxes = batch["boxes"] if self.box_norm is None else self.box_norm(batch["boxes"])
-            vis = self.encoder(batch["fsae"], boxes, batch["present"].bool())
+            vis = self.encoder(batch["fsae"], boxes, batch["present"].bool(), batch["boxes"])
         else:
             vis = self.encoder(batch)
         state = self.state_norm(batch["state"])
