@@ -47,6 +47,9 @@
 #   kpimg300   ws-kpimg  ws-clean's demonstrations   boxnorm300 with keypoint_frame image (the
 #              DP's keypoints mapped through their box onto the whole frame: every keypoint
 #              moves with the FO, as ACT's box embedding is added to every token)
+#   scenedp300, sceneact300 ws-scenedp, ws-sceneact  ws-clean's demonstrations   the scene-level
+#              DP and ACT (both whole images, no masks) with the recipe: cpu-2h as of 2026-12-24
+#              (joints read, images shifted by up to 4 px; no boxes to normalise)
 #   act300     ws-act    ws-clean's demonstrations     act, oracle masks, cpu-2h
 #   actbn300   ws-actbn  ws-clean's demonstrations     act with the boxnorm300 recipe (joints,
 #              box_norm, the FSAE augmentation off)
@@ -148,6 +151,8 @@ row_spec() {
     start300) echo "ws-start 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
     fourier300) echo "ws-fourier 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
     widebn300) echo "ws-widebn 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
+    scenedp300) echo "ws-scenedp 300 0 1 0 ws-clean dp-scene cpu-2h - - $BASELINE state=pose+joints" ;;
+    sceneact300) echo "ws-sceneact 300 0 1 0 ws-clean act-scene cpu-2h - - $BASELINE state=pose+joints" ;;
     kpimg300) echo "ws-kpimg 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true keypoint_frame=image" ;;
     actbn300) echo "ws-actbn 300 0 1 0 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
@@ -158,6 +163,11 @@ row_spec() {
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }
+
+# the FSAE policies read the simulator's masks (the upper bound), the scene-level ones no masks;
+# rollout files their cells under `<policy>-oracle` and `<policy>`
+fsae_policy() { [ "$1" = dp ] || [ "$1" = act ]; }
+rollout_label() { if fsae_policy "$1"; then echo "$1-oracle"; else echo "$1"; fi; }
 
 stamp() { date -u +"%F %T"; }
 say() { echo "$(stamp) [$ROW] $*"; }
@@ -179,7 +189,7 @@ keep() {
   cp "$STUDY/$ROW"/*.json "$dest/" 2> /dev/null || true
   s="$ws/policies/$TASK/$policy/$RUN/policy.json"
   [ -z "$STEP" ] && [ -f "$s" ] && cp "$s" "$dest/policy.json"
-  for s in "$ws/rollouts/$TASK/$policy-oracle"/*/summary.json; do
+  for s in "$ws/rollouts/$TASK/$(rollout_label "$policy")"/*/summary.json; do
     [ -f "$s" ] && cp "$s" "$dest/rollout-$(basename "$(dirname "$s")")-summary.json"
   done
   cp "$STUDY/times.tsv" "$KEEP/times.tsv" 2> /dev/null || true
@@ -253,8 +263,9 @@ train() {
   local ws=$1 policy=$2 preset=$3; shift 3
   local run_dir="$ws/policies/$TASK/$policy/$RUN"
   if train_done "$run_dir"; then say "train: done"; return; fi
-  local args=(train -w "$ws" --policy "$policy" --task "$TASK" --preset "$preset" --masks oracle
+  local args=(train -w "$ws" --policy "$policy" --task "$TASK" --preset "$preset"
               --run "$RUN" --threads "$THREADS" --val-episodes "$VAL" --json -q)
+  if fsae_policy "$policy"; then args+=(--masks oracle); fi
   [ -n "${STEPS:-}" ] && args+=(--steps "$STEPS")
   [ -n "${CHECKPOINT_EVERY:-}" ] && args+=(--checkpoint-every "$CHECKPOINT_EVERY")
   if [ -f "$run_dir/last.pt" ] || compgen -G "$run_dir/checkpoints/*.pt" > /dev/null; then
@@ -298,7 +309,8 @@ openloop() {
 rollout() {
   local ws=$1 policy=$2 exec=$3 setting
   for setting in $SETTINGS; do
-    local folder="$ws/rollouts/$TASK/$policy-oracle/$setting" args=()
+    local folder="$ws/rollouts/$TASK/$(rollout_label "$policy")/$setting" args=()
+    if fsae_policy "$policy"; then args+=(--masks oracle); fi
     [ -n "${TIME_LIMIT:-}" ] && args+=(--time-limit "$TIME_LIMIT")
     [ "$exec" != "-" ] && args+=(--action-steps "$exec")
     [ -z "$STEP" ] || args+=(--step "$STEP")
@@ -310,7 +322,7 @@ rollout() {
       args+=(--resume)
     fi
     say "rollout $setting: $EPISODES episodes, seed $SEED"
-    $F rollout -w "$ws" --policy "$policy" --task "$TASK" --run "$RUN" --masks oracle \
+    $F rollout -w "$ws" --policy "$policy" --task "$TASK" --run "$RUN" \
       --setting "$setting" --episodes "$EPISODES" --seed "$SEED" --threads "$THREADS" \
       --json -q "${args[@]}" > "$STUDY/$ROW/rollout-$setting.json"
   done

@@ -87,7 +87,8 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
         if ol:
             out[f"open_loop_{name}"] = ol["mean"]
     cells = {}
-    summaries = sorted((folder / "rollouts" / task).glob(f"{policy}-oracle/*/summary.json"))
+    label = f"{policy}-oracle" if policy in ("dp", "act") else policy  # as the driver's
+    summaries = sorted((folder / "rollouts" / task).glob(f"{label}/*/summary.json"))
     if not summaries and mine is not None:
         summaries = sorted(mine.glob("rollout-*-summary.json"))
     for summary in summaries:
