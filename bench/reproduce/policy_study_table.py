@@ -109,10 +109,19 @@ def fmt_ol(m: dict[str, Any] | None, split: str) -> str:
             f"{v['policy_gripper_m'] * 1000:.1f} mm")  # fmt: skip
 
 
+def cell(c: dict[str, Any] | None) -> str:
+    """A rollout cell as k/n with its 95 % Wilson interval."""
+    if not c:
+        return "—"
+    return (f"{c['k']}/{c['n']} ({c['wilson95'][0] * 100:.0f}-{c['wilson95'][1] * 100:.0f} %)"
+            + ("" if c["complete"] else ", running"))  # fmt: skip
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
     head = ("| row | policy, change | demonstrations | training | open loop, own training "
-            "episodes | own held-out | clean held-out (ws-eval) | rollouts, demo setting |\n"
-            "|---|---|---|---|---|---|---|---|")  # fmt: skip
+            "episodes | own held-out | clean held-out (ws-eval) | rollouts, demo setting | "
+            "similar setting (of the demo rate) |\n"
+            "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     lines = [head]
     for r in rows:
         change = ", ".join(filter(None, [f"{r['run']}'s run" if r["run"] != r["row"] else "",
@@ -126,14 +135,14 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         train = "—" if not t else (f"{t['step']}/{t['steps']} steps, {t['steps_per_s']} steps/s, "
                                    f"val loss {t['val_loss']:.4f}" if t.get("val_loss") is not None
                                    else f"{t['step']}/{t['steps']} steps")  # fmt: skip
-        demo = r["rollouts"].get("demo")
-        roll = "—" if not demo else (f"{demo['k']}/{demo['n']} ({demo['wilson95'][0] * 100:.0f}-"
-                                     f"{demo['wilson95'][1] * 100:.0f} %)"
-                                     + ("" if demo["complete"] else ", running"))  # fmt: skip
+        demo, similar = r["rollouts"].get("demo"), r["rollouts"].get("similar")
+        roll, beside = cell(demo), cell(similar)
+        if demo and similar and demo["k"] and similar["complete"]:
+            beside += f", {similar['k'] / similar['n'] / (demo['k'] / demo['n']) * 100:.0f} %"
         own, ev = r.get("open_loop_own"), r.get("open_loop_eval")
         lines.append(f"| {r['row']} | {r['policy']}, {change or 'baseline'} | {r['demos']} | "
                      f"{train} | {fmt_ol(own, 'train')} | {fmt_ol(own, 'val')} | "
-                     f"{fmt_ol(ev, 'given')} | {roll} |")  # fmt: skip
+                     f"{fmt_ol(ev, 'given')} | {roll} | {beside} |")  # fmt: skip
     return "\n".join(lines)
 
 
