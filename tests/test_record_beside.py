@@ -88,3 +88,24 @@ def test_a_recording_with_beside_stands_them_and_says_so(tmp_path, cli):
     assert "beside" not in base.meta
     assert base.meta["placements"][ACTIVE] == ep.meta["placements"][ACTIVE]
     assert base.meta["placements"][PASSIVE] == ep.meta["placements"][PASSIVE]
+
+
+def test_training_leaves_out_a_demonstration_finished_with_the_task_failed(tmp_path, cli):
+    """A neighbour can get in the scripted grasp's way: the demonstrator finishes its script
+    and the task's check fails. train leaves that recording out (it shows the task done
+    wrong); one cut off by its time cap is kept, as before."""
+    from policy_fixtures import rewrite_meta
+
+    from fomtool.policies.dataset import screen_demos
+
+    root = tmp_path / "ws"
+    write_world(Workspace.create(root), generate_world(0))
+    r = cli("record-demo", "--task", "Collect_Can", "--active", ACTIVE, "--passive", PASSIVE,
+            "--robot", "sim", "--episodes", "2", "--max-seconds", "0.5", "--beside", "1",
+            "-w", root, "--json")  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    capped, failed = R.episode_paths(Workspace.open(root).demos_dir("Collect_Can"))
+    rewrite_meta(failed, end_reason="done", success="false")
+    left_out, kept = screen_demos([capped, failed], "Collect_Can")
+    assert list(kept) == [capped] and list(left_out) == [failed.name]
+    assert "the task failed" in left_out[failed.name]

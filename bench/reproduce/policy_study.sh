@@ -196,7 +196,8 @@ keep() {
 }
 
 # how many demonstrations of the task train will keep: complete, not ended by a signal, the
-# demonstrator not failed, and with noise the task done (fomtool/policies/dataset.py)
+# demonstrator not failed, not finished with the task failed, and with noise the task done
+# (fomtool/policies/dataset.py screen_demos)
 kept_demos() {
   local ws=$1 noisy=$2
   [ -d "$ws/demos/$TASK" ] || { echo 0; return; }
@@ -206,6 +207,7 @@ noisy = sys.argv[1] != "0"
 rows = json.load(sys.stdin)["items"]
 print(sum(1 for r in rows if r.get("complete")
           and not str(r.get("end") or "").startswith(("signal ", "demonstrator failed"))
+          and not (r.get("end") == "done" and r.get("success") is False)
           and (not noisy or r.get("success"))))' "$noisy"
 }
 

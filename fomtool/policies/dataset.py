@@ -91,9 +91,12 @@ def screen_demos(paths: list[Path], task: str) -> tuple[dict[str, str], dict[Pat
     Left out: a file `demos validate` flags (truncated, damaged, ticks or messages missing),
     one recorded for another task or a rollout's recording, and one cut short: stopped by a
     signal (Ctrl-C, SIGTERM), or its demonstrator failed, so it shows the task cut off or done
-    wrong (the value is then its end reason); and one recorded with `--noise` (DART) whose
-    task failed. An episode that reached its time cap, or one the
-    operator ended with a key, is kept: it is the demonstration as its demonstrator meant it."""
+    wrong (the value is then its end reason); one recorded with `--noise` (DART) whose task
+    failed; and a simulated one whose demonstrator finished its script and the task's check
+    failed (a grasp a neighbour got in the way of, `record-demo --beside`: the recording shows
+    the task done wrong, carried on as if done). An episode that reached its time cap, or one
+    the operator ended with a key, is kept: it is the demonstration as its demonstrator meant
+    it."""
     out: dict[str, str] = {}
     kept: dict[Path, Episode] = {}
     for p in paths:
@@ -114,6 +117,8 @@ def screen_demos(paths: list[Path], task: str) -> tuple[dict[str, str], dict[Pat
             # DART data: the noise made the task fail, and the clean labels never show it
             # done (a missed grasp carried on as if held), so it teaches no recovery
             out[p.name] = "recorded with --noise and the task failed"
+        elif end == "done" and ep.meta.get("success") is False:
+            out[p.name] = "the demonstrator finished and the task failed (the simulator's check)"
         elif problems:
             out[p.name] = f"invalid: {problems[0]} (see `fomtool demos validate {task}`)"
         else:
