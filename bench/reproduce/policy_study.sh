@@ -195,20 +195,19 @@ keep() {
   cp "$STUDY/times.tsv" "$KEEP/times.tsv" 2> /dev/null || true
 }
 
-# how many demonstrations of the task train will keep: complete, not ended by a signal, the
-# demonstrator not failed, not finished with the task failed, and with noise the task done
-# (fomtool/policies/dataset.py screen_demos)
+# how many demonstrations of the task train will keep: train's own screen (dataset.screen_demos:
+# complete, valid, not cut short, the task not failed where the simulator checked it), over
+# the folder's finished episodes
 kept_demos() {
-  local ws=$1 noisy=$2
+  local ws=$1
   [ -d "$ws/demos/$TASK" ] || { echo 0; return; }
-  $F demos info -w "$ws" "$TASK" --json -q | $PY -c '
-import json, sys
-noisy = sys.argv[1] != "0"
-rows = json.load(sys.stdin)["items"]
-print(sum(1 for r in rows if r.get("complete")
-          and not str(r.get("end") or "").startswith(("signal ", "demonstrator failed"))
-          and not (r.get("end") == "done" and r.get("success") is False)
-          and (not noisy or r.get("success"))))' "$noisy"
+  $PY -c '
+import sys
+from pathlib import Path
+from fomtool.data.episodes import episode_paths
+from fomtool.policies.dataset import screen_demos
+paths = [p for p in episode_paths(Path(sys.argv[1])) if not p.name.endswith(".partial")]
+print(len(screen_demos(paths, sys.argv[2])[1]))' "$ws/demos/$TASK" "$TASK" 2> /dev/null
 }
 
 world() {
@@ -230,7 +229,7 @@ world() {
 record() {
   local ws=$1 want=$2 noise=$3 pauses=$4 beside=$5
   local tries=0 have
-  have=$(kept_demos "$ws" "$noise")
+  have=$(kept_demos "$ws")
   while [ "$have" -lt "$want" ]; do
     tries=$((tries + 1))
     # with noise a failed episode is not kept, so the shortfall is recorded again (a rate of
@@ -247,7 +246,7 @@ record() {
       --episodes $((want - have)) --seed 0 --noise "$noise" --pauses "$pauses" \
       --beside "$beside" --json -q \
       > "$STUDY/$ROW/record-$(date +%s).json"
-    have=$(kept_demos "$ws" "$noise")
+    have=$(kept_demos "$ws")
   done
   say "record: $have demonstrations"
 }

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from fomtool.policies.factory import get_policy
 from fomtool.rollout.report import wilson
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -87,7 +88,7 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
         if ol:
             out[f"open_loop_{name}"] = ol["mean"]
     cells = {}
-    label = f"{policy}-oracle" if policy in ("dp", "act") else policy  # as the driver's
+    label = f"{policy}-oracle" if get_policy(policy).vision.fsae else policy  # as the driver's
     summaries = sorted((folder / "rollouts" / task).glob(f"{label}/*/summary.json"))
     if not summaries and mine is not None:
         summaries = sorted(mine.glob("rollout-*-summary.json"))

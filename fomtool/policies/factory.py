@@ -60,6 +60,10 @@ def arm_state_dim(state: str, joint_targets: str, gripper: str) -> int:
     return STATE_LAYOUTS[state]
 
 
+# the settings that code FSAE's boxes, for the policies that read them
+BOX_CODES = ("box_norm", "box_fourier")
+
+
 def preset_values(presets: dict[str, dict[str, Any]], name: str, overrides: dict[str, Any],
                   default_vision: str) -> dict[str, Any]:
     """A preset's values under `overrides`. A preset's box codes (`box_norm`, `box_fourier`)
@@ -69,7 +73,7 @@ def preset_values(presets: dict[str, dict[str, Any]], name: str, overrides: dict
         raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(presets)}")
     values = dict(presets[name])
     if not get_vision(overrides.get("vision", values.get("vision", default_vision))).fsae:
-        for knob in ("box_norm", "box_fourier"):
+        for knob in BOX_CODES:
             values.pop(knob, None)
     return {**values, **overrides}
 
@@ -82,7 +86,7 @@ def box_code_dim(bands: int) -> int:
 def check_box_settings(config: Any) -> None:
     """`box_norm` and `box_fourier` code FSAE's boxes: a policy that reads none refuses them
     (both families' settings: one line)."""
-    for knob in ("box_norm", "box_fourier"):
+    for knob in BOX_CODES:
         if getattr(config, knob) and not get_vision(config.vision).fsae:
             raise FomtoolError(f"{knob} codes FSAE's boxes: {config.vision} reads none")
 
