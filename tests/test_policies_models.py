@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from diffusers import DDIMScheduler, DDPMScheduler
 
 from fomtool.errors import FomtoolError
 from fomtool.policies.act import ACTPolicy, ACTTemporalEnsembler
@@ -14,6 +15,7 @@ from fomtool.policies.act.configuration_act import preset as act_preset
 from fomtool.policies.dataset import Normalizer
 from fomtool.policies.diffusion import DiffusionPolicy
 from fomtool.policies.diffusion.configuration_diffusion import preset as dp_preset
+from fomtool.policies.diffusion.modeling_diffusion import ddim_sample, ddim_timesteps
 from fomtool.policies.factory import FAMILIES
 from fomtool.policies.train import EMA
 
@@ -71,7 +73,6 @@ def test_ddim_35_steps_give_finite_actions_inside_the_range():
     batch = fsae_batch(3, 8, 24)
     x = model.sample(batch, steps=35, generator=torch.Generator().manual_seed(1))
     assert x.shape == (3, 24, 7) and torch.isfinite(x).all() and x.abs().max() <= 1.0
-    assert len(model.ddim.timesteps) == 35
     act = model.predict_chunk(batch, generator=torch.Generator().manual_seed(1))
     assert act.shape == (3, 16, 7)
     assert (act >= lo - 1e-5).all() and (act <= hi + 1e-5).all()
@@ -80,6 +81,39 @@ def test_ddim_35_steps_give_finite_actions_inside_the_range():
     model.config.action_offset = 0
     act0 = model.predict_chunk(batch, generator=torch.Generator().manual_seed(1))
     assert torch.allclose(act0, model.action_norm.inverse(x[:, :16]), atol=1e-6)
+
+
+def test_ddim_visits_the_whole_schedule_evenly():
+    ts = ddim_timesteps(100, 35)
+    assert len(ts) == 35 and ts[0] == 99 and ts[-1] == 0 and len(set(ts.tolist())) == 35
+    gaps = -torch.diff(ts)
+    assert gaps.min() >= 2 and gaps.max() <= 3
+    assert ddim_timesteps(100, 100).tolist() == list(range(99, -1, -1))
+
+
+def test_ddim_with_the_exact_noise_model_lands_on_the_data_mean():
+    # data N(0.8, 0.05^2) per dimension: the ideal epsilon model is known in closed form, so
+    # DDIM's 35 steps from pure noise must land on the data's mean. diffusers' DDIMScheduler
+    # (entering at t = 68) lands at 0.783; deterministic DDIM with few steps narrows the
+    # spread (0.038 here), never widens it
+    mu, sd = 0.8, 0.05
+    schedule = {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2"}
+    alphas = DDPMScheduler(**schedule).alphas_cumprod
+
+    def predict_noise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        a = alphas[t]
+        return (1 - a).sqrt() * (x - a.sqrt() * mu) / (a * sd**2 + 1 - a)
+
+    noise = torch.randn(20_000, generator=torch.Generator().manual_seed(0))
+    x = ddim_sample(predict_noise, noise, alphas, 35, clip=1.0)
+    assert abs(x.mean().item() - mu) < 0.003
+    assert 0.6 * sd < x.std().item() < sd
+    old = DDIMScheduler(**schedule)
+    old.set_timesteps(35)
+    y = noise.clone()
+    for t in old.timesteps:
+        y = old.step(predict_noise(y, t), t, y).prev_sample
+    assert abs(y.mean().item() - mu) > 0.01  # the defect the sampler mends
 
 
 def test_action_offset_bounds_the_executed_steps():

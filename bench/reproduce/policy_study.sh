@@ -154,6 +154,10 @@ row_spec() {
     scenedp300) echo "ws-scenedp 300 0 1 0 ws-clean dp-scene cpu-2h - - $BASELINE state=pose+joints" ;;
     sceneact300) echo "ws-sceneact 300 0 1 0 ws-clean act-scene cpu-2h - - $BASELINE state=pose+joints" ;;
     kpimg300) echo "ws-kpimg 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true keypoint_frame=image" ;;
+    # the DP rows' runs rolled out again with the mended DDIM sampler (2026-12-24 22:20: the
+    # 35 steps over the whole schedule, not diffusers' t = 68 to 0; docs/policies.md)
+    boxnorm300ddim) echo "ws-boxnormddim 300 0 1 0 ws-boxnorm dp cpu-2h boxnorm300 -" ;;
+    kpimg300ddim) echo "ws-kpimgddim 300 0 1 0 ws-kpimg dp cpu-2h kpimg300 -" ;;
     actbn300) echo "ws-actbn 300 0 1 0 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;

@@ -13,7 +13,9 @@ the box centre at tick 0 over the workspace's demonstrations).
 its step 0 (the tick it was planned at), as the demonstration's ticks are, over the whole
 predicted horizon (a Diffusion Policy's 24 steps, not only the 16 a rollout executes), so the
 closing step is read where the horizon reaches it; `read_step` says which step was read
-(the horizon's last where the closing lies beyond it). Oracle-mask runs only (the recorded
+(the horizon's last where the closing lies beyond it). The plan is the mean of `--samples`
+chunks (a Diffusion Policy's draws differ); `sample_spread_mm` is how far one draw's point lies
+from their mean. Oracle-mask runs only (the recorded
 masks are what FSAE reads).
 """
 
@@ -94,18 +96,23 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
                              {v: ep.masks(v, tick) for v in VIEWS}, s.joints_rad)  # fmt: skip
     step = int(closing[0]) - tick
 
-    def planned(o: dict[str, torch.Tensor]) -> np.ndarray:
-        """(steps, 2): the TCP's (x, y) at each step of the chunk, the mean of `samples`."""
-        chunks = [policy.model.predict_chunk(o, generator=torch.Generator().manual_seed(k))[0]
-                  for k in range(samples)]  # fmt: skip
-        return np.array([tcp_xy(a[:6]) for a in torch.stack(chunks).mean(0).numpy()])
+    def planned(o: dict[str, torch.Tensor]) -> tuple[np.ndarray, torch.Tensor]:
+        """(steps, 2): the TCP's (x, y) at each step of the mean of `samples` chunks, and
+        the chunks (samples, steps, action_dim)."""
+        chunks = torch.stack([
+            policy.model.predict_chunk(o, generator=torch.Generator().manual_seed(k))[0]
+            for k in range(samples)])  # fmt: skip
+        return np.array([tcp_xy(a[:6]) for a in chunks.mean(0).numpy()]), chunks
 
-    plan = planned(obs)
+    plan, chunks = planned(obs)
     read = min(step, len(plan) - 1)
     here = plan[read]
+    # how far one sample's point lies from the samples' mean (0 for a deterministic ACT)
+    points = np.array([tcp_xy(c[read, :6]) for c in chunks.numpy()])
+    spread = float(np.linalg.norm(points - points.mean(0), axis=1).mean())
     moved = {k: v.clone() for k, v in obs.items()}
     moved["boxes"][0, STATIC_TARGET, 0] += shift
-    delta = planned(moved)[read] - here
+    delta = planned(moved)[0][read] - here
     want = slope[:, 0] * shift
     demonstrator = tcp_xy(ep.action_joints[tick + read])
     return {"episode": path.name, "closing_step": step, "read_step": read,
@@ -114,6 +121,7 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
                 demonstrator - target)) * 1000, 1),
             "plan_from_demonstrator_mm": round(float(np.linalg.norm(
                 here - demonstrator)) * 1000, 1),
+            "sample_spread_mm": round(spread * 1000, 1),
             "plan_shift_mm": np.round(delta * 1000, 1).tolist(),
             "target_shift_mm": np.round(want * 1000, 1).tolist(),
             "gain": round(float(delta @ want / (want @ want)), 3)}  # fmt: skip

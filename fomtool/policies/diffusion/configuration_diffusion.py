@@ -39,7 +39,7 @@ class DiffusionConfig:
     num_train_timesteps: int = 100
     num_inference_steps: int = 35  # DDIM at deployment
     beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"
+    prediction_type: str = "epsilon"  # the only one: the loss and the sampler predict noise
     clip_sample_range: float = 1.0
     # scene-level baselines: a small ResNet from scratch with spatial softmax, both views
     scene_size: int = 224
@@ -102,8 +102,12 @@ class DiffusionConfig:
                                f"got {self.keypoint_frame!r}")  # fmt: skip
         if self.keypoint_frame != "box" and not get_vision(self.vision).fsae:
             raise FomtoolError(f"keypoint_frame maps FSAE's keypoints: {self.vision} has none")
-        if self.num_inference_steps > self.num_train_timesteps:
-            raise FomtoolError("more denoising steps than training timesteps")
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise FomtoolError("the denoising steps must be between 1 and the training "
+                               f"timesteps ({self.num_train_timesteps})")
+        if self.prediction_type != "epsilon":
+            raise FomtoolError(f"prediction_type {self.prediction_type!r}: the Diffusion "
+                               "Policy here predicts the noise (epsilon)")
         return self
 
     def to_dict(self) -> dict[str, Any]:

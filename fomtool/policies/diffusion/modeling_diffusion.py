@@ -1,17 +1,18 @@
 """Diffusion Policy: a 1D conditional U-Net with FiLM denoising the action sequence, global
 condition = FSAE (144) + robot state (20), FiLM condition = that + the diffusion-time
-embedding (128) = 292 (paper preset). DDPM noising in training, DDIM sampling at deployment
-(the same noise schedule, so the swap is safe); schedulers from `diffusers`.
+embedding (128) = 292 (paper preset). DDPM noising in training (`diffusers`' scheduler), DDIM
+sampling at deployment over the same noise schedule (`ddim_sample`).
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
-from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers import DDPMScheduler
 from torch import Tensor, nn
 
 from fomtool.policies.augment import augment, noisy_state
@@ -28,11 +29,31 @@ from fomtool.policies.scene import SceneKeypoints
 from fomtool.policies.vision import get_vision
 
 
-def _schedulers(cfg: DiffusionConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
-    kw = {"num_train_timesteps": cfg.num_train_timesteps, "beta_schedule": cfg.beta_schedule,
-          "clip_sample": True, "clip_sample_range": cfg.clip_sample_range,
-          "prediction_type": cfg.prediction_type}  # fmt: skip
-    return DDPMScheduler(**kw), DDIMScheduler(**kw)
+def ddim_timesteps(train_steps: int, steps: int) -> Tensor:
+    """The `steps` timesteps a DDIM sample visits: evenly from the last training timestep to 0.
+
+    Not diffusers' DDIMScheduler: it steps from t to t - train_steps // steps, so the paper's
+    35 of 100 visit 68, 66, ..., 0, and pure noise enters at t = 68, where the clean actions
+    still weigh 0.46 in a sample: the plans came out pulled towards the demonstrations' mean
+    (docs/policies.md, the sampler).
+    """
+    return torch.linspace(train_steps - 1, 0, steps).round().long()
+
+
+def ddim_sample(predict_noise: Callable[[Tensor, Tensor], Tensor], noise: Tensor,
+                alphas_cumprod: Tensor, steps: int, clip: float) -> Tensor:  # fmt: skip
+    """Deterministic DDIM (eta 0) from `noise` at the last timestep down to a sample;
+    `predict_noise(x, t)` is the epsilon model, the estimate of the clean sample is clipped
+    to [-clip, clip] at each step (as the Diffusion Policy's schedulers do)."""
+    ts = ddim_timesteps(len(alphas_cumprod), steps)
+    x = noise
+    for i, t in enumerate(ts):
+        eps = predict_noise(x, t)
+        a = alphas_cumprod[t]
+        a_next = alphas_cumprod[ts[i + 1]] if i + 1 < len(ts) else torch.ones(())
+        x0 = ((x - (1 - a).sqrt() * eps) / a.sqrt()).clamp(-clip, clip)
+        x = a_next.sqrt() * x0 + (1 - a_next).sqrt() * eps
+    return x
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -130,7 +151,9 @@ class DiffusionPolicy(nn.Module):
         self.state_norm = Normalizer(cfg.state_dim)
         self.action_norm = Normalizer(cfg.action_dim)
         self.box_norm = BoxNormalizer(cfg.fo_views) if cfg.box_norm else None
-        self.ddpm, self.ddim = _schedulers(cfg)
+        self.ddpm = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps,
+                                  beta_schedule=cfg.beta_schedule, clip_sample=True,
+                                  clip_sample_range=cfg.clip_sample_range)  # fmt: skip
         self.reset()
 
     def global_condition(self, batch: dict[str, Tensor]) -> Tensor:
@@ -164,13 +187,12 @@ class DiffusionPolicy(nn.Module):
         """(B, horizon, action_dim) normalised actions, by DDIM with `steps` denoising steps."""
         cond = self.global_condition(batch)
         b = len(cond)
-        x = torch.randn(b, self.config.horizon, self.config.action_dim, generator=generator,
-                        device=cond.device)  # fmt: skip
-        self.ddim.set_timesteps(steps or self.config.num_inference_steps)
-        for t in self.ddim.timesteps:
-            eps = self.unet(x, t.expand(b).to(cond.device), cond)
-            x = self.ddim.step(eps, t, x, generator=generator).prev_sample
-        return x
+        noise = torch.randn(b, self.config.horizon, self.config.action_dim, generator=generator,
+                            device=cond.device)  # fmt: skip
+        alphas = self.ddpm.alphas_cumprod.to(cond.device)
+        return ddim_sample(lambda x, t: self.unet(x, t.expand(b).to(cond.device), cond), noise,
+                           alphas, steps or self.config.num_inference_steps,
+                           self.config.clip_sample_range)  # fmt: skip
 
     @torch.no_grad()
     def predict_chunk(self, batch: dict[str, Tensor], steps: int | None = None,
