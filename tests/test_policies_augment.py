@@ -160,6 +160,9 @@ def test_paper_preset_trains_without_augmentation_and_cpu_2h_is_the_study_recipe
                 cpu2h.feature_noise) == (4, 0, 0.0, 0.0)  # fmt: skip
         assert cpu2h.state == "pose+joints" and cpu2h.state_dim == 32
         assert cpu2h.box_norm == spec.vision.fsae  # a scene-level policy reads no box
+        if hasattr(cpu2h, "keypoint_frame"):  # the DPs: FSAE's keypoints onto the image
+            assert cpu2h.keypoint_frame == ("image" if spec.vision.fsae else "box")
+            assert paper.keypoint_frame == "box"
         cpu = spec.make_config("cpu", {})
         # the same network as `cpu` (so `make demo` rolls it out as fast), trained longer
         assert cpu2h.steps > 5 * cpu.steps and cpu2h.scene_size == cpu.scene_size
@@ -169,6 +172,8 @@ def test_paper_preset_trains_without_augmentation_and_cpu_2h_is_the_study_recipe
     with pytest.raises(FomtoolError, match="box_norm codes FSAE's boxes"):
         get_policy("dp-scene").make_config("cpu-2h", {"box_norm": True})
     assert get_policy("act").make_config("cpu-2h", {"box_norm": False}).box_norm is False
+    with pytest.raises(FomtoolError, match="keypoint_frame maps FSAE's keypoints"):
+        get_policy("dp-s2").make_config("cpu-2h", {"keypoint_frame": "image"})
 
 
 def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):

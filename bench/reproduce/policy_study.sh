@@ -133,27 +133,29 @@ row_spec() {
   # study's recipe: boxnorm300's and actbn300's settings), set under every row's own settings
   # so that each row trains what it trained then
   local BASELINE="state=pose box_norm=false fsae_shift=1 box_noise=0.01 feature_noise=0.05"
+  # and the DP's keypoints in the paper's box frame (the preset's until 2026-12-24 23:00)
+  local DP_BASELINE="$BASELINE keypoint_frame=box"
   case $1 in
-    clean300) echo "ws-clean 300 0 1 0 - dp cpu-2h - - $BASELINE" ;;
-    dart300) echo "ws-dart 300 $SIGMA 1 0 - dp cpu-2h - - $BASELINE" ;;
-    wide300) echo "ws-wide 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE down_dims=[64,128,256]" ;;
-    noaug300) echo "ws-noaug 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    grip300) echo "ws-grip 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE gripper=binary" ;;
-    joints300) echo "ws-joints 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    rel300) echo "ws-rel 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    clean300) echo "ws-clean 300 0 1 0 - dp cpu-2h - - $DP_BASELINE" ;;
+    dart300) echo "ws-dart 300 $SIGMA 1 0 - dp cpu-2h - - $DP_BASELINE" ;;
+    wide300) echo "ws-wide 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE down_dims=[64,128,256]" ;;
+    noaug300) echo "ws-noaug 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    grip300) echo "ws-grip 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE gripper=binary" ;;
+    joints300) echo "ws-joints 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    rel300) echo "ws-rel 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints joint_targets=relative fsae_shift=0 box_noise=0 feature_noise=0" ;;
     joints300x8) echo "ws-joints-x8 300 0 1 0 ws-joints dp cpu-2h joints300 8" ;;
-    mix400) echo "ws-mix 400 $SIGMA 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
-    pause300) echo "ws-pause 300 0 3 0 - dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    mix400) echo "ws-mix 400 $SIGMA 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
+    pause300) echo "ws-pause 300 0 3 0 - dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0" ;;
     joints60k) echo "ws-joints60k 300 0 1 0 ws-joints dp cpu-2h joints300 -" ;;
     joints300f) echo "ws-joints-f 300 0 1 0 ws-joints dp cpu-2h joints300 -" ;;
-    snoise300) echo "ws-snoise 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
-    boxnorm300) echo "ws-boxnorm 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
-    start300) echo "ws-start 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
-    fourier300) echo "ws-fourier 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
-    widebn300) echo "ws-widebn 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
-    scenedp300) echo "ws-scenedp 300 0 1 0 ws-clean dp-scene cpu-2h - - $BASELINE state=pose+joints" ;;
+    snoise300) echo "ws-snoise 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 state_noise=0.1" ;;
+    boxnorm300) echo "ws-boxnorm 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    start300) echo "ws-start 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4" ;;
+    fourier300) echo "ws-fourier 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true start_repeat=4 box_fourier=4" ;;
+    widebn300) echo "ws-widebn 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true down_dims=[64,128,256]" ;;
+    scenedp300) echo "ws-scenedp 300 0 1 0 ws-clean dp-scene cpu-2h - - $DP_BASELINE state=pose+joints" ;;
     sceneact300) echo "ws-sceneact 300 0 1 0 ws-clean act-scene cpu-2h - - $BASELINE state=pose+joints" ;;
-    kpimg300) echo "ws-kpimg 300 0 1 0 ws-clean dp cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true keypoint_frame=image" ;;
+    kpimg300) echo "ws-kpimg 300 0 1 0 ws-clean dp cpu-2h - - $DP_BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true keypoint_frame=image" ;;
     # the DP rows' runs rolled out again with the mended DDIM sampler (2026-12-24 22:20: the
     # 35 steps over the whole schedule, not diffusers' t = 68 to 0; docs/policies.md)
     boxnorm300ddim) echo "ws-boxnormddim 300 0 1 0 ws-boxnorm dp cpu-2h boxnorm300 -" ;;
@@ -163,7 +165,7 @@ row_spec() {
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     actbnchunk) echo "ws-actbnchunk 300 0 1 0 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
     actbeside450) echo "ws-actbeside 450 0 1 2 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
-    smoke) echo "ws-smoke 2 $SIGMA 1 0 - dp cpu-2h - - $BASELINE" ;;
+    smoke) echo "ws-smoke 2 $SIGMA 1 0 - dp cpu-2h - - $DP_BASELINE" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }

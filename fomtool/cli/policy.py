@@ -41,9 +41,10 @@ def train_cmd(
     preset: Annotated[
         str, typer.Option("--preset", help="paper (section IV-B; a GPU job), cpu (small, 2,000 "
                                            "steps) or cpu-2h (the cpu sizes, 30,000 / 15,000 "
-                                           "steps for DP / ACT, the joints read and the boxes "
-                                           "normalised: the policy study's recipe, about 2 "
-                                           "hours a policy on this project's CPU).")
+                                           "steps for DP / ACT, the joints read, the boxes "
+                                           "normalised, the DP's keypoints on the image: the "
+                                           "policy study's recipe, about 2 hours a policy on "
+                                           "this project's CPU).")
     ] = "cpu",
     run: Annotated[
         str,

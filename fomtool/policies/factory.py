@@ -62,18 +62,22 @@ def arm_state_dim(state: str, joint_targets: str, gripper: str) -> int:
 
 # the settings that code FSAE's boxes, for the policies that read them
 BOX_CODES = ("box_norm", "box_fourier")
+# a preset's settings of what FSAE gives (its boxes, the DP's keypoints' frame): a policy
+# that reads no FSAE takes the rest of the preset
+FSAE_SETTINGS = (*BOX_CODES, "keypoint_frame")
 
 
 def preset_values(presets: dict[str, dict[str, Any]], name: str, overrides: dict[str, Any],
                   default_vision: str) -> dict[str, Any]:
-    """A preset's values under `overrides`. A preset's box codes (`box_norm`, `box_fourier`)
-    apply only to a policy that reads FSAE's boxes: `cpu-2h` normalises them, and its
-    scene-level policies, which read none, take the rest of the recipe."""
+    """A preset's values under `overrides`. A preset's FSAE settings (`FSAE_SETTINGS`: the
+    box codes, the DP's keypoint frame) apply only to a policy that reads FSAE: `cpu-2h`
+    normalises the boxes and maps the DP's keypoints onto the image, and its scene-level
+    policies, which read none, take the rest of the recipe."""
     if name not in presets:
         raise FomtoolError(f"unknown preset {name!r}: use one of {', '.join(presets)}")
     values = dict(presets[name])
     if not get_vision(overrides.get("vision", values.get("vision", default_vision))).fsae:
-        for knob in BOX_CODES:
+        for knob in FSAE_SETTINGS:
             values.pop(knob, None)
     return {**values, **overrides}
 

@@ -134,11 +134,15 @@ PRESETS: dict[str, dict[str, Any]] = {
 # boxnorm300: held-out open loop 1.9x holding still, against 5.4x with the pose alone and the
 # raw box, clean300), no FSAE augmentation (the rows that did best ran without it; with it
 # clean300 did 5/10, without noaug300 4/10: no difference at n = 10), and scene images
-# shifted by up to 4 of 64 px (6 %: DP's 84-of-96 crop, DrQ's 4 px at 84). The U-Net stays
-# 32/64/128 wide: 64/128/256 costs 3x the 35 DDIM steps of every chunk in a rollout (2.2 s
-# against 0.6-0.8 s here), and the width is one of the study's rows.
+# shifted by up to 4 of 64 px (6 %: DP's 84-of-96 crop, DrQ's 4 px at 84), and the keypoints
+# in the image frame (kpimg300: with the DDIM sampler mended, 8/10 on Collect_Can with oracle
+# masks against boxnorm300's 5/10, its first plan following the can's box at 0.69 of the
+# geometric gain against 0.25; boxnorm300 failed every can on the table's y < 0 half). The
+# U-Net stays 32/64/128 wide: 64/128/256 costs 3x the 35 DDIM steps of every chunk in a
+# rollout (2.2 s against 0.6-0.8 s here), and the width is one of the study's rows.
 PRESETS["cpu-2h"] = {**PRESETS["cpu"], "steps": 30_000, "warmup_steps": 500, "image_shift": 4,
-                     "state": "pose+joints", "box_norm": True}  # fmt: skip
+                     "state": "pose+joints", "box_norm": True,
+                     "keypoint_frame": "image"}  # fmt: skip
 
 
 def preset(name: str, **overrides: Any) -> DiffusionConfig:
