@@ -15,8 +15,7 @@ predicted horizon (a Diffusion Policy's 24 steps, not only the 16 a rollout exec
 closing step is read where the horizon reaches it; `read_step` says which step was read
 (the horizon's last where the closing lies beyond it). The plan is the mean of `--samples`
 chunks (a Diffusion Policy's draws differ); `sample_spread_mm` is how far one draw's point lies
-from their mean. Oracle-mask runs only (the recorded
-masks are what FSAE reads).
+from their mean. Oracle-mask runs only (the recorded masks are what FSAE reads).
 """
 
 from __future__ import annotations

@@ -50,7 +50,7 @@ def ddim_sample(predict_noise: Callable[[Tensor, Tensor], Tensor], noise: Tensor
     for i, t in enumerate(ts):
         eps = predict_noise(x, t)
         a = alphas_cumprod[t]
-        a_next = alphas_cumprod[ts[i + 1]] if i + 1 < len(ts) else torch.ones(())
+        a_next = alphas_cumprod[ts[i + 1]] if i + 1 < len(ts) else alphas_cumprod.new_ones(())
         x0 = ((x - (1 - a).sqrt() * eps) / a.sqrt()).clamp(-clip, clip)
         x = a_next.sqrt() * x0 + (1 - a_next).sqrt() * eps
     return x
