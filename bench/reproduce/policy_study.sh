@@ -161,6 +161,12 @@ row_spec() {
     boxnorm300ddim) echo "ws-boxnormddim 300 0 1 0 ws-boxnorm dp cpu-2h boxnorm300 -" ;;
     kpimg300ddim) echo "ws-kpimgddim 300 0 1 0 ws-kpimg dp cpu-2h kpimg300 -" ;;
     actbn300) echo "ws-actbn 300 0 1 0 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    # the preset as it stands (since 2026-12-24 23:00 kpimg300's settings for the DP, actbn300's
+    # for ACT), on actbn300's demonstrations and cache: the recipe on another TASK
+    dp300) echo "ws-dp 300 0 1 0 ws-actbn dp cpu-2h - -" ;;
+    # actbn300 trained with the features inside the mask jittered (10 % of their RMS): does
+    # ACT's plan move less when look-alikes change those features?
+    actfnoise300) echo "ws-actfnoise 300 0 1 0 ws-actbn act cpu-2h - - feature_noise=0.1" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     actbnchunk) echo "ws-actbnchunk 300 0 1 0 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
