@@ -4,7 +4,7 @@
 #
 #   per task: a DemoFO and its passive object (chosen below) -> their FO memories (reused from
 #   the SYN-30 workspace, registered here if missing) -> DEMOS scripted demonstrations ->
-#   METHODS trained with the cpu preset, Ours-DP/ACT also with --masks oracle -> EPISODES
+#   METHODS trained with PRESET, Ours-DP/ACT also with --masks oracle -> EPISODES
 #   rollouts per setting (demo, distractors, similar) per policy, the reuse rows for Ours-DP
 #   and Ours-ACT -> `fomtool rollout report` (Table II and the reuse table).
 #
@@ -28,7 +28,8 @@
 # $WS/reports/rollout/table2.txt and table2.json. Knobs (environment), defaults = the paper's
 # where it has one:
 #   WS=syn30-ws   TASKS="Collect_Can Push_Box Lid_Cup"   DEMOS=120   DEMO_SEED=0
-#   METHODS="dp act dp-scene act-scene dp-s2"   STEPS= (empty: the cpu preset's, 2000)
+#   METHODS="dp act dp-scene act-scene dp-s2"   PRESET=cpu (or cpu-2h: the policy study's
+#   recipe, with DEMOS=300; paper: a GPU's)   STEPS= (empty: the preset's; cpu: 2000)
 #   ORACLE=1 (also train and roll out dp/act with --masks oracle: the upper-bound rows;
 #   ORACLE=only: dp/act with oracle masks only, no segmenter in the loop; 0: none)
 #   EPISODES=10   SETTINGS="demo distractors similar"   REUSE=1 (the reuse rows of dp/act)
@@ -49,7 +50,7 @@
 # Resumable: a step whose output is complete is skipped; demonstrations are topped up to
 # DEMOS (an interrupted recording's .partial file is removed and recorded again), a run with
 # a last.pt is continued with train --resume, a rollout with rollout --resume. Runs are named
-# t2-cpu-d<DEMOS>[-s<STEPS>][-oracle], so a rerun with the same knobs finds them.
+# t2-<PRESET>-d<DEMOS>[-s<STEPS>][-oracle], so a rerun with the same knobs finds them.
 #
 #   bench/reproduce/reproduce_table2.sh                      # the paper's recipe (days on a 2-core CPU)
 #   WS=t2-ws TASKS=Collect_Can DEMOS=2 STEPS=10 EPISODES=1 METHODS="dp act-scene" \
@@ -63,6 +64,7 @@ DEMOS=${DEMOS:-120}
 DEMO_SEED=${DEMO_SEED:-0}
 METHODS=${METHODS:-"dp act dp-scene act-scene dp-s2"}
 STEPS=${STEPS:-}
+PRESET=${PRESET:-cpu}
 ORACLE=${ORACLE:-1}
 EPISODES=${EPISODES:-10}
 SETTINGS=${SETTINGS:-"demo distractors similar"}
@@ -251,7 +253,7 @@ fi
 # ------------------------------------------------------------------------------------------
 # learn: training, rollouts
 run_name() {  # run_name MASKS
-  local r="t2-cpu-d$DEMOS"
+  local r="t2-$PRESET-d$DEMOS"
   [ -n "$STEPS" ] && r="$r-s$STEPS"
   [ "$1" = oracle ] && r="$r-oracle"
   echo "$r"
@@ -269,7 +271,7 @@ train_one() {  # train_one TASK POLICY MASKS(fom|oracle)
   local masks=() suffix=""
   [ "$3" = oracle ] && { masks=(--masks oracle); suffix=-oracle; }
   step "train-$1-$2$suffix" "$FOMTOOL" train -w "$WS" --policy "$2" --task "$1" \
-    --preset cpu --run-name "$run" "${masks[@]}" "${steps[@]}" "${threads[@]}" "${device[@]}" \
+    --preset "$PRESET" --run-name "$run" "${masks[@]}" "${steps[@]}" "${threads[@]}" "${device[@]}" \
     "${resume[@]}" -q
 }
 rollout_one() {  # rollout_one TASK POLICY MASKS(segmenter|oracle) SETTING
@@ -279,7 +281,7 @@ rollout_one() {  # rollout_one TASK POLICY MASKS(segmenter|oracle) SETTING
   local summary="$WS/rollouts/$1/$label/$4/summary.json"
   local earlier; earlier=$(json "$summary" 'd.get("run")')
   if [ -n "$earlier" ] && [ "$earlier" != "$run" ]; then  # rollout --resume would refuse it
-    die "$(dirname "$summary") holds rollouts of run $earlier, not $run (other DEMOS or STEPS):" \
+    die "$(dirname "$summary") holds rollouts of run $earlier, not $run (other DEMOS, STEPS or PRESET):" \
       "move that folder away to roll out $run"
   fi
   if [ "$(json "$summary" 'd.get("complete") and d["n"] >= '"$EPISODES")" = True ]; then
