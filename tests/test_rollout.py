@@ -292,14 +292,16 @@ def test_an_earlier_rollout_is_continued_only_with_resume(ws, seg, cli):
     assert [e["index"] for e in out["episodes"]] == [0, 1] and out["n"] == 2
     assert len(R.episode_paths(Workspace.open(ws).rollout_dir(TASK, "dp", "distractors"))) == 2
     assert (out["action_offset"], out["max_lead_rad"]) == (1, 0.25)
-    # a summary of the runner before the action offset and the lead cap is not continued
+    assert out["sampler"] == "ddim-whole-schedule-35"
+    # a summary of the runner before the action offset and the lead cap is not continued,
+    # nor a DP's sampled before the sampler was mended
     folder = Workspace.open(ws).rollout_dir(TASK, "dp", "distractors")
-    old = json.loads((folder / "summary.json").read_text())
-    for key in ("action_offset", "max_lead_rad"):
-        old.pop(key)
-    (folder / "summary.json").write_text(json.dumps(old))
-    assert "action_offset, max_lead_rad differ" in one_line_error(
-        cli(*args, "--episodes", "3", "--resume"))  # fmt: skip
+    summary = json.loads((folder / "summary.json").read_text())
+    for gone, message in ((("action_offset", "max_lead_rad"), "action_offset, max_lead_rad differ"),
+                          (("sampler",), "sampler differ")):  # fmt: skip
+        old = {k: v for k, v in summary.items() if k not in gone}
+        (folder / "summary.json").write_text(json.dumps(old))
+        assert message in one_line_error(cli(*args, "--episodes", "3", "--resume"))
 
 
 def test_bad_inputs_give_one_line(ws, seg, cli):

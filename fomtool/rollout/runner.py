@@ -84,6 +84,9 @@ HOLD_TICKS = 3
 # what a rollout summary written before the runner had them ran with: no action offset, and
 # the driver's step cap measured from the arm (no lead cap: fomtool/robots/piper/driver.py)
 BEFORE_RUNNER = {"action_offset": 0, "max_lead_rad": None}
+# and a Diffusion Policy's sampler before 2026-12-24 (diffusers' DDIMScheduler: its 35 steps
+# entered the schedule at t = 68, modeling_diffusion.ddim_timesteps); ACT samples nothing
+BEFORE_SAMPLER = "diffusers-ddim"
 
 @dataclass
 class RolloutOptions:
@@ -299,7 +302,8 @@ def run_rollouts(
     folder = output_dir(ws, opts.task, opts.policy, opts.masks, opts.setting)
     summary = _start_summary(folder, opts, p["run_dir"], (demo_fo, target, passive),
                              p["time_limit_s"], opts.masks if p["vision"].fsae else None,
-                             action_steps, policy.model.config.action_offset)  # fmt: skip
+                             action_steps, policy.model.config.action_offset,
+                             getattr(policy.model, "sampler", None))  # fmt: skip
     arm = arm or open_robot(ws, opts.robot, drive=True, paced=opts.paced, segmented=oracle)
     keys = os.isatty(0) if keys is None else keys
     wall0 = time.monotonic()
@@ -345,21 +349,24 @@ def run_rollouts(
 
 def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
                    fos: tuple[str, str, str], limit: float, masks: str | None,
-                   action_steps: int | None = None, action_offset: int = 1
-                   ) -> dict[str, Any]:  # fmt: skip
+                   action_steps: int | None = None, action_offset: int = 1,
+                   sampler: str | None = None) -> dict[str, Any]:  # fmt: skip
     """A fresh summary, or (--resume) the earlier one, whose settings must match. `masks`:
     where FSAE's masks come from (None: a policy without FSAE), as train's summary says;
     `action_steps`: the actions executed per chunk, and `step` the checkpoint's (None:
     last.pt); a summary written before they were recorded has neither, and is continued as
     it was. One written before the runner's action offset and joint lead cap (RUNNER) was
-    made by a runner without them (BEFORE_RUNNER), and is not continued by this one."""
+    made by a runner without them (BEFORE_RUNNER), and is not continued by this one; nor is
+    a Diffusion Policy's written before its sampler was recorded (BEFORE_SAMPLER). `sampler`:
+    how the policy draws its chunks (None: it draws none)."""
     demo_fo, target, passive = fos
     base = {"task": opts.task, "policy": opts.policy, "run": run_dir.name,
             "setting": opts.setting, "masks": masks, "demo_fo": demo_fo,
             "target": target, "passive": passive, "seed": opts.seed, "robot": opts.robot,
             "time_limit_s": limit, "hold_ticks": opts.hold_ticks,
             "action_steps": action_steps, "step": opts.step,
-            "action_offset": action_offset, "max_lead_rad": MAX_LEAD_RAD}  # fmt: skip
+            "action_offset": action_offset, "max_lead_rad": MAX_LEAD_RAD,
+            "sampler": sampler}  # fmt: skip
     path = folder / "summary.json"
     existing = folder.is_dir() and (path.exists() or episode_paths(folder))
     if existing and not opts.resume:
@@ -368,7 +375,7 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
     if not existing:
         return {**base, "episodes": [], "successes": 0, "n": 0, "stopped_by": None}
     old = read_json(path, "rollout summary") if path.exists() else {"episodes": []}
-    old = {**BEFORE_RUNNER, **old}
+    old = {**BEFORE_RUNNER, "sampler": BEFORE_SAMPLER if sampler else None, **old}
     changed = [k for k, v in base.items() if k in old and old[k] != v]
     if changed:
         raise FomtoolError(f"--resume continues {folder} with its own settings; "

@@ -28,6 +28,10 @@ from fomtool.policies.fsae import FSAEDiffusion
 from fomtool.policies.scene import SceneKeypoints
 from fomtool.policies.vision import get_vision
 
+# what a rollout summary records of how the chunks were sampled (runner.BEFORE_SAMPLER: the
+# sampler before 2026-12-24, whose rollouts are not continued by this one)
+SAMPLER = "ddim-whole-schedule"
+
 
 def ddim_timesteps(train_steps: int, steps: int) -> Tensor:
     """The `steps` timesteps a DDIM sample visits: evenly from the last training timestep to 0.
@@ -155,6 +159,11 @@ class DiffusionPolicy(nn.Module):
                                   beta_schedule=cfg.beta_schedule, clip_sample=True,
                                   clip_sample_range=cfg.clip_sample_range)  # fmt: skip
         self.reset()
+
+    @property
+    def sampler(self) -> str:
+        """How `sample` draws a chunk: DDIM over the whole schedule, in this many steps."""
+        return f"{SAMPLER}-{self.config.num_inference_steps}"
 
     def global_condition(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, 164) in the paper preset: the visual condition and the normalised state."""
