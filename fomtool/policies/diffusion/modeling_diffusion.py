@@ -155,9 +155,9 @@ class DiffusionPolicy(nn.Module):
         self.state_norm = Normalizer(cfg.state_dim)
         self.action_norm = Normalizer(cfg.action_dim)
         self.box_norm = BoxNormalizer(cfg.fo_views) if cfg.box_norm else None
+        # its noise schedule and add_noise only: ddim_sample does the stepping (and clipping)
         self.ddpm = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps,
-                                  beta_schedule=cfg.beta_schedule, clip_sample=True,
-                                  clip_sample_range=cfg.clip_sample_range)  # fmt: skip
+                                  beta_schedule=cfg.beta_schedule)  # fmt: skip
         self.reset()
 
     @property
