@@ -3,6 +3,7 @@ temporal ensembling against hand-computed values, normalisation, EMA."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -168,6 +169,27 @@ def test_ema_follows_the_weights():
     ema2.load_state_dict(ema.state_dict())
     torch.testing.assert_close(ema2.module.weight, ema.module.weight)
     assert ema2.step == 1
+
+
+@pytest.mark.parametrize("family", ["diffusion", "act"])
+def test_the_fused_optimizer_steps_as_the_per_tensor_one(family):
+    fam = FAMILIES[family]
+    cfg = fam.make_config("fsae", "cpu", {})
+    torch.manual_seed(0)
+    a = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    b = copy.deepcopy(a)
+    opt_a = fam.optimizer(a, cfg)
+    assert opt_a.param_groups[0]["fused"] is True  # one kernel, not a loop over the tensors
+    opt_b = type(opt_a)(b.parameters(), **{k: v for k, v in opt_a.defaults.items()
+                                           if k in ("lr", "betas", "weight_decay")}, foreach=False)
+    for _ in range(3):
+        x = torch.randn(5, 3)
+        for m, opt in ((a, opt_a), (b, opt_b)):
+            opt.zero_grad()
+            m(x).pow(2).sum().backward()
+            opt.step()
+    for p, q in zip(a.parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
 
 
 def test_settings_are_checked():

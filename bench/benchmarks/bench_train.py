@@ -2,7 +2,9 @@
 over both views, FOM-SAM3 masks and simulator masks), training steps/s of every policy with
 the `cpu` preset, and inference latency per action chunk against the 100 ms of a 10 Hz loop
 (DP: 35 DDIM steps; ACT: one pass plus temporal ensembling; the per-frame segmenter pass of
-the policy API separately). Everything printed is measured in this run.
+the policy API separately), and the `cpu-2h` preset's DP and ACT training step with the fused
+Adam(W) and the one-call EMA against the per-tensor loops they replaced (2026-12-25) as a
+ratio. Everything printed is measured in this run.
 
     MUJOCO_GL=egl .venv/bin/python bench/benchmarks/bench_train.py [--steps 30] [--threads 1]
 
@@ -85,6 +87,69 @@ def bench_training(ws: Workspace, steps: int, threads: int) -> dict[str, str]:
               f"({s['samples_per_s']:.1f} samples/s, {steps} steps, {threads} thread(s))")
         runs[policy] = s["run_dir"]
     return runs
+
+
+def bench_update(feature_dim: int, steps: int) -> None:
+    """The `cpu-2h` DP's and ACT's training step, batch 16 of the cached shapes (the time does
+    not depend on their values): the whole step with the library's update (fused Adam(W),
+    the EMA in one call), and the update alone against the per-tensor loops it replaced
+    (2026-12-25), the two alternated so both see the same machine."""
+    from unittest import mock
+
+    from fomtool.policies import factory
+    from fomtool.policies.train import EMA
+
+    def per_tensor_ema(self: EMA, model: torch.nn.Module) -> None:
+        self.step += 1
+        decay = min(self.max_decay, max(0.0, 1 - (1 + self.step) ** -self.power))
+        with torch.no_grad():
+            for e, p in zip(self.module.parameters(), model.parameters(), strict=True):
+                e.mul_(decay).add_(p.detach(), alpha=1 - decay)
+
+    g = torch.Generator().manual_seed(0)
+    for name in ("dp", "act"):
+        spec = factory.get_policy(name)
+        cfg = spec.make_config("cpu-2h", {})
+        cfg.feature_dim = feature_dim
+        model = spec.build_model(cfg)
+        t = spec.family.horizon(cfg)
+        batch = {"fsae": torch.randn(16, 4, feature_dim, 16, 16, generator=g).half(),
+                 "boxes": torch.rand(16, 4, 4, generator=g),
+                 "present": torch.ones(16, 4, dtype=torch.uint8),
+                 "state": torch.randn(16, cfg.state_dim, generator=g),
+                 "action": torch.randn(16, t, cfg.action_dim, generator=g),
+                 "action_is_pad": torch.zeros(16, t, dtype=torch.bool)}  # fmt: skip
+        fast = spec.family.optimizer(model, cfg)
+        with mock.patch.object(factory, "fused", lambda params: {}):
+            loop = spec.family.optimizer(model, cfg)
+        ema = EMA(model, cfg.ema_power, cfg.ema_max_decay) if spec.family.ema else None
+        whole, update = [], {"fused": [], "per-tensor": []}
+        for i in range(steps + 1):
+            t0 = time.perf_counter()
+            loss = model.loss(batch)
+            fast.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            t1 = time.perf_counter()
+            fast.step()
+            if ema is not None:
+                ema.update(model)
+            t2 = time.perf_counter()
+            loop.step()
+            if ema is not None:
+                per_tensor_ema(ema, model)
+            t3 = time.perf_counter()
+            if i:  # the first step pays for allocation
+                whole.append(t2 - t0)
+                update["fused"].append(t2 - t1)
+                update["per-tensor"].append(t3 - t2)
+        ms = {k: 1000 * float(np.median(v)) for k, v in update.items()}
+        step = 1000 * float(np.median(whole))
+        before = step - ms["fused"] + ms["per-tensor"]
+        print(f"train {name:3s} cpu-2h preset, batch 16: {step:.0f} ms a step; its update "
+              f"{ms['fused']:.1f} ms (fused Adam(W){', one-call EMA' if ema else ''}) against "
+              f"{ms['per-tensor']:.1f} ms per tensor: {before / step:.2f}x the steps/s "
+              f"({steps} steps, medians)")
 
 
 def bench_inference(ws: Workspace, runs: dict[str, str], repeats: int) -> None:
@@ -179,6 +244,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--paper-steps", type=int, default=2, help="paper-preset steps timed")
     ap.add_argument("--only-paper", action="store_true", help="only the paper-preset timing")
+    ap.add_argument("--only-update", action="store_true",
+                    help="only the cpu-2h update's fused against per-tensor ratio")
     args = ap.parse_args()
     set_enabled(False)
     torch.set_num_threads(args.threads)
@@ -186,11 +253,15 @@ def main() -> None:
     if args.only_paper:
         bench_paper_training(feature_dim(), args.paper_steps)
         return
+    if args.only_update:
+        bench_update(feature_dim(), args.steps)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         ws = setup(Path(tmp), args.seconds)
         bench_cache(ws)
         runs = bench_training(ws, args.steps, args.threads)
         bench_inference(ws, runs, args.repeats)
+    bench_update(feature_dim(), args.steps)
     bench_paper_training(feature_dim(), args.paper_steps)
 
 

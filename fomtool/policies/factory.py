@@ -159,6 +159,13 @@ class Family(abc.ABC):
         return self.model_class()(config)
 
 
+def fused(params: list[Any]) -> dict[str, bool]:
+    """Adam(W)'s fused kernel where the parameters' device has one: on a CPU torch otherwise
+    loops over the tensors one by one, 17 % of a `cpu-2h` DP step
+    (bench/benchmarks/bench_train.py times both)."""
+    return {"fused": True} if all(p.device.type in ("cpu", "cuda") for p in params) else {}
+
+
 def _check_range(key: str, value: Any) -> None:
     for v in value if isinstance(value, tuple) else (value,):
         if not isinstance(v, (int, float)) or isinstance(v, bool):
@@ -198,7 +205,7 @@ class Diffusion(Family):
 
         params = [p for p in model.parameters() if p.requires_grad]
         return torch.optim.Adam(params, lr=config.lr, betas=config.betas,
-                                weight_decay=config.weight_decay)  # fmt: skip
+                                weight_decay=config.weight_decay, **fused(params))  # fmt: skip
 
     def lr_lambda(self, config: Any) -> Any:
         warm, total = max(1, config.warmup_steps), max(1, config.steps)
@@ -238,7 +245,8 @@ class ACT(Family):
         import torch
 
         params = [p for p in model.parameters() if p.requires_grad]
-        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay,
+                                 **fused(params))
 
     def horizon(self, config: Any) -> int:
         return config.chunk_size

@@ -105,8 +105,11 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         self.step += 1
         decay = min(self.max_decay, max(0.0, 1 - (1 + self.step) ** -self.power))
-        for e, p in zip(self.module.parameters(), model.parameters(), strict=True):
-            e.mul_(decay).add_(p.detach(), alpha=1 - decay)
+        ema = list(self.module.parameters())
+        now = [p.detach() for p in model.parameters()]
+        if len(ema) != len(now):
+            raise ValueError("EMA: the model's parameters are not the averaged module's")
+        torch._foreach_lerp_(ema, now, 1 - decay)  # one call over every tensor, not a loop
         for e, b in zip(self.module.buffers(), model.buffers(), strict=True):
             e.copy_(b)
 
