@@ -20,6 +20,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -89,6 +90,18 @@ def bench_training(ws: Workspace, steps: int, threads: int) -> dict[str, str]:
     return runs
 
 
+def synthetic_batch(spec: Any, cfg: Any, feature_dim: int, g: torch.Generator
+                    ) -> dict[str, torch.Tensor]:  # fmt: skip
+    """A training batch of 16 in the cached shapes of an FSAE policy's configuration."""
+    t = spec.family.horizon(cfg)
+    return {"fsae": torch.randn(16, 4, feature_dim, 16, 16, generator=g).half(),
+            "boxes": torch.rand(16, 4, 4, generator=g),
+            "present": torch.ones(16, 4, dtype=torch.uint8),
+            "state": torch.randn(16, cfg.state_dim, generator=g),
+            "action": torch.randn(16, t, cfg.action_dim, generator=g),
+            "action_is_pad": torch.zeros(16, t, dtype=torch.bool)}  # fmt: skip
+
+
 def bench_update(feature_dim: int, steps: int) -> None:
     """The `cpu-2h` DP's and ACT's training step, batch 16 of the cached shapes (the time does
     not depend on their values): the whole step with the library's update (fused Adam(W),
@@ -112,13 +125,7 @@ def bench_update(feature_dim: int, steps: int) -> None:
         cfg = spec.make_config("cpu-2h", {})
         cfg.feature_dim = feature_dim
         model = spec.build_model(cfg)
-        t = spec.family.horizon(cfg)
-        batch = {"fsae": torch.randn(16, 4, feature_dim, 16, 16, generator=g).half(),
-                 "boxes": torch.rand(16, 4, 4, generator=g),
-                 "present": torch.ones(16, 4, dtype=torch.uint8),
-                 "state": torch.randn(16, cfg.state_dim, generator=g),
-                 "action": torch.randn(16, t, cfg.action_dim, generator=g),
-                 "action_is_pad": torch.zeros(16, t, dtype=torch.bool)}  # fmt: skip
+        batch = synthetic_batch(spec, cfg, feature_dim, g)
         fast = spec.family.optimizer(model, cfg)
         with mock.patch.object(factory, "fused", lambda params: {}):
             loop = spec.family.optimizer(model, cfg)
@@ -202,18 +209,13 @@ def bench_paper_training(feature_dim: int, steps: int) -> None:
     from fomtool.policies.factory import get_policy
 
     g = torch.Generator().manual_seed(0)
-    for name, t in (("dp", 24), ("act", 30)):
+    for name in ("dp", "act"):
         spec = get_policy(name)
         cfg = spec.make_config("paper", {})
         cfg.feature_dim = feature_dim
         model = spec.build_model(cfg)
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-        batch = {"fsae": torch.randn(16, 4, feature_dim, 16, 16, generator=g).half(),
-                 "boxes": torch.rand(16, 4, 4, generator=g),
-                 "present": torch.ones(16, 4, dtype=torch.uint8),
-                 "state": torch.randn(16, 20, generator=g),
-                 "action": torch.randn(16, t, 7, generator=g),
-                 "action_is_pad": torch.zeros(16, t, dtype=torch.bool)}  # fmt: skip
+        batch = synthetic_batch(spec, cfg, feature_dim, g)
         for i in range(steps + 1):
             if i == 1:  # the first step pays for allocation
                 t0 = time.perf_counter()
@@ -256,13 +258,14 @@ def main() -> None:
     if args.only_update:
         bench_update(feature_dim(), args.steps)
         return
+    d = feature_dim()
     with tempfile.TemporaryDirectory() as tmp:
         ws = setup(Path(tmp), args.seconds)
         bench_cache(ws)
         runs = bench_training(ws, args.steps, args.threads)
         bench_inference(ws, runs, args.repeats)
-    bench_update(feature_dim(), args.steps)
-    bench_paper_training(feature_dim(), args.paper_steps)
+    bench_update(d, args.steps)
+    bench_paper_training(d, args.paper_steps)
 
 
 if __name__ == "__main__":

@@ -105,11 +105,9 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         self.step += 1
         decay = min(self.max_decay, max(0.0, 1 - (1 + self.step) ** -self.power))
-        ema = list(self.module.parameters())
-        now = [p.detach() for p in model.parameters()]
-        if len(ema) != len(now):
-            raise ValueError("EMA: the model's parameters are not the averaged module's")
-        torch._foreach_lerp_(ema, now, 1 - decay)  # one call over every tensor, not a loop
+        # one call over every tensor, not a loop (it refuses lists of unequal length)
+        torch._foreach_lerp_(list(self.module.parameters()),
+                             [p.detach() for p in model.parameters()], 1 - decay)
         for e, b in zip(self.module.buffers(), model.buffers(), strict=True):
             e.copy_(b)
 
