@@ -192,4 +192,24 @@ def test_lookalike_context_plans_from_a_policy_that_reads_the_joints(tmp_path, c
         for k in ("B_similar", "C_features_only", "D_masks_only"):
             assert np.isfinite(row[k]) and row[k] >= 0
         assert all(v is None or 0 < v <= 1 for v in row["target_iou"].values())
+        assert all(np.isfinite(x) and x >= 0 for x in row["feature_change"].values())
+        assert row["by_level"]  # the target is in view at rest
+        for levels in row["by_level"].values():  # the segmenter's four FPN levels
+            assert len(levels) == 4 and all(np.isfinite(x) and x >= 0 for x in levels.values())
     assert out["mean"]["A_other_episode"] > 0  # the target elsewhere moves the plan
+
+
+def test_lookalike_feature_change_is_relative_to_the_active_fos_features():
+    """feature_change reads the active FO's view slots (0: static, 2: wrist) only, as the RMS of
+    the change over the RMS of the reference, and skips a view where either lacks the FO."""
+    import torch
+
+    from fomtool.diagnostics.lookalike_context import feature_change
+
+    h = torch.ones(1, 4, 2, 3, 3)
+    a = {"fsae": h, "present": torch.tensor([[1, 1, 1, 1]])}
+    moved = h.clone()
+    moved[0, 0] += 0.5  # the active FO in the static view, by half its RMS
+    moved[0, 1] += 9.0  # the passive one: not counted
+    c = {"fsae": moved, "present": torch.tensor([[1, 1, 0, 1]])}
+    assert feature_change(a, c) == {"static": 0.5}

@@ -164,9 +164,10 @@ row_spec() {
     # the preset as it stands (since 2026-12-24 23:00 kpimg300's settings for the DP, actbn300's
     # for ACT), on actbn300's demonstrations and cache: the recipe on another TASK
     dp300) echo "ws-dp 300 0 1 0 ws-actbn dp cpu-2h - -" ;;
-    # actbn300 trained with the features inside the mask jittered (10 % of their RMS): does
-    # ACT's plan move less when look-alikes change those features?
-    actfnoise300) echo "ws-actfnoise 300 0 1 0 ws-actbn act cpu-2h - - feature_noise=0.1" ;;
+    # actbn300 trained with the features inside the mask jittered by half their RMS: the
+    # look-alikes move the can's static-view features by 0.36-1.19 of their RMS (mean 0.71;
+    # the wrist's 0.09; lookalike_context.py): does ACT's plan move less beside them?
+    actfnoise300) echo "ws-actfnoise 300 0 1 0 ws-actbn act cpu-2h - - feature_noise=0.5" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     actbnchunk) echo "ws-actbnchunk 300 0 1 0 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;

@@ -15,8 +15,11 @@ predicts the first chunk four ways:
   neighbour in front hides part of the target).
 
 It prints mean |chunk - A| over the six joints (rad) for B, C, D, the same for A of two
-different episodes (how much the target's position moves the plan: the signal), and the IoU of
-the target's mask between the two scenes per view. A scene-level run gets B only.
+different episodes (how much the target's position moves the plan: the signal), the IoU of
+the target's mask between the two scenes per view, and how far the look-alikes move the
+target's in-mask features (C against A, the RMS of the change over the RMS of A's features,
+per view: the scale `feature_noise` trains against) at the FPN level FSAE reads and, by the
+same measure, at each of the segmenter's levels (`by_level`). A scene-level run gets B only.
 
     MUJOCO_GL=egl .venv/bin/python bench/diagnostics/lookalike_context.py -w WS \\
         policies/Collect_Can/act/RUN [--episodes 10] [--seed 0] [--threads 1] [--json]
@@ -34,10 +37,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.diagnostics.policy_open_loop import load_run  # noqa: E402
 from fomtool.policies.dataset import VIEWS  # noqa: E402
+from fomtool.policies.fsae import mask_box, roi_features  # noqa: E402
 from fomtool.policies.inference import Policy  # noqa: E402
 from fomtool.policies.run import trained_fos  # noqa: E402
 from fomtool.rollout.scenario import place, scenario_for  # noqa: E402
@@ -58,13 +63,48 @@ def render(lab: SimLab, scenario, fos: tuple[str, str]) -> tuple[dict, dict]:
     return images, truth
 
 
-def first_chunk(policy: Policy, images: dict, rest: Any, truth: dict | None) -> np.ndarray:
+def first_chunk(policy: Policy, images: dict, rest: Any, truth: dict | None
+                ) -> tuple[np.ndarray, dict]:  # fmt: skip
     """The chunk planned from `images` (and masks `truth`) with the arm at rest (`rest`: a
-    demonstration's first sample, the ready pose every episode starts in)."""
+    demonstration's first sample, the ready pose every episode starts in), and the
+    observation it was planned from."""
     policy.reset()
     policy.generator.manual_seed(0)  # DP: the same noise for every variant
     obs = policy.observation(images, rest.end_pose, rest.gripper_m, truth, rest.joints_rad)
-    return policy.chunk(obs)
+    return policy.chunk(obs), obs
+
+
+def feature_change(a: dict, c: dict) -> dict[str, float]:
+    """RMS(features of c - features of a) / RMS(features of a) of the active FO in each view
+    (FSAE's FO-views are [active@static, passive@static, active@wrist, passive@wrist])."""
+    out = {}
+    for i, v in enumerate(VIEWS):
+        j = 2 * i
+        if a["present"][0, j] and c["present"][0, j]:
+            ha, hc = a["fsae"][0, j].float(), c["fsae"][0, j].float()
+            out[v] = round(relative_change(ha, hc), 4)
+    return out
+
+
+def relative_change(a: torch.Tensor, c: torch.Tensor) -> float:
+    return float((c - a).pow(2).mean().sqrt() / a.pow(2).mean().sqrt())
+
+
+@torch.no_grad()
+def change_by_level(seg: Any, image_a: np.ndarray, image_c: np.ndarray, mask: np.ndarray
+                    ) -> dict[str, float]:  # fmt: skip
+    """The in-mask features' relative change (as `feature_change`) at each FPN level of the
+    segmenter, keyed by the level's grid ("48x48"): which level sees the neighbours least."""
+    m = torch.from_numpy(mask)
+    box = mask_box(m)
+    if box is None:
+        return {}
+    va, vc = (seg.vision(seg.preprocess([im])) for im in (image_a, image_c))
+    out = {}
+    for fa, fc in zip(va.fpn, vc.fpn, strict=True):
+        ha, hc = (roi_features(f[0].float(), m.float(), box) for f in (fa, fc))
+        out["x".join(map(str, fa.shape[-2:]))] = round(relative_change(ha, hc), 4)
+    return out
 
 
 def mask_iou(a: np.ndarray | None, b: np.ndarray | None) -> float | None:
@@ -105,17 +145,21 @@ def main(argv: list[str] | None = None) -> int:
             (img_a, tr_a), (img_b, tr_b) = (render(lab, scenes[s], fos) for s in scenes)
             if not policy.vision.segmenter:
                 tr_a = tr_b = None
-            a = first_chunk(policy, img_a, rest, tr_a)
-            b = first_chunk(policy, img_b, rest, tr_b)
+            a, obs_a = first_chunk(policy, img_a, rest, tr_a)
+            b, _ = first_chunk(policy, img_b, rest, tr_b)
             row = {"episode": e, "confusers": scenes["similar"].confusers,
                    "B_similar": float(np.abs(b - a)[:, :6].mean())}  # fmt: skip
             if policy.vision.segmenter:
-                c = first_chunk(policy, img_b, rest, tr_a)
-                d = first_chunk(policy, img_a, rest, tr_b)
+                c, obs_c = first_chunk(policy, img_b, rest, tr_a)
+                d, _ = first_chunk(policy, img_a, rest, tr_b)
                 row["C_features_only"] = float(np.abs(c - a)[:, :6].mean())
                 row["D_masks_only"] = float(np.abs(d - a)[:, :6].mean())
                 row["target_iou"] = {v: mask_iou(tr_a[v].get(active), tr_b[v].get(active))
                                      for v in VIEWS}  # fmt: skip
+                row["feature_change"] = feature_change(obs_a, obs_c)
+                row["by_level"] = {v: change_by_level(policy.seg, img_a[v], img_b[v],
+                                                      tr_a[v][active])
+                                   for v in VIEWS if active in tr_a[v]}  # fmt: skip
             rows.append(row)
             plans.append(a)
             if not args.json:
@@ -131,6 +175,13 @@ def main(argv: list[str] | None = None) -> int:
         ious = [r["target_iou"][v] for r in rows if r.get("target_iou", {}).get(v) is not None]
         if ious:
             mean[f"target_iou_{v}"] = round(float(np.mean(ious)), 4)
+        changes = [r["feature_change"][v] for r in rows if v in r.get("feature_change", {})]
+        if changes:
+            mean[f"feature_change_{v}"] = round(float(np.mean(changes)), 4)
+        levels = [r["by_level"][v] for r in rows if v in r.get("by_level", {})]
+        if levels:
+            mean[f"by_level_{v}"] = {k: round(float(np.mean([lv[k] for lv in levels])), 4)
+                                     for k in levels[0]}  # fmt: skip
     out = {"run": str(args.run), "policy": meta["policy"], "oracle": oracle,
            "episodes": rows, "mean": mean}  # fmt: skip
     print(json.dumps(out) if args.json else "mean: " + json.dumps(mean))
