@@ -352,6 +352,55 @@ def test_box_fourier_trains_acts_and_is_refused_without_fsae(ws, seg, policy):
         get_policy(f"{policy}-scene").make_config("cpu", {"box_fourier": 2})
 
 
+def test_fsae_level_caches_its_own_level_and_the_policy_reads_it_too(ws, seg):
+    """`--set fsae_level=x4`: a cache of its own (keyed by the level; the paper's x1 key is
+    the one caches had before the setting), H_inFO cropped from the x4 map, and a loaded
+    policy encodes a frame exactly as its cache did; a bad level or a scene-level policy is
+    one line."""
+    from safetensors.torch import load_file
+
+    from fomtool.data.episodes import episode_paths, read_episode
+    from fomtool.errors import FomtoolError
+    from fomtool.policies.dataset import VIEWS, encode_fsae
+    from fomtool.policies.inference import Policy
+    from fomtool.policies.train import get_policy
+
+    out = lib_train(ws, seg, "act", "level_x4", masks="oracle", overrides={
+        "steps": 1, "batch_size": 4, "fsae_level": "x4"})  # fmt: skip
+    meta = json.loads((Path(out["run_dir"]) / "policy.json").read_text())
+    assert meta["config"]["fsae_level"] == "x4" and meta["cache_key"]["fsae_level"] == "x4"
+    paper = lib_train(ws, seg, "act", "level_x1", masks="oracle",
+                      overrides={"steps": 1, "batch_size": 4})  # fmt: skip
+    key_x1 = json.loads((Path(paper["run_dir"]) / "policy.json").read_text())["cache_key"]
+    assert "fsae_level" not in key_x1  # the key as it was before the setting
+    assert {k: v for k, v in meta["cache_key"].items() if k != "fsae_level"} == key_x1
+
+    w = Workspace.open(ws)
+    first = episode_paths(w.demos_dir(TASK))[0]
+    ep = read_episode(first)
+    fos = (ep.meta["active"], ep.meta["passive"])
+    images = {v: [ep.image(v, 0)] for v in VIEWS}
+    truth = {v: [ep.masks(v, 0)] for v in VIEWS}
+    x4 = encode_fsae(seg, images, None, fos, truth=truth, level="x4")
+    x1 = encode_fsae(seg, images, None, fos, truth=truth)
+    folder = next(k.parent for k in (w.root / "cache" / "policies" / TASK).glob("fsae-*/key.json")
+                  if json.loads(k.read_text()) == meta["cache_key"])  # fmt: skip
+    cached = load_file(next(folder.glob(f"{first.name.split('.')[0]}-*.safetensors")))
+    torch.testing.assert_close(cached["fsae"][:1], x4["fsae"])
+    assert not torch.allclose(x4["fsae"].float(), x1["fsae"].float())
+
+    p = Policy.load(w, f"policies/{TASK}/act/level_x4", segmenter=seg)
+    p.fo_ids = fos
+    s = ep[0]
+    obs = p.observation({v: s.images[v] for v in VIEWS}, s.end_pose, s.gripper_m,
+                        {v: ep.masks(v, 0) for v in VIEWS}, s.joints_rad)  # fmt: skip
+    torch.testing.assert_close(obs["fsae"], x4["fsae"])
+    with pytest.raises(FomtoolError, match="fsae_level must be one of x4, x2, x1"):
+        get_policy("act").make_config("cpu", {"fsae_level": "x8"})
+    with pytest.raises(FomtoolError, match="fsae_level picks FSAE's features"):
+        get_policy("dp-scene").make_config("cpu", {"fsae_level": "x4"})
+
+
 def test_relative_targets_round_trip_and_their_labels_reach_further_ahead():
     """`targets_in` subtracts the joints now (state columns 20-25) from the six joint columns
     and leaves the gripper; `targets_out` undoes it; the normaliser's labels are every step of

@@ -61,6 +61,10 @@
 #              other categories 5-40 mm beside the can, where the similar setting stands its
 #              look-alikes)   actbn300's recipe: does seeing neighbours in training keep the
 #              success beside look-alikes?
+#   actfnoise300, actx4300 ws-actfnoise, ws-actx4 actbn300's demonstrations   actbn300 with
+#              the in-mask features jittered by half their RMS (feature_noise=0.5), or cropped
+#              from the segmenter's x4 FPN map (fsae_level=x4): does ACT's plan move less
+#              beside look-alikes?
 #   ROW@N      ws-ROW-sN ROW's run at its checkpoint of step N (rollout --step N, the open loop
 #              of checkpoints/step_N.pt): the curve of success against training steps, e.g.
 #              ROWS="clean300@6000 clean300@15000" after clean300 (its checkpoints: every 3,000)
@@ -168,6 +172,10 @@ row_spec() {
     # look-alikes move the can's static-view features by 0.36-1.19 of their RMS (mean 0.71;
     # the wrist's 0.09; lookalike_context.py): does ACT's plan move less beside them?
     actfnoise300) echo "ws-actfnoise 300 0 1 0 ws-actbn act cpu-2h - - feature_noise=0.5" ;;
+    # actbn300 with H_inFO cropped from the segmenter's x4 map (48x48 for the builtin) instead
+    # of the paper's x1 (12x12), where the can's box is under one cell: the look-alikes move its
+    # static-view features by 0.39 of their RMS there, 0.71 at x1 (lookalike_context.py)
+    actx4300) echo "ws-actx4 300 0 1 0 ws-actbn act cpu-2h - - fsae_level=x4" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     actbnchunk) echo "ws-actbnchunk 300 0 1 0 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;

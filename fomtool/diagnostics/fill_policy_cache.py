@@ -6,7 +6,9 @@ is 172 ms a frame: an hour for 120 demonstrations).
 
     .venv/bin/python bench/reproduce/fill_policy_cache.py -w WS --task Push_Box --policy dp \
         --masks oracle
-    [--forward]
+    [--forward] [--set fsae_level=x4]
+
+`--set`: the settings train is given that pick the cache (train's `--set`; e.g. `fsae_level`).
 
 It needs the FO memories that train needs (`--masks segmenter`, the default for dp and act).
 """
@@ -25,7 +27,7 @@ import torch  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.policies.dataset import CacheBuilder, screen_demos, task_episodes  # noqa: E402
 from fomtool.policies.factory import POLICIES, PRESETS, get_policy  # noqa: E402
-from fomtool.policies.train import cache_spec  # noqa: E402
+from fomtool.policies.train import cache_spec, parse_settings  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
 
@@ -38,12 +40,14 @@ def main() -> int:
     ap.add_argument("--preset", default="cpu", choices=PRESETS)
     ap.add_argument("--forward", action="store_true", help="first to last instead")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a setting, as train's --set (JSON value); repeatable")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     try:
         ws = Workspace.open(args.workspace)
         spec = get_policy(args.policy)
-        config = spec.make_config(args.preset, {})
+        config = spec.make_config(args.preset, parse_settings(args.set))
         masks = "fom" if args.masks == "segmenter" else "oracle"
         seg = None
         if spec.vision.segmenter:

@@ -41,7 +41,7 @@ from torch import Tensor
 
 from fomtool.data.episodes import Episode, episode_paths, read_episode, validate_episode
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import JOINTS_NOW
+from fomtool.policies.factory import FSAE_LEVELS, JOINTS_NOW
 from fomtool.policies.fsae import ROI_SIZE, mask_box, roi_features
 from fomtool.policies.vision import get_vision
 from fomtool.progress import bar
@@ -196,6 +196,7 @@ class CacheSpec:
     masks: str = "fom"  # fsae: fom | oracle
     scene_size: int = 96  # scene, s2: side of the cached images
     threshold: float = DEFAULT_THRESHOLD
+    fsae_level: str = "x1"  # fsae: the FPN level (factory.FSAE_LEVELS)
 
 
 def _episode_fos(ep: Episode) -> tuple[str, str]:
@@ -246,6 +247,8 @@ class CacheBuilder:
                        threshold=s.threshold)  # fmt: skip
         if vision.fsae:
             key["masks"] = s.masks
+            if s.fsae_level != "x1":  # keyed only when not the paper's: older caches keep theirs
+                key["fsae_level"] = s.fsae_level
             if s.masks == "fom":
                 key["memories"] = {fo: self.memory_sha[fo] for fo in sorted(set(fos))}
         return key
@@ -336,7 +339,8 @@ class CacheBuilder:
         if self.spec.masks == "oracle":
             truth = {v: [ep.masks(v, i) for i in idx] for v in VIEWS}
         memories = None if truth is not None else [self.memories[fo] for fo in fos]
-        out = encode_fsae(self.seg, images, memories, fos, self.spec.threshold, truth)
+        out = encode_fsae(self.seg, images, memories, fos, self.spec.threshold, truth,
+                          level=self.spec.fsae_level)  # fmt: skip
         self.stats["fo_views"] += out["present"].numel()
         self.stats["absent"] += int((out["present"] == 0).sum())
         return out
@@ -372,9 +376,11 @@ def encode_fsae(
     truth: dict[str, list[dict[str, np.ndarray]]] | None = None,
     hold: Any = None,
     timings: dict[str, float] | None = None,
+    level: str = "x1",
 ) -> dict[str, Tensor]:
     """FSAE inputs of n frames: `images` view -> n RGB frames; the FOs' masks from FOM-SAM3
-    (`memories`, in the order of `fos`) or from `truth` (view -> per frame {fo: mask}).
+    (`memories`, in the order of `fos`) or from `truth` (view -> per frame {fo: mask}); the
+    features from the FPN level `level` (factory.FSAE_LEVELS).
     Returns fsae (n, 4, D, 16, 16) fp16, boxes (n, 4, 4), present (n, 4) uint8, the FO-views
     ordered [active@static, passive@static, active@wrist, passive@wrist].
 
@@ -387,7 +393,7 @@ def encode_fsae(
     for view in VIEWS:
         t0 = clock()
         vis = seg.vision(seg.preprocess(images[view]))
-        fpn = seg.fpn_features(vis, level=2).float()  # (n, D, h, w): D and grid from the model
+        fpn = seg.fpn_features(vis, FSAE_LEVELS[level]).float()  # (n, D, h, w): from the model
         k = len(fos)
         if truth is None:
             toks = [m.batch(seg.device) for m in memories]

@@ -62,9 +62,14 @@ def arm_state_dim(state: str, joint_targets: str, gripper: str) -> int:
 
 # the settings that code FSAE's boxes, for the policies that read them
 BOX_CODES = ("box_norm", "box_fourier")
-# a preset's settings of what FSAE gives (its boxes, the DP's keypoints' frame): a policy
-# that reads no FSAE takes the rest of the preset
-FSAE_SETTINGS = (*BOX_CODES, "keypoint_frame")
+# `fsae_level`: the segmenter's FPN level H_inFO is cropped from, by its scale against the
+# stride-14 grid (the index into `VisionFeatures.fpn`). x1 is the paper's (24x24 at 336 px; the
+# builtin's 12x12 at 168 px), where a can in the static view covers under one cell and its
+# features change by 0.7 of their RMS beside look-alikes; x4 by 0.2-0.4 (lookalike_context.py)
+FSAE_LEVELS = {"x4": 0, "x2": 1, "x1": 2}
+# a preset's settings of what FSAE gives (its boxes, the DP's keypoints' frame, its level): a
+# policy that reads no FSAE takes the rest of the preset
+FSAE_SETTINGS = (*BOX_CODES, "keypoint_frame", "fsae_level")
 
 
 def preset_values(presets: dict[str, dict[str, Any]], name: str, overrides: dict[str, Any],
@@ -87,12 +92,18 @@ def box_code_dim(bands: int) -> int:
     return 4 + 8 * bands
 
 
-def check_box_settings(config: Any) -> None:
-    """`box_norm` and `box_fourier` code FSAE's boxes: a policy that reads none refuses them
-    (both families' settings: one line)."""
+def check_fsae_settings(config: Any) -> None:
+    """`box_norm` and `box_fourier` code FSAE's boxes, `fsae_level` picks its features: a
+    policy that reads none refuses them (both families' settings: one line)."""
+    fsae = get_vision(config.vision).fsae
     for knob in BOX_CODES:
-        if getattr(config, knob) and not get_vision(config.vision).fsae:
+        if getattr(config, knob) and not fsae:
             raise FomtoolError(f"{knob} codes FSAE's boxes: {config.vision} reads none")
+    if config.fsae_level not in FSAE_LEVELS:
+        raise FomtoolError(f"fsae_level must be one of {', '.join(FSAE_LEVELS)}, "
+                           f"got {config.fsae_level!r}")  # fmt: skip
+    if config.fsae_level != "x1" and not fsae:
+        raise FomtoolError(f"fsae_level picks FSAE's features: {config.vision} reads none")
 
 
 # ---------------------------------------------------------------------------------------------

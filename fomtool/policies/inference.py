@@ -255,7 +255,8 @@ class Policy:
                 raise FomtoolError("set the FOs' memories first (Policy.set_fos)")
             t = None if truth is None else {v: [truth[v]] for v in VIEWS}
             obs.update(encode_fsae(self.seg, frames, self.memories, self.fo_ids,
-                                   self.threshold, t, self.hold, self.timings))  # fmt: skip
+                                   self.threshold, t, self.hold, self.timings,
+                                   self.config.fsae_level))  # fmt: skip
         if "images" in reads:
             obs["images"] = scene_images(frames, self.config.scene_size)
             if "s2mask" in reads:

@@ -135,7 +135,8 @@ class _Loss(nn.Module):
 
 
 def cache_spec(spec: PolicySpec, masks: str, config: Any) -> CacheSpec:
-    return CacheSpec(kind=spec.vision.name, masks=masks, scene_size=int(config.scene_size))
+    return CacheSpec(kind=spec.vision.name, masks=masks, scene_size=int(config.scene_size),
+                     fsae_level=config.fsae_level)  # fmt: skip
 
 
 def collate(items: list[dict[str, Tensor]], device: torch.device) -> dict[str, Tensor]:

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import arm_state_dim, check_box_settings, preset_values
+from fomtool.policies.factory import arm_state_dim, check_fsae_settings, preset_values
 from fomtool.policies.scene import STRIDE
 from fomtool.policies.vision import get_vision
 
@@ -44,6 +44,7 @@ class ACTConfig:
     scene_width: int = 64
     gripper: str = "width"  # width: the commanded opening (m); binary: open or closed
     joint_targets: str = "absolute"  # or relative: offsets from the joints now (pose+joints)
+    fsae_level: str = "x1"  # FSAE: the FPN level H_inFO is cropped from (factory.FSAE_LEVELS)
     # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
@@ -74,7 +75,7 @@ class ACTConfig:
 
     def validate(self) -> ACTConfig:
         vision = get_vision(self.vision, VISIONS)
-        check_box_settings(self)
+        check_fsae_settings(self)
         if self.action_offset not in (0, 1):
             raise FomtoolError(f"action_offset must be 0 or 1, got {self.action_offset}")
         if not 0 <= self.n_action_steps <= self.chunk_size - self.action_offset:

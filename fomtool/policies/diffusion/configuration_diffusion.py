@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from fomtool.errors import FomtoolError
-from fomtool.policies.factory import arm_state_dim, box_code_dim, check_box_settings, preset_values
+from fomtool.policies.factory import arm_state_dim, box_code_dim, check_fsae_settings, preset_values
 from fomtool.policies.vision import get_vision
 
 KEYPOINT_FRAMES = ("box", "image")
@@ -47,6 +47,7 @@ class DiffusionConfig:
     scene_keypoints: int = 32
     gripper: str = "width"  # width: the commanded opening (m); binary: open or closed
     joint_targets: str = "absolute"  # or relative: offsets from the joints now (pose+joints)
+    fsae_level: str = "x1"  # FSAE: the FPN level H_inFO is cropped from (factory.FSAE_LEVELS)
     # training-only augmentation (fomtool/policies/augment.py); 0 is off, as the paper trains
     image_shift: int = 0  # scene images: random shift of up to this many px (DrQ, DP's crop)
     fsae_shift: int = 0  # FSAE: H_inFO grid and box shifted together by up to this many cells
@@ -86,7 +87,7 @@ class DiffusionConfig:
 
     def validate(self) -> DiffusionConfig:
         get_vision(self.vision)
-        check_box_settings(self)
+        check_fsae_settings(self)
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise FomtoolError(f"horizon {self.horizon} must divide by "
                                f"{2 ** (len(self.down_dims) - 1)} for {len(self.down_dims)} "
