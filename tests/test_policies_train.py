@@ -221,6 +221,34 @@ def test_policy_api_steps_dp_and_act(ws, seg):
         Policy.load(w, f"policies/{TASK}/dp/api_dp", segmenter=tiny_segmenter(3))
 
 
+def test_a_finished_runs_weights_act_as_its_last_pt_and_cannot_be_trained_on(ws, seg, tmp_path):
+    from fomtool.data.episodes import episode_paths, read_episode
+    from fomtool.errors import FomtoolError
+    from fomtool.memory import bank
+    from fomtool.policies.checkpoints import save_weights
+    from fomtool.policies.inference import Policy
+
+    w = Workspace.open(ws)
+    out = lib_train(ws, seg, "dp", "kept", overrides={"steps": 2, "batch_size": 4})
+    last = Path(out["run_dir"]) / "last.pt"
+    weights = save_weights(last, tmp_path / "weights.safetensors")
+    assert weights.stat().st_size < last.stat().st_size / 2  # no optimizer moments
+    ck = load_checkpoint(weights)
+    assert ck["weights_only"] and ck["ema"] is None and "optimizer" not in ck
+    ep = read_episode(episode_paths(w.demos_dir(TASK))[0])
+    s = ep[0]
+    actions = []
+    for source in (last, weights):  # the EMA's weights, sampled from the same seed
+        p = Policy.load(w, source, segmenter=seg)
+        p.set_fos(bank.load(w, ACTIVE, p.seg), bank.load(w, PASSIVE, p.seg))
+        actions.append(p.step({"static": s.images["static"], "wrist": s.images["wrist"]},
+                              s.end_pose, s.gripper_m))  # fmt: skip
+    np.testing.assert_array_equal(actions[0], actions[1])
+    shutil.copy(weights, last)  # put back where a run keeps its state: --resume says no
+    with pytest.raises(FomtoolError, match="weights only"):
+        train(w, TrainOptions("dp", TASK, run="kept", resume=True), segmenter=seg)
+
+
 @pytest.mark.parametrize("policy", ["dp", "act"])
 def test_state_with_joints_trains_on_the_recorded_joints_and_needs_them_to_act(ws, seg, policy):
     """`--set state=pose+joints`: the state is the 20 pose numbers then the follower's joints

@@ -82,8 +82,9 @@
 # trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
 # KEEP (results/policy-study, results/policy-study/TASK for another task: each row's small
-# outputs are copied there after every phase, to be committed; the workspaces under $STUDY
-# are not, and a lost machine takes them).
+# outputs are copied there after every phase, to be committed, with each trained row's
+# weights.safetensors (6.6 MB for the DP), which train puts back as the run's last.pt when the
+# workspace is gone; the workspaces under $STUDY are not, and a lost machine takes them).
 set -euo pipefail
 
 ROOT=${POLICY_STUDY_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)}
@@ -210,6 +211,15 @@ keep() {
   cp "$STUDY/$ROW"/*.json "$dest/" 2> /dev/null || true
   s="$ws/policies/$TASK/$policy/$RUN/policy.json"
   [ -z "$STEP" ] && [ -f "$s" ] && cp "$s" "$dest/policy.json"
+  # a finished run's weights (a third of its last.pt: no optimizer), so that its rollouts can
+  # be run again after the workspace is lost (train puts them back)
+  local run_dir="$ws/policies/$TASK/$policy/$RUN"
+  if [ -z "$STEP" ] && [ "$RUN" = "$ROW" ] && [ ! -s "$dest/weights.safetensors" ] \
+      && train_done "$run_dir"; then
+    $PY -c 'import sys; from pathlib import Path
+from fomtool.policies.checkpoints import save_weights
+save_weights(Path(sys.argv[1]), Path(sys.argv[2]))' "$run_dir/last.pt" "$dest/weights.safetensors"
+  fi
   for s in "$ws/rollouts/$TASK/$(rollout_label "$policy")"/*/summary.json; do
     [ -f "$s" ] && cp "$s" "$dest/rollout-$(basename "$(dirname "$s")")-summary.json"
   done
@@ -283,7 +293,14 @@ sys.exit(0 if s.get("complete") and s.get("step", 0) >= want else 1)' "$run_dir/
 
 train() {
   local ws=$1 policy=$2 preset=$3; shift 3
-  local run_dir="$ws/policies/$TASK/$policy/$RUN"
+  local run_dir="$ws/policies/$TASK/$policy/$RUN" kept="$KEEP/$ROW"
+  if [ ! -f "$run_dir/last.pt" ] && [ -s "$kept/weights.safetensors" ] \
+      && [ -f "$kept/policy.json" ]; then  # trained before, its workspace lost: kept weights
+    mkdir -p "$run_dir"
+    cp "$kept/weights.safetensors" "$run_dir/last.pt"
+    cp "$kept/policy.json" "$run_dir/policy.json"
+    say "train: restored from $kept (weights only: rollouts and the open loop, no --resume)"
+  fi
   if train_done "$run_dir"; then say "train: done"; return; fi
   local args=(train -w "$ws" --policy "$policy" --task "$TASK" --preset "$preset"
               --run "$RUN" --threads "$THREADS" --val-episodes "$VAL" --json -q)

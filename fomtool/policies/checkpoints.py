@@ -40,6 +40,25 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return ck
 
 
+# what only training reads: a weights file (save_weights) leaves these out
+TRAINING_ONLY = ("optimizer", "scheduler", "rng", "data")
+
+
+def save_weights(src: Path, dest: Path) -> Path:
+    """The deployable part of checkpoint `src` as its own file at `dest`: the weights a rollout
+    loads (the EMA's where there is one, as Policy loads them) and the run's settings, without
+    the optimizer, schedule and RNG, so a finished run can be kept (committed, shared) at a
+    third of its last.pt. It loads and rolls out as last.pt does; it cannot be trained on."""
+    ck = load_checkpoint(src)
+    kept = {k: v for k, v in ck.items() if k not in TRAINING_ONLY}
+    if ck.get("ema"):
+        kept["model"] = ck["ema"]["module"]
+    kept["ema"] = None
+    kept["weights_only"] = True
+    save_state(dest, kept, KIND, VERSION)
+    return dest
+
+
 def checkpoint_header(path: Path) -> dict[str, Any]:
     """A checkpoint's settings (task, policy, config, ...) without its tensors: fast."""
     ck = read_state_header(path, KIND, VERSION, WHAT, _old_checkpoint)
@@ -68,6 +87,9 @@ class TrainingState:
 
     def restore(self, ck: dict[str, Any]) -> tuple[int, int, int]:
         """Load a checkpoint's state; returns (step, epoch, position in the epoch)."""
+        if ck.get("weights_only"):
+            raise FomtoolError("this checkpoint holds a finished run's weights only (no "
+                               "optimizer or schedule): roll it out, it cannot be trained on")
         self.model.load_state_dict(ck["model"])
         if self.ema is not None:
             self.ema.load_state_dict(ck["ema"])
