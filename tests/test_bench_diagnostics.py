@@ -60,6 +60,11 @@ def test_a_gripper_that_never_closes_and_the_summary_counts():
     s = rollout_grasps.summarise([never, missed])
     assert (s["grasped"], s["missed"], s["never"], s["n"], s["any_grasped"]) == (0, 1, 1, 2, 0)
     assert s["distance_m"] == [round(missed["distance_m"], 3)] * 3
+    assert "tcp_height_m_median" not in s  # a trace alone has no TCP
+    rows = [{**missed, "tcp_distance_m": d, "tcp_height_m": z}
+            for d, z in ((0.01, 0.08), (0.02, 0.05), (0.03, 0.06))]  # fmt: skip
+    s = rollout_grasps.summarise([never, *rows])
+    assert (s["tcp_distance_m_median"], s["tcp_height_m_median"]) == (0.02, 0.06)
 
 
 def test_the_thresholds_are_the_tasks_so_a_lid_grasp_is_not_read_as_never():

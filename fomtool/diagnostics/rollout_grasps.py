@@ -9,11 +9,12 @@ closes at a standstill: a policy that closes on the move closes before it has ar
 how far the fingers closed in the next second: stopped by an object (`grasped`, at least
 `--held` m open) or not (`missed`, closed on nothing); `never` when it never closed;
 `any_grasped` when any closing held something; the TCP's horizontal distance from the target
-at the first closing (`tcp_distance_m`), and where a rollout recorded its chunks, each chunk
-replanned up to then (`plans`: the tick it planned to close at, and the TCP's distance from
-the target there). The demonstrations of the same task give the reference (the scripted
-demonstrator closes once and always grasps). A policy that closes at the demonstrator's time
-a few centimetres off misses by positioning error; one that misses
+at the first closing (`tcp_distance_m`) and its height (`tcp_height_m`, m above the table
+top: the demonstrator closes at the object's grasp height), and where a rollout recorded its
+chunks, each chunk replanned up to then (`plans`: the tick it planned to close at, and the
+TCP's distance from the target there). The demonstrations of the same task give the
+reference (the scripted demonstrator closes once and always grasps). A policy that closes at
+the demonstrator's time a few centimetres off misses by positioning error; one that misses
 and never opens again stalls in a state no demonstration shows (a closed, empty gripper).
 
     .venv/bin/python bench/diagnostics/rollout_grasps.py -w WS \\
@@ -110,8 +111,10 @@ def grasp(path: Path, closing: float, held: float, offset: int = 0) -> dict[str,
     row = {"episode": path.name, **grasp_events(g, dist, rate, closing, held, speed)}
     if row["grasp"] != "never":
         k = round(float(row["t_s"]) * rate)
-        row["tcp_distance_m"] = round(float(np.linalg.norm(piper_tcp(ep.joints[k])[:2]
-                                                           - target)), 4)  # fmt: skip
+        tcp = piper_tcp(ep.joints[k])
+        row["tcp_distance_m"] = round(float(np.linalg.norm(tcp[:2] - target)), 4)
+        # sim/world.py's table top is z = 0
+        row["tcp_height_m"] = round(float(tcp[2]), 4)
         plans = planned_closings(path, target, k, closing, offset)
         if plans:
             row["plans"] = plans
@@ -130,9 +133,10 @@ def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
         out["distance_m"] = [round(float(np.min(d)), 3), round(float(np.median(d)), 3),
                              round(float(np.max(d)), 3)]  # fmt: skip
         out["t_s_median"] = round(float(np.median([float(r["t_s"]) for r in closed])), 1)
-        tcp = [float(r["tcp_distance_m"]) for r in closed if "tcp_distance_m" in r]
-        if tcp:
-            out["tcp_distance_m_median"] = round(float(np.median(tcp)), 4)
+        for key in ("tcp_distance_m", "tcp_height_m"):
+            values = [float(r[key]) for r in closed if key in r]
+            if values:
+                out[f"{key}_median"] = round(float(np.median(values)), 4)
         speeds = [float(r["speed_m_s"]) for r in closed if "speed_m_s" in r]
         if speeds:
             out["speed_m_s_median"] = round(float(np.median(speeds)), 3)
