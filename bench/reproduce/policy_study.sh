@@ -5,7 +5,9 @@
 # error on held-out episodes and its rollouts. Every phase resumes: run the script again after
 # any interruption and it continues where it stopped (recordings are topped up, training
 # continues from last.pt with --resume, rollouts with --resume); a phase already done is
-# skipped. Phases run one after another: the machine has one core to spare.
+# skipped. Phases run one after another; RECORDERS and FILLERS put both cores of this machine
+# on the two phases that come before any training (the demonstrations and the FSAE cache):
+#   RECORDERS=2 FILLERS=2 ROWS=actbn300 bench/reproduce/policy_study.sh   # a base from nothing
 #
 #   bench/reproduce/policy_study.sh                        # every row of $ROWS, every phase
 #   ROWS="clean300" PHASES="record train" bench/reproduce/policy_study.sh
@@ -76,8 +78,10 @@
 #
 # Knobs (environment): TASK (Collect_Can; Push_Box, Lid_Cup: each its own STUDY and KEEP, the
 # task's DemoFO and passive object as in reproduce_table2.sh, or ACTIVE, PASSIVE), STUDY
-# (runs/study; runs/study-TASK for another task), ROWS, PHASES (world record train openloop
-# rollout), SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the
+# (runs/study; runs/study-TASK for another task), ROWS, PHASES (world record cache train
+# openloop rollout), RECORDERS (1: record-demo processes sharing the episodes still to record;
+# each claims its next episode number, so they record what one would), FILLERS (1: the cache
+# phase's fill_policy_cache.py processes, 2: one from each end of the episode list), SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the
 # scenes every method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
 # trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
@@ -112,7 +116,9 @@ fi
 # the copy goes at once: bash keeps it open and reads on
 case $0 in "$STUDY"/.policy_study.*.sh) rm -f "$0" ;; esac
 ROWS=${ROWS:-"clean300 dart300"}
-PHASES=${PHASES:-"world record train openloop rollout"}
+PHASES=${PHASES:-"world record cache train openloop rollout"}
+RECORDERS=${RECORDERS:-1}
+FILLERS=${FILLERS:-1}
 SIGMA=${SIGMA:-0.02}
 SETTINGS=${SETTINGS:-demo}
 EPISODES=${EPISODES:-10}
@@ -272,14 +278,42 @@ record() {
       mkdir -p "$ws/interrupted"
       mv "$ws"/demos/"$TASK"/*.partial "$ws/interrupted/"
     fi
-    say "record: $have of $want, recording $((want - have)) (noise $noise, beside $beside)"
-    $F record-demo -w "$ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" --robot sim \
-      --episodes $((want - have)) --seed 0 --noise "$noise" --pauses "$pauses" \
-      --beside "$beside" --json -q \
-      > "$STUDY/$ROW/record-$(date +%s).json"
+    local todo=$((want - have)) procs=$RECORDERS i n pids=() stamp_s
+    [ "$procs" -le "$todo" ] || procs=$todo
+    say "record: $have of $want, recording $todo (noise $noise, beside $beside, $procs recorders)"
+    stamp_s=$(date +%s)
+    for ((i = 0; i < procs; i++)); do  # the shares differ by one at most
+      n=$(( todo / procs + (i < todo % procs ? 1 : 0) ))
+      $F record-demo -w "$ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" \
+        --robot sim --episodes "$n" --seed 0 --noise "$noise" --pauses "$pauses" \
+        --beside "$beside" --json -q > "$STUDY/$ROW/record-$stamp_s-$i.json" &
+      pids+=($!)
+    done
+    for i in "${pids[@]}"; do wait "$i"; done
     have=$(kept_demos "$ws")
   done
   say "record: $have demonstrations"
+}
+
+# the FSAE (or scene) cache of the row's demonstrations before its training, by FILLERS
+# processes (fill_policy_cache.py: the same key and files as train's, so train reads hits);
+# nothing for a run already started (it has read its cache) or done
+cache() {
+  local ws=$1 policy=$2 preset=$3; shift 3
+  local run_dir="$ws/policies/$TASK/$policy/$RUN" args s pids=()
+  if train_done "$run_dir" || [ -f "$run_dir/last.pt" ]; then return; fi
+  args=(-w "$ws" --task "$TASK" --policy "$policy" --preset "$preset" --threads 1)
+  if fsae_policy "$policy"; then args+=(--masks oracle); fi
+  for s in "$@"; do args+=(--set "$s"); done
+  say "cache: $FILLERS filler(s)"
+  $PY bench/reproduce/fill_policy_cache.py "${args[@]}" --forward \
+    > "$STUDY/$ROW/cache-forward.json" &
+  pids+=($!)
+  if [ "$FILLERS" -gt 1 ]; then
+    $PY bench/reproduce/fill_policy_cache.py "${args[@]}" > "$STUDY/$ROW/cache-backward.json" &
+    pids+=($!)
+  fi
+  for s in "${pids[@]}"; do wait "$s"; done
 }
 
 train_done() {  # complete, and as long as STEPS asks (a run trained on past its end is not)
@@ -371,7 +405,7 @@ mkdir -p "$STUDY"
 # phase by phase across the rows: every row's demonstrations first (the cheap part, and what
 # the noise does to the demonstrator is measured early), then each row's cache and training
 # (the FSAE cache, the segmenter on every frame, is most of a row's time), its evaluations
-for PHASE in world record train openloop rollout; do
+for PHASE in world record cache train openloop rollout; do
   has_phase "$PHASE" || continue
   for ROW in $ROWS; do
     STEP=""
@@ -390,6 +424,9 @@ for PHASE in world record train openloop rollout; do
       # tops up to the row's count: nothing for a row on another's demonstrations unless it
       # asks for more (mix400: its noisy ones)
       record) timed record record "$ws" "$demos" "$noise" "$pauses" "$beside" ;;
+      # shellcheck disable=SC2086 # the --set items are words
+      cache) if [ -z "$STEP" ] && [ "$keep_runs" = 0 ]; then
+               timed cache cache "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       # shellcheck disable=SC2086 # the --set items are words
       train) if [ -z "$STEP" ]; then timed train train "$ws" "$policy" "$preset" ${sets:-}; fi ;;
       openloop) timed openloop openloop "$ws" "$policy" ;;
