@@ -251,6 +251,12 @@ world() {
   local ws=$1 base=$2 keep_runs=$3
   if [ -f "$ws/world/world.json" ]; then return; fi
   if [ "$base" != "-" ]; then  # another row's workspace: world, demos and cache by hard link
+    # linked before its base has recorded (both in one ROWS: each phase runs across the rows),
+    # the row would record its own demonstrations and cache again
+    if ! compgen -G "$STUDY/$base/demos/$TASK/episode_*.mcap" > /dev/null; then
+      say "world: its base $base has no demonstrations yet: run the base's row first"
+      return 1
+    fi
     mkdir -p "$ws"
     cp -al "$STUDY/$base/." "$ws/"
     rm -rf "$ws/rollouts" "$ws/policies"
