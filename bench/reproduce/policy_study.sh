@@ -254,6 +254,12 @@ world() {
     # linked before its base has recorded (both in one ROWS: each phase runs across the rows),
     # the row would record its own demonstrations and cache again
     if ! compgen -G "$STUDY/$base/demos/$TASK/episode_*.mcap" > /dev/null; then
+      if [ -s "$KEEP/$ROW/weights.safetensors" ]; then  # rolled out again from its weights
+        say "world: its base $base has no demonstrations: a world of its own for the kept weights"
+        $F init "$ws" -q
+        $F sim world -w "$ws" -q
+        return
+      fi
       say "world: its base $base has no demonstrations yet: run the base's row first"
       return 1
     fi
