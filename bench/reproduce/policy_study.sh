@@ -81,7 +81,8 @@
 # (runs/study; runs/study-TASK for another task), ROWS, PHASES (world record cache train
 # openloop rollout), RECORDERS (1: record-demo processes sharing the episodes still to record;
 # each claims its next episode number, so they record what one would), FILLERS (1: the cache
-# phase's fill_policy_cache.py processes, 2: one from each end of the episode list), SIGMA (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the
+# phase's fill_policy_cache.py processes, 2: one from each end of the episode list), SIGMA
+# (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the
 # scenes every method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
 # trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
@@ -215,11 +216,10 @@ keep() {
   local ws=$1 policy=$2 dest="$KEEP/$ROW" s
   mkdir -p "$dest"
   cp "$STUDY/$ROW"/*.json "$dest/" 2> /dev/null || true
-  s="$ws/policies/$TASK/$policy/$RUN/policy.json"
-  [ -z "$STEP" ] && [ -f "$s" ] && cp "$s" "$dest/policy.json"
+  local run_dir="$ws/policies/$TASK/$policy/$RUN"
+  [ -z "$STEP" ] && [ -f "$run_dir/policy.json" ] && cp "$run_dir/policy.json" "$dest/policy.json"
   # a finished run's weights (a third of its last.pt: no optimizer), so that its rollouts can
   # be run again after the workspace is lost (train puts them back)
-  local run_dir="$ws/policies/$TASK/$policy/$RUN"
   if [ -z "$STEP" ] && [ "$RUN" = "$ROW" ] && [ ! -s "$dest/weights.safetensors" ] \
       && train_done "$run_dir"; then
     $PY -c 'import sys; from pathlib import Path
