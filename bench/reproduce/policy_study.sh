@@ -59,6 +59,8 @@
 #              whole chunk less its action offset, no temporal ensembling, as LeRobot's ACT
 #              runs by default)
 #   actbnchunk ws-actbnchunk actbn300's run, rolled out as actchunk
+#   actbnnow   ws-actbnnow actbn300's run, rolled out with --action-steps 1 (a chunk every
+#              tick as when ensembling, its first action executed: the newest plan alone)
 #   actbeside450 ws-actbeside ws-clean's 300 + 150 recorded with --beside 2 (two objects of
 #              other categories 5-40 mm beside the can, where the similar setting stands its
 #              look-alikes)   actbn300's recipe: does seeing neighbours in training keep the
@@ -187,6 +189,9 @@ row_spec() {
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
     actbnchunk) echo "ws-actbnchunk 300 0 1 0 ws-actbn act cpu-2h actbn300 $ACT_EXEC" ;;
+    # the ensemble of every chunk so far closes the gripper 1-3 ticks before the newest plans
+    # do (Lid_Cup, 2026-12-25): the newest plan alone
+    actbnnow) echo "ws-actbnnow 300 0 1 0 ws-actbn act cpu-2h actbn300 1" ;;
     actbeside450) echo "ws-actbeside 450 0 1 2 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     smoke) echo "ws-smoke 2 $SIGMA 1 0 - dp cpu-2h - - $DP_BASELINE" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;

@@ -8,7 +8,10 @@ through the simulated PiPER on its CAN bus (no cameras), and applies rollout's o
 the script ends or the task's time limit runs out. The demonstrator knows where the target is,
 so a failure here is a scene the task cannot be done in by the demonstrations' motions, and a
 confuser it moves is moved by the right motion, not by a wrong choice: the reference for a
-policy's "moved a confuser" column.
+policy's "moved a confuser" column. Where the task grasps (Collect_Can, Lid_Cup), each episode
+also gives its first closing (`closing`: the time, the TCP's horizontal distance from the
+target's placement and its height above the table, by `rollout_grasps.py`'s thresholds), to
+set beside a policy's first closing on the same scene.
 
     MUJOCO_GL=egl .venv/bin/python bench/diagnostics/demonstrator_on_rollout_scenes.py -w WS \\
         --task Push_Box --active blue_box_1 --passive goal_pad [--settings demo similar] \\
@@ -28,6 +31,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from fomtool.diagnostics.rollout_grasps import THRESHOLDS_M  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
 from fomtool.robots.record import POST_ROLL_S  # noqa: E402
 from fomtool.rollout.runner import TIME_LIMIT_S  # noqa: E402
@@ -50,17 +54,25 @@ def episode(spec, model, task, scenario, style_seed: int, limit_s: float) -> dic
         leader = ScriptedLeader(task, scene, style, sim.open_sender())
         sim.hooks.append(leader.on_step)
         sim.prime()
-        t = 0.0
+        t, closing = 0.0, None
+        closing_m = THRESHOLDS_M.get(task.name, (None,))[0]
         while not leader.done and not leader.failure and t < limit_s:
             t = round(t + 0.1, 6)
             sim.advance_to(t)
+            if closing is None and closing_m is not None and arm.gripper_opening() < closing_m:
+                tcp = arm.tcp_pose()[0]
+                gap = np.hypot(*(tcp[:2] - np.asarray(scenario.placements[scenario.target][:2])))
+                # sim/world.py's table top is z = 0
+                closing = {"t_s": t, "tcp_distance_m": round(float(gap), 4),
+                           "tcp_height_m": round(float(tcp[2]), 4)}  # fmt: skip
         sim.advance_to(t + POST_ROLL_S)  # settle as record-demo does before its check
         timed_out = not leader.done and not leader.failure
         got = outcome(task, scene, scenario, timed_out)
     return {"setting": scenario.setting, "episode": scenario.episode, "target": scenario.target,
             "success": got["success"], "reason": got["reason"], "failure": leader.failure,
             "seconds": round(t, 1), "confusers_moved": got["confusers_moved"],
-            "moved_m": {c: got["moved_m"][c] for c in scenario.confusers}}  # fmt: skip
+            "moved_m": {c: got["moved_m"][c] for c in scenario.confusers},
+            **({} if closing_m is None else {"closing": closing})}  # fmt: skip
 
 
 def main() -> int:
