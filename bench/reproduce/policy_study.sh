@@ -61,6 +61,10 @@
 #   actbnchunk ws-actbnchunk actbn300's run, rolled out as actchunk
 #   actbnnow   ws-actbnnow actbn300's run, rolled out with --action-steps 1 (a chunk every
 #              tick as when ensembling, its first action executed: the newest plan alone)
+#   actpause300 ws-actpause 300 recorded with --pauses 3   the preset as it stands (Ours-ACT):
+#              the demonstrator holds 3x as long where it has arrived, before it closes, so that
+#              a policy that closes by the clock (Lid_Cup's actbn300: 0.2 s early, on the move)
+#              closes inside the standstill
 #   actbeside450 ws-actbeside ws-clean's 300 + 150 recorded with --beside 2 (two objects of
 #              other categories 5-40 mm beside the can, where the similar setting stands its
 #              look-alikes)   actbn300's recipe: does seeing neighbours in training keep the
@@ -192,6 +196,7 @@ row_spec() {
     # the ensemble of every chunk so far closes the gripper 1-3 ticks before the newest plans
     # do (Lid_Cup, 2026-12-25): the newest plan alone
     actbnnow) echo "ws-actbnnow 300 0 1 0 ws-actbn act cpu-2h actbn300 1" ;;
+    actpause300) echo "ws-actpause 300 0 3 0 - act cpu-2h - -" ;;
     actbeside450) echo "ws-actbeside 450 0 1 2 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     smoke) echo "ws-smoke 2 $SIGMA 1 0 - dp cpu-2h - - $DP_BASELINE" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
