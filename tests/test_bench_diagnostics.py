@@ -83,6 +83,27 @@ def test_the_thresholds_are_the_tasks_so_a_lid_grasp_is_not_read_as_never():
     assert rollout_grasps.thresholds("Push_Box", 0.05, 0.04) == (0.05, 0.04)
 
 
+def test_closings_against_the_demonstrator_pair_each_episode_with_its_scene():
+    demonstrator = {"seed": 0, "episodes": [
+        {"setting": s, "episode": i, "closing": {"t_s": t}}
+        for s, ts in (("demo", (1.8, 3.1, 2.0, 2.4)), ("similar", (9.0, 9.0, 9.0, 9.0)))
+        for i, t in enumerate(ts)]}  # fmt: skip
+    # a policy that closes by the clock: 1.9 s wherever the demonstrator closes; one never
+    rows = [{"index": i, "grasp": g, "t_s": 1.9} for i, g in
+            enumerate(("grasped", "missed", "grasped", "never"))]  # fmt: skip
+    out = rollout_grasps.against_demonstrator(rows, "demo", 0, demonstrator)
+    assert [r["demonstrator_t_s"] for r in rows] == [1.8, 3.1, 2.0, 2.4]
+    assert out == {"n": 3, "median_dt_s": -0.1, "correlation": None}  # the policy's is constant
+    follows = [{"index": i, "grasp": "grasped", "t_s": t + 0.2} for i, t in
+               enumerate((1.8, 3.1, 2.0, 2.4))]  # fmt: skip
+    out = rollout_grasps.against_demonstrator(follows, "demo", 0, demonstrator)
+    assert out["median_dt_s"] == 0.2 and out["correlation"] == 1.0
+    with pytest.raises(ValueError, match="seed"):
+        rollout_grasps.against_demonstrator(rows, "demo", 1, demonstrator)
+    with pytest.raises(ValueError, match="reuse episode 0"):
+        rollout_grasps.against_demonstrator(rows, "reuse", 0, demonstrator)
+
+
 def test_a_detection_is_named_by_the_object_it_covers_most():
     classify = segmenter_on_scenes.classify
     ids = ["target", "mate", "cup"]

@@ -16,10 +16,15 @@ TCP's distance from the target there). The demonstrations of the same task give 
 reference (the scripted demonstrator closes once and always grasps). A policy that closes at
 the demonstrator's time a few centimetres off misses by positioning error; one that misses
 and never opens again stalls in a state no demonstration shows (a closed, empty gripper).
+`--against FILE` (the `--json` of `demonstrator_on_rollout_scenes.py` on the same settings and
+seed) sets each episode's first closing beside the scripted demonstrator's on the same scene
+(`demonstrator_t_s`) and summarises the two times (`against_demonstrator`: the median of the
+policy's less the demonstrator's, and their correlation: near 0 when the policy closes by
+the clock rather than when it has arrived).
 
     .venv/bin/python bench/diagnostics/rollout_grasps.py -w WS \\
         rollouts/Collect_Can/act-oracle/similar \\
-        [more folders] [--demos 20] [--json]
+        [more folders] [--demos 20] [--against DEMONSTRATOR.json] [--json]
 """
 
 from __future__ import annotations
@@ -143,6 +148,32 @@ def summarise(rows: list[dict[str, object]]) -> dict[str, object]:
     return out
 
 
+def against_demonstrator(rows: list[dict[str, object]], setting: str, seed: int,
+                         demonstrator: dict[str, object]) -> dict[str, object]:  # fmt: skip
+    """Each row's first closing beside the demonstrator's on its scene (rows in episode
+    order, `index` their episode), from `demonstrator_on_rollout_scenes.py --json`; the
+    summary of the pairs: how many, the median of policy less demonstrator (s), their
+    correlation (None under three pairs or with either time constant)."""
+    if int(demonstrator["seed"]) != seed:
+        raise ValueError(f"--against ran seed {demonstrator['seed']}, the rollout seed {seed}")
+    times = {int(e["episode"]): float(e["closing"]["t_s"]) for e in demonstrator["episodes"]
+             if e["setting"] == setting and e.get("closing")}  # fmt: skip
+    pairs = []
+    for r in rows:
+        if int(r["index"]) not in times:
+            raise ValueError(f"--against has no closing for {setting} episode {r['index']}")
+        r["demonstrator_t_s"] = times[int(r["index"])]
+        if r["grasp"] != "never":
+            pairs.append((float(r["t_s"]), r["demonstrator_t_s"]))
+    out: dict[str, object] = {"n": len(pairs)}
+    if pairs:
+        policy, demo = np.array(pairs).T
+        out["median_dt_s"] = round(float(np.median(policy - demo)), 2)
+        spread = len(pairs) >= 3 and np.ptp(policy) > 0 and np.ptp(demo) > 0
+        out["correlation"] = round(float(np.corrcoef(policy, demo)[0, 1]), 2) if spread else None
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", nargs="+", help="rollout folders (relative to the workspace)")
@@ -150,9 +181,12 @@ def main() -> int:
     ap.add_argument("--demos", type=int, default=20, help="demonstrations for the reference")
     ap.add_argument("--closing", type=float, help="m: the gripper is closing [the task's]")
     ap.add_argument("--held", type=float, help="m: closed on an object [the task's]")
+    ap.add_argument("--against", type=Path,
+                    help="demonstrator_on_rollout_scenes.py --json of the same scenes")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ws = Workspace.open(args.workspace)
+    demonstrator = json.loads(args.against.read_text()) if args.against else None
     results = {}
     task = None
     for name in args.folders:
@@ -172,8 +206,15 @@ def main() -> int:
         offset = int(summary.get("action_offset", 0))  # 0: rolled out before it existed
         for r in summary["episodes"]:
             rows.append({**grasp(folder / r["file"], closing, held, offset),
-                         "success": r["success"]})  # fmt: skip
+                         "index": r["index"], "success": r["success"]})  # fmt: skip
         results[name] = {"summary": summarise(rows), "episodes": rows}
+        if demonstrator is not None:
+            try:
+                results[name]["summary"]["against_demonstrator"] = against_demonstrator(
+                    rows, summary["setting"], int(summary["seed"]), demonstrator)
+            except (ValueError, KeyError) as e:
+                print(f"rollout_grasps: error: {name}: {e}", file=sys.stderr)
+                return 1
     demo_rows = []
     for path in sorted(ws.demos_dir(task).glob("episode_*.mcap"))[: args.demos]:
         demo_rows.append(grasp(path, closing, held))
