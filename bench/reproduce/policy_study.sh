@@ -239,7 +239,17 @@ save_weights(Path(sys.argv[1]), Path(sys.argv[2]))' "$run_dir/last.pt" "$dest/we
   for s in "$ws/rollouts/$TASK/$(rollout_label "$policy")"/*/summary.json; do
     [ -f "$s" ] && cp "$s" "$dest/rollout-$(basename "$(dirname "$s")")-summary.json"
   done
-  cp "$STUDY/times.tsv" "$KEEP/times.tsv" 2> /dev/null || true
+  keep_times
+}
+
+# $STUDY/times.tsv's lines into $KEEP/times.tsv, those not there yet appended: a lost $STUDY
+# starts its times.tsv afresh, and a copy would drop the kept history of every earlier sitting
+keep_times() {
+  [ -f "$STUDY/times.tsv" ] || return 0
+  touch "$KEEP/times.tsv"
+  awk 'NR == FNR { seen[$0] = 1; print; next } !($0 in seen)' "$KEEP/times.tsv" \
+    "$STUDY/times.tsv" > "$KEEP/times.tsv.tmp"
+  mv "$KEEP/times.tsv.tmp" "$KEEP/times.tsv"
 }
 
 # how many demonstrations of the task train will keep: train's own screen (dataset.screen_demos:
