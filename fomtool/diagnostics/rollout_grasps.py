@@ -186,7 +186,11 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ws = Workspace.open(args.workspace)
-    demonstrator = json.loads(args.against.read_text()) if args.against else None
+    try:
+        demonstrator = json.loads(args.against.read_text()) if args.against else None
+    except (OSError, ValueError) as e:
+        print(f"rollout_grasps: error: --against {args.against}: {e}", file=sys.stderr)
+        return 1
     results = {}
     task = None
     for name in args.folders:
