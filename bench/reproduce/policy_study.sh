@@ -267,6 +267,9 @@ paths = [p for p in episode_paths(Path(sys.argv[1])) if not p.name.endswith(".pa
 print(len(screen_demos(paths, sys.argv[2])[1]))' "$ws/demos/$TASK" "$TASK" 2> /dev/null
 }
 
+# a workspace of its own with the simulated lab's world (seed 0: every row's and ws-eval's)
+new_world() { $F init "$1" -q; $F sim world -w "$1" -q; }
+
 world() {
   local ws=$1 base=$2 keep_runs=$3
   if [ -f "$ws/world/world.json" ]; then return; fi
@@ -276,8 +279,7 @@ world() {
     if ! compgen -G "$STUDY/$base/demos/$TASK/episode_*.mcap" > /dev/null; then
       if [ -s "$KEEP/$ROW/weights.safetensors" ]; then  # rolled out again from its weights
         say "world: its base $base has no demonstrations: a world of its own for the kept weights"
-        $F init "$ws" -q
-        $F sim world -w "$ws" -q
+        new_world "$ws"
         return
       fi
       say "world: its base $base has no demonstrations yet: run the base's row first"
@@ -290,8 +292,7 @@ world() {
     # through a link would append to the base row's too
     if [ "$keep_runs" = 1 ]; then cp -a "$STUDY/$base/policies" "$ws/"; fi
   else
-    $F init "$ws" -q
-    $F sim world -w "$ws" -q
+    new_world "$ws"
   fi
 }
 
@@ -396,7 +397,7 @@ openloop() {
     local eval_ws="$STUDY/ws-eval"
     if [ ! -d "$eval_ws/demos/$TASK" ]; then
       say "openloop: recording the held-out clean set (seed 1)"
-      [ -f "$eval_ws/world/world.json" ] || { $F init "$eval_ws" -q; $F sim world -w "$eval_ws" -q; }
+      [ -f "$eval_ws/world/world.json" ] || new_world "$eval_ws"
       $F record-demo -w "$eval_ws" --task "$TASK" --active "$ACTIVE" --passive "$PASSIVE" \
         --robot sim --episodes "$EVAL_RECORD" --seed 1 --json -q > "$STUDY/record-eval.json"
     fi
