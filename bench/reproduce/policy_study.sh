@@ -73,6 +73,12 @@
 #              the in-mask features jittered by half their RMS (feature_noise=0.5), or cropped
 #              from the segmenter's x4 FPN map (fsae_level=x4): does ACT's plan move less
 #              beside look-alikes?
+#   fomdp300, fomact300, s2dp300 ws-fom ws-clean's demonstrations   Table II's FOM-SAM3 rows on
+#              the recipe (issue 35's fifth deliverable): Ours-DP and Ours-ACT, the preset as it
+#              stands, trained and rolled out on the shipped segmenter's masks (each FO's memory,
+#              copied from $MEMORIES), and the S2-style DP (the segmenter's text-prompt masks);
+#              one workspace, so the FSAE cache is built once for both (run fomdp300's cache
+#              before the other two start: ROWS=fomdp300 PHASES="world cache")
 #   ROW@N      ws-ROW-sN ROW's run at its checkpoint of step N (rollout --step N, the open loop
 #              of checkpoints/step_N.pt): the curve of success against training steps, e.g.
 #              ROWS="clean300@6000 clean300@15000" after clean300 (its checkpoints: every 3,000)
@@ -92,6 +98,8 @@
 # scenes every method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
 # trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
+# MEMORIES (results/table2/2026-12-18_ws120/memory: the FO memories a row on the segmenter's
+# masks copies into its workspace, registered on SYN-30 for Table II on 2026-12-18),
 # KEEP (results/policy-study, results/policy-study/TASK for another task: each row's small
 # outputs are copied there after every phase, to be committed, with each trained row's
 # weights.safetensors (6.6 MB for the DP), which train puts back as the run's last.pt when the
@@ -135,6 +143,7 @@ EVAL_RECORD=${EVAL_RECORD:-10}
 ACT_EXEC=${ACT_EXEC:-29}
 VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
 THREADS=${THREADS:-1}
+MEMORIES=${MEMORIES:-results/table2/2026-12-18_ws120/memory}
 KEEP_DEFAULT=results/policy-study
 [ "$TASK" = Collect_Can ] || KEEP_DEFAULT=results/policy-study/$TASK
 KEEP=${KEEP:-$KEEP_DEFAULT}
@@ -198,15 +207,26 @@ row_spec() {
     actbnnow) echo "ws-actbnnow 300 0 1 0 ws-actbn act cpu-2h actbn300 1" ;;
     actpause300) echo "ws-actpause 300 0 3 0 - act cpu-2h - -" ;;
     actbeside450) echo "ws-actbeside 450 0 1 2 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
+    # Table II's FOM-SAM3 rows on the recipe (row_masks: the segmenter's)
+    fomdp300) echo "ws-fom 300 0 1 0 ws-clean dp cpu-2h - -" ;;
+    fomact300) echo "ws-fom 300 0 1 0 ws-clean act cpu-2h - -" ;;
+    s2dp300) echo "ws-fom 300 0 1 0 ws-clean dp-s2 cpu-2h - -" ;;
     smoke) echo "ws-smoke 2 $SIGMA 1 0 - dp cpu-2h - - $DP_BASELINE" ;;
     *) echo "policy_study: unknown row $1" >&2; return 2 ;;
   esac
 }
 
-# the FSAE policies read the simulator's masks (the upper bound), the scene-level ones no masks;
-# rollout files their cells under `<policy>-oracle` and `<policy>`
+# the FSAE policies read the simulator's masks (the upper bound) but in Table II's FOM-SAM3 rows,
+# which read the segmenter's (each FO's memory); the scene-level ones no masks; rollout files
+# their cells under `<policy>-oracle` and `<policy>`
 fsae_policy() { [ "$1" = dp ] || [ "$1" = act ]; }
-rollout_label() { if fsae_policy "$1"; then echo "$1-oracle"; else echo "$1"; fi; }
+row_masks() { case $1 in fomdp300 | fomact300) echo segmenter ;; *) echo oracle ;; esac; }
+rollout_label() {
+  if fsae_policy "$1" && [ "$(row_masks "${ROW%@*}")" = oracle ]; then echo "$1-oracle"
+  else echo "$1"; fi
+}
+# the FSAE policies' --masks
+masks_args() { if fsae_policy "$1"; then echo "--masks $(row_masks "${ROW%@*}")"; fi; }
 
 stamp() { date -u +"%F %T"; }
 say() { echo "$(stamp) [$ROW] $*"; }
@@ -296,6 +316,19 @@ world() {
   fi
 }
 
+# the FO memories of $MEMORIES into the workspace's memory/ (those it has are kept), once its
+# world is made: the segmenter's masks of a row's demonstrations and rollouts come from them
+memories() {
+  local ws=$1
+  compgen -G "$MEMORIES/*.safetensors" > /dev/null \
+    || { say "world: no FO memories in $MEMORIES"; return 1; }
+  mkdir -p "$ws/memory"
+  local m
+  for m in "$MEMORIES"/*.safetensors; do
+    [ -f "$ws/memory/$(basename "$m")" ] || cp "$m" "$ws/memory/"
+  done
+}
+
 record() {
   local ws=$1 want=$2 noise=$3 pauses=$4 beside=$5
   local tries=0 have
@@ -336,7 +369,8 @@ cache() {
   local run_dir="$ws/policies/$TASK/$policy/$RUN" args s pids=()
   if train_done "$run_dir" || [ -f "$run_dir/last.pt" ]; then return; fi
   args=(-w "$ws" --task "$TASK" --policy "$policy" --preset "$preset" --threads 1)
-  if fsae_policy "$policy"; then args+=(--masks oracle); fi
+  # shellcheck disable=SC2207 # two words or none
+  args+=($(masks_args "$policy"))
   for s in "$@"; do args+=(--set "$s"); done
   say "cache: $FILLERS filler(s)"
   $PY bench/reproduce/fill_policy_cache.py "${args[@]}" --forward \
@@ -371,7 +405,8 @@ train() {
   if train_done "$run_dir"; then say "train: done"; return; fi
   local args=(train -w "$ws" --policy "$policy" --task "$TASK" --preset "$preset"
               --run "$RUN" --threads "$THREADS" --val-episodes "$VAL" --json -q)
-  if fsae_policy "$policy"; then args+=(--masks oracle); fi
+  # shellcheck disable=SC2207 # two words or none
+  args+=($(masks_args "$policy"))
   [ -n "${STEPS:-}" ] && args+=(--steps "$STEPS")
   [ -n "${CHECKPOINT_EVERY:-}" ] && args+=(--checkpoint-every "$CHECKPOINT_EVERY")
   if [ -f "$run_dir/last.pt" ] || compgen -G "$run_dir/checkpoints/*.pt" > /dev/null; then
@@ -416,7 +451,8 @@ rollout() {
   local ws=$1 policy=$2 exec=$3 setting
   for setting in $SETTINGS; do
     local folder="$ws/rollouts/$TASK/$(rollout_label "$policy")/$setting" args=()
-    if fsae_policy "$policy"; then args+=(--masks oracle); fi
+    # shellcheck disable=SC2207 # two words or none
+    args+=($(masks_args "$policy"))
     [ -n "${TIME_LIMIT:-}" ] && args+=(--time-limit "$TIME_LIMIT")
     [ "$exec" != "-" ] && args+=(--action-steps "$exec")
     [ -z "$STEP" ] || args+=(--step "$STEP")
@@ -453,7 +489,8 @@ for PHASE in world record cache train openloop rollout; do
     mkdir -p "$STUDY/$ROW"
     [ "$PHASE" = world ] && say "row: $ws, $demos demonstrations, noise $noise, pauses $pauses, beside $beside, $policy $preset ${sets:-}"
     case $PHASE in
-      world) timed world world "$ws" "$base" "$keep_runs" ;;
+      world) timed world world "$ws" "$base" "$keep_runs"
+             if [ "$(row_masks "${ROW%@*}")" = segmenter ]; then memories "$ws"; fi ;;
       # tops up to the row's count: nothing for a row on another's demonstrations unless it
       # asks for more (mix400: its noisy ones)
       record) timed record record "$ws" "$demos" "$noise" "$pauses" "$beside" ;;

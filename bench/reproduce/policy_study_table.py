@@ -27,11 +27,12 @@ ROOT = Path(__file__).resolve().parents[2]
 DRIVER = ROOT / "bench" / "reproduce" / "policy_study.sh"
 
 
-def spec(row: str) -> list[str]:
-    """The driver's own description of a row (workspace demos noise pauses beside base policy
-    preset run action-steps --set...): asked of the script, so the two never disagree."""
-    script = (f"source <(sed -n '/^row_spec()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
-              f"ACT_EXEC=${{ACT_EXEC:-29}} SIGMA=${{SIGMA:-0.02}} row_spec {shlex.quote(row)}")
+def driver(function: str, row: str) -> list[str]:
+    """One of the driver's row functions (row_spec: workspace demos noise pauses beside base
+    policy preset run action-steps --set...; row_masks: oracle or segmenter) asked of the script,
+    so the two never disagree."""
+    script = (f"source <(sed -n '/^{function}()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
+              f"ACT_EXEC=${{ACT_EXEC:-29}} SIGMA=${{SIGMA:-0.02}} {function} {shlex.quote(row)}")
     out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
     return out.stdout.split()
 
@@ -56,7 +57,9 @@ def last_json(text: str | None) -> Any:
 def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect_Can"
            ) -> dict[str, Any]:  # fmt: skip
     name, _, step = row.partition("@")  # ROW@N: ROW's run at its checkpoint of step N
-    ws, demos, noise, pauses, beside, base, policy, _preset, run, exec_, *items = spec(name)
+    ws, demos, noise, pauses, beside, base, policy, _preset, run, exec_, *items = driver(
+        "row_spec", name)
+    masks = driver("row_masks", name)[0]
     # what the run was set to: the row's own settings over the study's baseline (a later --set
     # of a key wins, as in train)
     sets = [f"{k}={v}" for k, v in dict(i.partition("=")[::2] for i in items).items()]
@@ -65,7 +68,7 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
         ws = f"ws-{name}-s{step}"
     out: dict[str, Any] = {"row": row, "policy": policy, "noise_rad": float(noise),
                            "pauses": float(pauses), "beside": int(beside),
-                           "demos": int(demos), "sets": sets,
+                           "demos": int(demos), "masks": masks, "sets": sets,
                            "action_steps": exec_, "run": run,
                            "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
@@ -88,7 +91,8 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
         if ol:
             out[f"open_loop_{name}"] = ol["mean"]
     cells = {}
-    label = f"{policy}-oracle" if get_policy(policy).vision.fsae else policy  # as the driver's
+    oracle = get_policy(policy).vision.fsae and masks == "oracle"
+    label = f"{policy}-oracle" if oracle else policy  # as the driver's rollout_label
     summaries = sorted((folder / "rollouts" / task).glob(f"{label}/*/summary.json"))
     if not summaries and mine is not None:
         summaries = sorted(mine.glob("rollout-*-summary.json"))
@@ -125,7 +129,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     lines = [head]
     for r in rows:
+        segmenter = r["masks"] == "segmenter" and get_policy(r["policy"]).vision.fsae
         change = ", ".join(filter(None, [f"{r['run']}'s run" if r["run"] != r["row"] else "",
+                                         "FOM-SAM3 masks" if segmenter else "",
                                          f"--noise {r['noise_rad']}" if r["noise_rad"] else "",
                                          f"--pauses {r['pauses']:g}" if r["pauses"] != 1 else "",
                                          f"--beside {r['beside']}" if r["beside"] else "",
