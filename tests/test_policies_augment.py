@@ -214,6 +214,17 @@ def test_a_tiny_cpu_2h_policy_runs_end_to_end(tmp_path, cli):
             "2", "-w", ws, "--json")  # fmt: skip
     assert r.exit_code == 0, r.stderr
     assert json.loads(r.stdout)["action_steps"] == 2
+    assert json.loads(r.stdout)["ensemble_coeff"] is None  # chunks executed: no ensemble
+    # the ensemble leaning on the newer chunks, recorded; a resume must keep it
+    args = ["rollout", "--policy", "act", "--task", TASK, "--masks", "oracle", "--episodes", "1",
+            "--time-limit", "0.3", "--threads", "1", "--setting", "distractors", "-w", ws]
+    r = cli(*args, "--ensemble-coeff", "-0.2", "--json")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["ensemble_coeff"] == -0.2
+    r = cli(*args, "--episodes", "2", "--resume")
+    assert r.exit_code == 1 and "ensemble_coeff differ" in r.stderr
+    r = cli(*args, "--ensemble-coeff", "5")
+    assert r.exit_code == 1 and "between -1 and 1" in r.stderr
     folder = Workspace.open(ws).rollout_dir(TASK, "act-oracle", "similar")
     raw = R.read_mcap(folder / "episode_000000.mcap")
     chunks = [json.loads(m.data) for m in raw.messages["/policy/chunk"]]

@@ -127,8 +127,9 @@ def test_action_offset_bounds_the_executed_steps():
         act_preset("cpu", n_action_steps=30).validate()
 
 
-def test_temporal_ensembling_against_hand_computed_values():
-    c, k = 0.5, 3
+@pytest.mark.parametrize("c", [0.5, -0.5])  # the older chunks weigh more, or the newer
+def test_temporal_ensembling_against_hand_computed_values(c):
+    k = 3
     w = [math.exp(-c * i) for i in range(k)]
     chunks = [torch.tensor([[[10.0], [11.0], [12.0]]]), torch.tensor([[[20.0], [21.0], [22.0]]]),
               torch.tensor([[[30.0], [31.0], [32.0]]]), torch.tensor([[[40.0], [41.0], [42.0]]])]

@@ -61,6 +61,9 @@
 #   actbnchunk ws-actbnchunk actbn300's run, rolled out as actchunk
 #   actbnnow   ws-actbnnow actbn300's run, rolled out with --action-steps 1 (a chunk every
 #              tick as when ensembling, its first action executed: the newest plan alone)
+#   actbnrecent ws-actbnrecent actbn300's run, rolled out with --ensemble-coeff $RECENT (-0.1: the
+#              temporal ensemble leaning on the newer chunks, each tick's 1.1 times the one
+#              before, where 0.01 weighs the plans made far from the object as much as the latest)
 #   actpause300 ws-actpause 300 recorded with --pauses 3   the preset as it stands (Ours-ACT):
 #              the demonstrator holds 3x as long where it has arrived, before it closes, so that
 #              a policy that closes by the clock (Lid_Cup's actbn300: 0.2 s early, on the move)
@@ -94,9 +97,10 @@
 # openloop rollout), RECORDERS (1: record-demo processes sharing the episodes still to record;
 # each claims its next episode number, so they record what one would), FILLERS (1: the cache
 # phase's fill_policy_cache.py processes, 2: one from each end of the episode list), SIGMA
-# (0.02 rad), SETTINGS (demo), EPISODES (10 rollouts a cell), SEED (0: the
-# scenes every method sees), EVAL_EPISODES (5 held-out clean episodes of ws-eval, seed 1: placements no row
-# trains on; EVAL_RECORD of them recorded, 10), THREADS (1), STEPS (the preset's),
+# (0.02 rad), RECENT (-0.1: actbnrecent's --ensemble-coeff), SETTINGS (demo), EPISODES (10
+# rollouts a cell), SEED (0: the scenes every method sees), EVAL_EPISODES (5 held-out clean
+# episodes of ws-eval, seed 1: placements no row trains on; EVAL_RECORD of them recorded, 10),
+# THREADS (1), STEPS (the preset's),
 # CHECKPOINT_EVERY (a tenth of the steps), TIME_LIMIT (rollout --time-limit: the task's),
 # MEMORIES (results/table2/2026-12-18_ws120/memory: the FO memories a row on the segmenter's
 # masks copies into its workspace, registered on SYN-30 for Table II on 2026-12-18),
@@ -141,6 +145,7 @@ SEED=${SEED:-0}
 EVAL_EPISODES=${EVAL_EPISODES:-5}
 EVAL_RECORD=${EVAL_RECORD:-10}
 ACT_EXEC=${ACT_EXEC:-29}
+RECENT=${RECENT:--0.1}
 VAL=${VAL:-30}  # train --val-episodes: a tenth of 300 held out for the validation loss
 THREADS=${THREADS:-1}
 MEMORIES=${MEMORIES:-results/table2/2026-12-18_ws120/memory}
@@ -205,6 +210,7 @@ row_spec() {
     # the ensemble of every chunk so far closes the gripper 1-3 ticks before the newest plans
     # do (Lid_Cup, 2026-12-25): the newest plan alone
     actbnnow) echo "ws-actbnnow 300 0 1 0 ws-actbn act cpu-2h actbn300 1" ;;
+    actbnrecent) echo "ws-actbnrecent 300 0 1 0 ws-actbn act cpu-2h actbn300 -" ;;
     actpause300) echo "ws-actpause 300 0 3 0 - act cpu-2h - -" ;;
     actbeside450) echo "ws-actbeside 450 0 1 2 ws-clean act cpu-2h - - $BASELINE state=pose+joints fsae_shift=0 box_noise=0 feature_noise=0 box_norm=true" ;;
     # Table II's FOM-SAM3 rows on the recipe (row_masks: the segmenter's)
@@ -220,10 +226,16 @@ row_spec() {
 # which read the segmenter's (each FO's memory); the scene-level ones no masks; rollout files
 # their cells under `<policy>-oracle` and `<policy>`
 fsae_policy() { [ "$1" = dp ] || [ "$1" = act ]; }
-row_masks() { case $1 in fomdp300 | fomact300) echo segmenter ;; *) echo oracle ;; esac; }
+row_masks() {  # the FSAE policies' masks
+  case $1 in fomdp300 | fomact300) echo segmenter ;; *) echo oracle ;; esac
+}
 rollout_label() {
   if fsae_policy "$1" && [ "$(row_masks "${ROW%@*}")" = oracle ]; then echo "$1-oracle"
   else echo "$1"; fi
+}
+# a row's own rollout options beyond row_spec's
+row_rollout_args() {
+  case $1 in actbnrecent) echo "--ensemble-coeff $RECENT" ;; esac
 }
 # the FSAE policies' --masks
 masks_args() { if fsae_policy "$1"; then echo "--masks $(row_masks "${ROW%@*}")"; fi; }
@@ -456,6 +468,8 @@ rollout() {
     [ -n "${TIME_LIMIT:-}" ] && args+=(--time-limit "$TIME_LIMIT")
     [ "$exec" != "-" ] && args+=(--action-steps "$exec")
     [ -z "$STEP" ] || args+=(--step "$STEP")
+    # shellcheck disable=SC2207 # two words or none
+    args+=($(row_rollout_args "${ROW%@*}"))
     if [ -f "$folder/summary.json" ]; then
       if $PY -c 'import json,sys; sys.exit(0 if json.load(open(sys.argv[1])).get("complete") else 1)' \
           "$folder/summary.json"; then

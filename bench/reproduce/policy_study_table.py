@@ -32,7 +32,8 @@ def driver(function: str, row: str) -> list[str]:
     policy preset run action-steps --set...; row_masks: oracle or segmenter) asked of the script,
     so the two never disagree."""
     script = (f"source <(sed -n '/^{function}()/,/^}}/p' {shlex.quote(str(DRIVER))}); "
-              f"ACT_EXEC=${{ACT_EXEC:-29}} SIGMA=${{SIGMA:-0.02}} {function} {shlex.quote(row)}")
+              f"ACT_EXEC=${{ACT_EXEC:-29}} SIGMA=${{SIGMA:-0.02}} RECENT=${{RECENT:--0.1}} "
+              f"{function} {shlex.quote(row)}")
     out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
     return out.stdout.split()
 
@@ -60,6 +61,7 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
     ws, demos, noise, pauses, beside, base, policy, _preset, run, exec_, *items = driver(
         "row_spec", name)
     masks = driver("row_masks", name)[0]
+    rollout_args = driver("row_rollout_args", name)
     # what the run was set to: the row's own settings over the study's baseline (a later --set
     # of a key wins, as in train)
     sets = [f"{k}={v}" for k, v in dict(i.partition("=")[::2] for i in items).items()]
@@ -69,6 +71,7 @@ def row_of(study: Path, row: str, kept: Path | None = None, task: str = "Collect
     out: dict[str, Any] = {"row": row, "policy": policy, "noise_rad": float(noise),
                            "pauses": float(pauses), "beside": int(beside),
                            "demos": int(demos), "masks": masks, "sets": sets,
+                           "rollout_args": rollout_args,
                            "action_steps": exec_, "run": run,
                            "base": base, "step": int(step) if step else None}  # fmt: skip
     folder = study / ws
@@ -137,7 +140,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                                          f"--beside {r['beside']}" if r["beside"] else "",
                                          " ".join(r["sets"]),
                                          "" if r["action_steps"] == "-" else
-                                         f"--action-steps {r['action_steps']}"]))  # fmt: skip
+                                         f"--action-steps {r['action_steps']}",
+                                         " ".join(r["rollout_args"])]))  # fmt: skip
         t = r.get("train")
         train = "—" if not t else (f"{t['step']}/{t['steps']} steps, {t['steps_per_s']} steps/s, "
                                    f"val loss {t['val_loss']:.4f}" if t.get("val_loss") is not None

@@ -173,6 +173,13 @@ def _rollout(
                           "Both execute from the chunk's step 1 (the run's action_offset), so "
                           "K is at most the chunk less one."),
     ] = None,
+    ensemble_coeff: Annotated[
+        float | None,
+        typer.Option("--ensemble-coeff", metavar="M",
+                     help="ACT's temporal ensemble: the chunk i ticks younger than the oldest "
+                          "still overlapping weighs exp(-M i) [default: the run's, 0.01: nearly "
+                          "alike]; M < 0 leans on the newer chunks. -1 to 1."),
+    ] = None,
     step: Annotated[
         int | None,
         typer.Option("--step", metavar="N", min=1,
@@ -223,10 +230,12 @@ def _rollout(
                           active=active, passive=passive, episodes=episodes, seed=seed,
                           masks=masks, time_limit_s=time_limit, hold_ticks=hold, resume=resume,
                           paced=paced, device=device, threads=threads,
-                          action_steps=action_steps, step=step)  # fmt: skip
+                          action_steps=action_steps, ensemble_coeff=ensemble_coeff,
+                          step=step)  # fmt: skip
     summary, rows = run_rollouts(ws, opts)
     table = {k: summary.get(k) for k in ("task", "policy", "run", "setting", "masks", "demo_fo",
-                                         "target", "action_steps", "step", "successes", "n",
+                                         "target", "action_steps", "ensemble_coeff", "step",
+                                         "successes", "n",
                                          "stopped_by", "wall_s",
                                          "overruns", "skipped_ticks", "timing_ms",
                                          "command_lag_ms") if k in summary}  # fmt: skip

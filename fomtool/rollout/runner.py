@@ -107,6 +107,7 @@ class RolloutOptions:
     device: str = "cpu"
     threads: int = 0
     action_steps: int | None = None  # actions executed per chunk; None: the run's own
+    ensemble_coeff: float | None = None  # ACT's temporal ensemble weights; None: the run's
     step: int | None = None  # roll out the run's checkpoint of this step; None: last.pt
 
 
@@ -255,6 +256,29 @@ def set_action_steps(policy: Any, k: int | None) -> int:
     return int(cfg.n_action_steps)
 
 
+# the ensemble's weights exp(-m i) over ACT's 29 overlapping chunks stay finite and distinct
+ENSEMBLE_COEFF_RANGE = (-1.0, 1.0)
+
+
+def set_ensemble_coeff(policy: Any, m: float | None) -> float | None:
+    """ACT's temporal ensemble (`--ensemble-coeff`): the chunk i ticks younger than the oldest
+    one still overlapping weighs exp(-m i), so m > 0 leans on the older chunks (the paper's and
+    LeRobot's 0.01: nearly alike) and m < 0 on the newer. None keeps the run's. Returns the value
+    in force; None where the run ensembles nothing (DP, or ACT executing its chunks)."""
+    cfg = policy.model.config
+    ensembles = hasattr(cfg, "temporal_ensemble_coeff") and cfg.n_action_steps == 0
+    if m is not None:
+        if not ensembles:
+            raise FomtoolError(f"--ensemble-coeff {m:g}: only ACT's temporal ensemble "
+                               "(--action-steps 0) has one")  # fmt: skip
+        low, high = ENSEMBLE_COEFF_RANGE
+        if not low <= m <= high:
+            raise FomtoolError(f"--ensemble-coeff {m:g}: must be between {low:g} and {high:g}")
+        cfg.temporal_ensemble_coeff = float(m)
+        policy.model.reset()
+    return float(cfg.temporal_ensemble_coeff) if ensembles else None
+
+
 def _tell_fos(ws: Workspace, policy: Any, p: dict[str, Any], fos: tuple[str, str],
               oracle: bool, hold_ticks: int) -> None:  # fmt: skip
     """Give the policy this rollout's FOs (target, passive): their memories (the target's own:
@@ -289,6 +313,7 @@ def run_rollouts(
     p = _prepare(ws, opts)
     policy = _load_policy(ws, opts, p, segmenter)
     action_steps = set_action_steps(policy, opts.action_steps)
+    ensemble_coeff = set_ensemble_coeff(policy, opts.ensemble_coeff)
     (demo_fo, target, passive), scenarios = _fos(ws, opts, p, policy.meta)
     if scenes is not None:
         wrong = [s.episode for s in scenes if (s.target, s.passive) != (target, passive)]
@@ -303,7 +328,7 @@ def run_rollouts(
     summary = _start_summary(folder, opts, p["run_dir"], (demo_fo, target, passive),
                              p["time_limit_s"], opts.masks if p["vision"].fsae else None,
                              action_steps, policy.model.config.action_offset,
-                             getattr(policy.model, "sampler", None))  # fmt: skip
+                             getattr(policy.model, "sampler", None), ensemble_coeff)  # fmt: skip
     arm = arm or open_robot(ws, opts.robot, drive=True, paced=opts.paced, segmented=oracle)
     keys = os.isatty(0) if keys is None else keys
     wall0 = time.monotonic()
@@ -350,7 +375,8 @@ def run_rollouts(
 def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
                    fos: tuple[str, str, str], limit: float, masks: str | None,
                    action_steps: int | None = None, action_offset: int = 1,
-                   sampler: str | None = None) -> dict[str, Any]:  # fmt: skip
+                   sampler: str | None = None,
+                   ensemble_coeff: float | None = None) -> dict[str, Any]:  # fmt: skip
     """A fresh summary, or (--resume) the earlier one, whose settings must match. `masks`:
     where FSAE's masks come from (None: a policy without FSAE), as train's summary says;
     `action_steps`: the actions executed per chunk, and `step` the checkpoint's (None:
@@ -358,7 +384,9 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
     it was. One written before the runner's action offset and joint lead cap (RUNNER) was
     made by a runner without them (BEFORE_RUNNER), and is not continued by this one; nor is
     a Diffusion Policy's written before its sampler was recorded (BEFORE_SAMPLER). `sampler`:
-    how the policy draws its chunks (None: it draws none)."""
+    how the policy draws its chunks (None: it draws none); `ensemble_coeff`: ACT's temporal
+    ensemble's (None: no ensemble), which a summary written before it was recorded ran at the
+    run's own."""
     demo_fo, target, passive = fos
     base = {"task": opts.task, "policy": opts.policy, "run": run_dir.name,
             "setting": opts.setting, "masks": masks, "demo_fo": demo_fo,
@@ -366,7 +394,7 @@ def _start_summary(folder: Path, opts: RolloutOptions, run_dir: Path,
             "time_limit_s": limit, "hold_ticks": opts.hold_ticks,
             "action_steps": action_steps, "step": opts.step,
             "action_offset": action_offset, "max_lead_rad": MAX_LEAD_RAD,
-            "sampler": sampler}  # fmt: skip
+            "sampler": sampler, "ensemble_coeff": ensemble_coeff}  # fmt: skip
     path = folder / "summary.json"
     existing = folder.is_dir() and (path.exists() or episode_paths(folder))
     if existing and not opts.resume:
