@@ -65,6 +65,21 @@ def test_paper_act_encoder_reads_258_tokens():
     assert act_preset("cpu").encoder_tokens == 258
 
 
+def test_act_posterior_is_what_the_latent_would_carry_and_zero_is_deployment():
+    cfg = act_preset("cpu", feature_dim=8, dim_feedforward=64, n_vae_encoder_layers=1,
+                     n_encoder_layers=1)  # fmt: skip
+    model = ACTPolicy(cfg).eval()
+    batch = fsae_batch(2, 8, 30)
+    mu, logvar = model.posterior(batch, batch["action"])
+    assert mu.shape == logvar.shape == (2, cfg.latent_dim)
+    # the training loss's own encoding: its mean, given the same normalised chunk
+    _, mu_train, _ = model(batch, model.normalised_actions(batch["action"], batch["state"]))
+    torch.testing.assert_close(mu, mu_train)
+    zero, plan = torch.zeros_like(mu), model.predict_chunk(batch)
+    torch.testing.assert_close(model.predict_chunk(batch, latent=zero), plan)
+    assert not torch.allclose(model.predict_chunk(batch, latent=zero + 3), plan)
+
+
 def test_ddim_35_steps_give_finite_actions_inside_the_range():
     cfg = dp_preset("cpu", feature_dim=8, down_dims=(16, 32, 64))
     model = DiffusionPolicy(cfg).eval()

@@ -488,6 +488,7 @@ def test_the_box_gain_probe_reads_the_plan_where_the_arm_is(ws):
         r = policy_box_gain.probe(policy, demos[0], 0.02, np.eye(2), 1)
         assert r["plan_from_target_mm"] >= 0 and np.isfinite(r["gain"])
         assert r["sample_spread_mm"] == 0.0  # one draw: no spread
+        assert r["latent"] is None  # a DP has no CVAE latent
         assert r["read_step"] == min(r["closing_step"], policy.model.config.horizon - 1)
     else:  # 1.5 s demonstrations end before the grasp
         with pytest.raises(FomtoolError, match="never closes"):

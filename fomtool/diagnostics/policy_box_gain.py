@@ -15,7 +15,10 @@ predicted horizon (a Diffusion Policy's 24 steps, not only the 16 a rollout exec
 closing step is read where the horizon reaches it; `read_step` says which step was read
 (the horizon's last where the closing lies beyond it). The plan is the mean of `--samples`
 chunks (a Diffusion Policy's draws differ); `sample_spread_mm` is how far one draw's point lies
-from their mean. Oracle-mask runs only (the recorded masks are what FSAE reads).
+from their mean. For ACT, `latent`: the plan again with the latent its CVAE encoder gives the
+demonstration's own chunk (its mean, where deployment puts zero) and that latent's size
+(`mu_norm`, `std_mean`; a collapsed posterior, mu 0 and std 1, carries nothing). Oracle-mask
+runs only (the recorded masks are what FSAE reads).
 """
 
 from __future__ import annotations
@@ -114,8 +117,20 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
     delta = planned(moved)[0][read] - here
     want = slope[:, 0] * shift
     demonstrator = tcp_xy(ep.action_joints[tick + read])
+    latent = None
+    if hasattr(policy.model, "posterior"):  # ACT: what its CVAE latent would carry
+        steps = np.minimum(np.arange(tick, tick + len(plan)), len(ep) - 1)
+        labels = torch.from_numpy(np.concatenate(
+            [ep.action_joints[steps], ep.action_gripper[steps, None]], 1)).float()[None]
+        mu, logvar = policy.model.posterior(obs, labels)
+        with_mu = policy.model.predict_chunk(obs, latent=mu)[0, read, :6].numpy()
+        latent = {"plan_from_target_mm": round(float(np.linalg.norm(
+                      tcp_xy(with_mu) - target)) * 1000, 1),
+                  "mu_norm": round(float(mu.norm()), 3),
+                  "std_mean": round(float((0.5 * logvar).exp().mean()), 3)}  # fmt: skip
     return {"episode": path.name, "closing_step": step, "read_step": read,
             "plan_from_target_mm": round(float(np.linalg.norm(here - target)) * 1000, 1),
+            "plan_minus_target_mm": np.round((here - target) * 1000, 1).tolist(),  # x, y
             "demonstrator_from_target_mm": round(float(np.linalg.norm(
                 demonstrator - target)) * 1000, 1),
             "plan_from_demonstrator_mm": round(float(np.linalg.norm(
@@ -123,7 +138,7 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
             "sample_spread_mm": round(spread * 1000, 1),
             "plan_shift_mm": np.round(delta * 1000, 1).tolist(),
             "target_shift_mm": np.round(want * 1000, 1).tolist(),
-            "gain": round(float(delta @ want / (want @ want)), 3)}  # fmt: skip
+            "gain": round(float(delta @ want / (want @ want)), 3), "latent": latent}  # fmt: skip
 
 
 def main() -> int:

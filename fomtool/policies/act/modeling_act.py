@@ -123,27 +123,49 @@ class ACTPolicy(nn.Module):
             return tok.reshape(len(tok), self.config.fo_views, -1, tok.shape[-1])
         return self.visual(batch)  # (B, 2, cells, d)
 
+    def _posterior(self, state: Tensor, actions: Tensor, pad: Tensor | None
+                   ) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """(mu, logvar) of the style latent from the normalised state and chunk."""
+        b = len(state)
+        x = torch.cat([self.vae_cls.expand(b, -1, -1), self.vae_state(state)[:, None],
+                       self.vae_action(actions)], 1)  # fmt: skip
+        mask = None
+        if pad is not None:
+            mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=pad.device), pad], 1)
+        for layer in self.vae_layers:
+            x = layer(x, self.vae_pos, mask)
+        mu, logvar = self.vae_out(x[:, 0]).chunk(2, -1)
+        return mu, logvar
+
+    @torch.no_grad()
+    def posterior(self, batch: dict[str, Tensor], labels: Tensor) -> tuple[Tensor, Tensor]:
+        """(mu, logvar) the CVAE encoder gives a chunk of demonstrated actions (B, chunk, A,
+        robot units) at the observation: what the latent would carry, where deployment sets
+        it to zero."""
+        state = self.state_norm(batch["state"])
+        return self._posterior(state, self.normalised_actions(labels, batch["state"]), None)
+
+    def normalised_actions(self, labels: Tensor, state: Tensor) -> Tensor:
+        """Demonstrated actions (B, chunk, A) in robot units as the model predicts them."""
+        labels = gripper_as(self.config.gripper, labels, self.action_norm)
+        return self.action_norm(targets_in(self.config.joint_targets, labels, state))
+
     def forward(
-        self, batch: dict[str, Tensor], actions: Tensor | None = None, pad: Tensor | None = None
+        self, batch: dict[str, Tensor], actions: Tensor | None = None, pad: Tensor | None = None,
+        latent: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor | None]:
-        """Normalised chunk (B, chunk, A), and (mu, logvar) when training actions are given."""
+        """Normalised chunk (B, chunk, A), and (mu, logvar) when training actions are given;
+        without them the latent is `latent` (B, latent_dim), zero where not given."""
         cfg = self.config
         state = self.state_norm(batch["state"])
         state = noisy_state(state, cfg) if self.training else state
         b = len(state)
         mu = logvar = None
         if actions is not None:
-            x = torch.cat([self.vae_cls.expand(b, -1, -1), self.vae_state(state)[:, None],
-                           self.vae_action(actions)], 1)  # fmt: skip
-            mask = None
-            if pad is not None:
-                mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=pad.device), pad], 1)
-            for layer in self.vae_layers:
-                x = layer(x, self.vae_pos, mask)
-            mu, logvar = self.vae_out(x[:, 0]).chunk(2, -1)
+            mu, logvar = self._posterior(state, actions, pad)
             z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
         else:
-            z = state.new_zeros(b, cfg.latent_dim)
+            z = state.new_zeros(b, cfg.latent_dim) if latent is None else latent
         vis = self._visual_tokens(batch)  # (B, slots, cells, d)
         vpos = (self.slot_pos + self.cell_pos[None]).flatten(0, 1)
         tokens = torch.cat([self.latent_in(z)[:, None], self.state_in(state)[:, None],
@@ -161,8 +183,7 @@ class ACTPolicy(nn.Module):
         return augment(batch, self.config) if self.training else batch
 
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
-        labels = gripper_as(self.config.gripper, batch["action"], self.action_norm)
-        actions = self.action_norm(targets_in(self.config.joint_targets, labels, batch["state"]))
+        actions = self.normalised_actions(batch["action"], batch["state"])
         pad = batch["action_is_pad"]
         pred, mu, logvar = self(self.augmented(batch), actions, pad)
         keep = (~pad).float()[..., None]
@@ -172,11 +193,11 @@ class ACTPolicy(nn.Module):
         return l1 + self.config.kl_weight * kld
 
     @torch.no_grad()
-    def predict_chunk(self, batch: dict[str, Tensor],
-                      generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
+    def predict_chunk(self, batch: dict[str, Tensor], generator: torch.Generator | None = None,
+                      latent: Tensor | None = None) -> Tensor:  # fmt: skip
         """(B, chunk - action_offset, A) in robot units from the step `action_offset` on,
-        latent zero (deterministic: no generator needed)."""
-        x = self.action_norm.inverse(self(batch)[0][:, self.config.action_offset:])
+        latent zero (deterministic: no generator needed) unless `latent` is given."""
+        x = self.action_norm.inverse(self(batch, latent=latent)[0][:, self.config.action_offset:])
         x = targets_out(self.config.joint_targets, x, batch["state"])
         return gripper_as(self.config.gripper, x, self.action_norm)
 
