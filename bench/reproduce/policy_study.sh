@@ -72,6 +72,10 @@
 #              other categories 5-40 mm beside the can, where the similar setting stands its
 #              look-alikes)   actbn300's recipe: does seeing neighbours in training keep the
 #              success beside look-alikes?
+#   actfourier300 ws-actfourier actbn300's demonstrations   actbn300 with box_fourier 4 (each
+#              box with its Fourier features): Lid_Cup's actbn300 plans its first closing 14 mm
+#              from the lid on its own training episodes, where a cubic polynomial of the lid's
+#              static-view box centre gives the demonstrator's grasp joints to 2.5 mm
 #   actfnoise300, actx4300 ws-actfnoise, ws-actx4 actbn300's demonstrations   actbn300 with
 #              the in-mask features jittered by half their RMS (feature_noise=0.5), or cropped
 #              from the segmenter's x4 FPN map (fsae_level=x4): does ACT's plan move less
@@ -203,6 +207,7 @@ row_spec() {
     # actbn300 with H_inFO cropped from the segmenter's x4 map (48x48 for the builtin) instead
     # of the paper's x1 (12x12), where the can's box is under one cell: the look-alikes move its
     # static-view features by 0.39 of their RMS there, 0.71 at x1 (lookalike_context.py)
+    actfourier300) echo "ws-actfourier 300 0 1 0 ws-actbn act cpu-2h - - box_fourier=4" ;;
     actx4300) echo "ws-actx4 300 0 1 0 ws-actbn act cpu-2h - - fsae_level=x4" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
