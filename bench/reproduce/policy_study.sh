@@ -76,6 +76,9 @@
 #              box with its Fourier features): Lid_Cup's actbn300 plans its first closing 14 mm
 #              from the lid on its own training episodes, where a cubic polynomial of the lid's
 #              static-view box centre gives the demonstrator's grasp joints to 2.5 mm
+#   actlr300   ws-actlr  actbn300's demonstrations   actbn300 at lr 5e-4 (the preset's ACT, 64 wide
+#              with two encoder layers, trains at ACT's constant 1e-4, made for 512 wide: its
+#              loss still falls at 15,000 steps, 8 epochs of the 300 demonstrations)
 #   actfnoise300, actx4300 ws-actfnoise, ws-actx4 actbn300's demonstrations   actbn300 with
 #              the in-mask features jittered by half their RMS (feature_noise=0.5), or cropped
 #              from the segmenter's x4 FPN map (fsae_level=x4): does ACT's plan move less
@@ -208,6 +211,7 @@ row_spec() {
     # of the paper's x1 (12x12), where the can's box is under one cell: the look-alikes move its
     # static-view features by 0.39 of their RMS there, 0.71 at x1 (lookalike_context.py)
     actfourier300) echo "ws-actfourier 300 0 1 0 ws-actbn act cpu-2h - - box_fourier=4" ;;
+    actlr300) echo "ws-actlr 300 0 1 0 ws-actbn act cpu-2h - - lr=0.0005" ;;
     actx4300) echo "ws-actx4 300 0 1 0 ws-actbn act cpu-2h - - fsae_level=x4" ;;
     act300) echo "ws-act 300 0 1 0 ws-clean act cpu-2h - - $BASELINE" ;;
     actchunk) echo "ws-actchunk 300 0 1 0 ws-act act cpu-2h act300 $ACT_EXEC" ;;
