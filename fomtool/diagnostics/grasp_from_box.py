@@ -21,12 +21,11 @@ from typing import Any
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.diagnostics import print_rows  # noqa: E402
+from fomtool.diagnostics.policy_box_gain import first_closing, start_box  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
-from fomtool.policies.fsae import mask_box  # noqa: E402
 from fomtool.sim.arm import piper_tcp  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
 
@@ -40,13 +39,11 @@ def grasp_rows(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     boxes, joints, targets = [], [], []
     for path in paths:
         ep = read_episode(path)
-        closing = np.flatnonzero(ep.action_gripper < ep.action_gripper[0] - 1e-3)
-        mask = ep.masks("static", 0).get(ep.meta["active"]) if ep.has_masks else None
-        box = None if mask is None else mask_box(torch.from_numpy(mask))
-        if not len(closing) or box is None:
+        closing, box = first_closing(ep), start_box(ep)
+        if closing is None or box is None:
             continue
-        boxes.append(box.numpy())
-        joints.append(ep.action_joints[int(closing[0])])
+        boxes.append(box)
+        joints.append(ep.action_joints[closing])
         targets.append(ep.meta["placements"][ep.meta["active"]][:2])
     return np.array(boxes), np.array(joints), np.array(targets)
 

@@ -37,7 +37,7 @@ from fomtool.data.episodes import read_episode  # noqa: E402
 from fomtool.diagnostics import print_rows  # noqa: E402
 from fomtool.diagnostics.policy_open_loop import load_run  # noqa: E402
 from fomtool.errors import FomtoolError  # noqa: E402
-from fomtool.policies.dataset import VIEWS  # noqa: E402
+from fomtool.policies.dataset import VIEWS, action_vectors  # noqa: E402
 from fomtool.policies.fsae import mask_box  # noqa: E402
 from fomtool.sim.arm import piper_tcp  # noqa: E402
 from fomtool.workspace import Workspace  # noqa: E402
@@ -50,16 +50,26 @@ def tcp_xy(joints: np.ndarray) -> np.ndarray:
     return piper_tcp(joints)[:2]
 
 
+def first_closing(ep: Any) -> int | None:
+    """The tick the demonstrator starts closing the gripper (None: it never does)."""
+    closing = np.flatnonzero(ep.action_gripper < ep.action_gripper[0] - 1e-3)
+    return int(closing[0]) if len(closing) else None
+
+
+def start_box(ep: Any) -> np.ndarray | None:
+    """The target's static-view box at tick 0 from the recorded masks (None: not seen)."""
+    mask = ep.masks("static", 0).get(ep.meta["active"]) if ep.has_masks and len(ep) else None
+    box = None if mask is None else mask_box(torch.from_numpy(mask))
+    return None if box is None else box.numpy()
+
+
 def box_slope(demos: Workspace, task: str, limit: int = 100) -> np.ndarray:
     """(2, 2): d(target x, y) / d(box cx, cy) of the target's static-view box at tick 0, fitted
     over the first `limit` demonstrations (their recorded masks)."""
     rows, places = [], []
     for path in sorted(demos.demos_dir(task).glob("episode_*.mcap"))[:limit]:
         ep = read_episode(path)
-        if not ep.has_masks or not len(ep):
-            continue
-        mask = ep.masks("static", 0).get(ep.meta["active"])
-        box = None if mask is None else mask_box(torch.from_numpy(mask))
+        box = start_box(ep)
         if box is not None:
             rows.append([1.0, float(box[0]), float(box[1])])
             places.append(ep.meta["placements"][ep.meta["active"]][:2])
@@ -85,18 +95,18 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
     ep = read_episode(path)
     meta = ep.meta
     target = np.asarray(meta["placements"][meta["active"]][:2])
-    closing = np.flatnonzero(ep.action_gripper < ep.action_gripper[0] - 1e-3)
-    if not len(closing):
+    closing = first_closing(ep)
+    if closing is None:
         raise FomtoolError(f"{path.name}: the demonstrator never closes")
     policy.fo_ids = (meta["active"], meta["passive"])
-    if not 0 <= tick < min(int(closing[0]), len(ep)):
+    if not 0 <= tick < min(closing, len(ep)):
         raise FomtoolError(f"{path.name}: --tick {tick} is not before the demonstrator's "
-                           f"closing (tick {int(closing[0])})")  # fmt: skip
+                           f"closing (tick {closing})")  # fmt: skip
     policy.reset()
     s = ep[tick]
     obs = policy.observation({v: ep.image(v, tick) for v in VIEWS}, s.end_pose, s.gripper_m,
                              {v: ep.masks(v, tick) for v in VIEWS}, s.joints_rad)  # fmt: skip
-    step = int(closing[0]) - tick
+    step = closing - tick
 
     def planned(o: dict[str, torch.Tensor]) -> tuple[np.ndarray, torch.Tensor]:
         """(steps, 2): the TCP's (x, y) at each step of the mean of `samples` chunks, and
@@ -120,8 +130,7 @@ def probe(policy: Any, path: Any, shift: float, slope: np.ndarray, samples: int,
     latent = None
     if hasattr(policy.model, "posterior"):  # ACT: what its CVAE latent would carry
         steps = np.minimum(np.arange(tick, tick + len(plan)), len(ep) - 1)
-        labels = torch.from_numpy(np.concatenate(
-            [ep.action_joints[steps], ep.action_gripper[steps, None]], 1)).float()[None]
+        labels = torch.from_numpy(action_vectors(ep)[steps])[None]
         mu, logvar = policy.model.posterior(obs, labels)
         with_mu = policy.model.predict_chunk(obs, latent=mu)[0, read, :6].numpy()
         latent = {"plan_from_target_mm": round(float(np.linalg.norm(
